@@ -1,0 +1,144 @@
+"""The ``handover`` command (DESIGN.md, Commands)."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+from app.config import as_dict, load_config
+from app.policies import POLICY_NAMES, make_policy
+from app.version import software_version
+from sim_handover.motions import SETTINGS, load_trial_spec
+from sim_handover.objects import HOUSEHOLD_OBJECTS, load_object_spec
+from sim_handover.specs import SpecError
+from sim_handover.trial import TrialConfig
+
+
+def _choose(value: str, vocabulary: tuple[str, ...], what: str) -> list[str]:
+    if value == "all":
+        return list(vocabulary)
+    chosen = [v.strip() for v in value.split(",") if v.strip()]
+    unknown = [v for v in chosen if v not in vocabulary and not v.startswith("pool_")]
+    if unknown or not chosen:
+        raise SystemExit(f"unknown {what} {', '.join(unknown) or value!r}; choose from: all, {', '.join(vocabulary)}")
+    return chosen
+
+
+def trials(
+    policy: str,
+    objects: str = "all",
+    settings: str = "all",
+    repeats: int = 1,
+    seed: int = 0,
+    object_spec: Path | None = None,
+    trial_spec: Path | None = None,
+    mode: Literal["lockstep", "realtime"] = "lockstep",
+    workers: int = 1,
+    db: Path | None = None,
+    video: Path | None = None,
+    out: Path | None = None,
+    config: Path | None = None,
+    progress: bool = True,
+) -> None:
+    """Batch evaluation: every object x setting x repeat; prints the object x setting table.
+
+    Args:
+        policy: expert, or (once they land) servo, gaddpg or a checkpoint path.
+        objects: 'all', or comma-separated library names / pool_NNN (random_urdfs pool).
+        settings: 'all', or comma-separated: left, middle, right, left_to_right, right_to_left.
+        repeats: trials per object and setting.
+        seed: batch seed; each trial's seed derives from it, the object, setting and repeat.
+        object_spec: TOML file of a user object (mesh or URDF); replaces --objects.
+        trial_spec: TOML file of a user motion (timed waypoints); replaces --settings.
+        mode: lockstep (in-process, simulated time). realtime needs the Zenoh pipeline (issue 3).
+        workers: parallel trial processes.
+        db: study database to record into (arrives with the study issue).
+        video: folder for one GIF clip per trial.
+        out: write the Trials JSON here.
+        config: TOML overriding the trial configuration ([world], [camera], [judge], ...).
+        progress: show the progress bar.
+    """
+    from sim_handover.batch import BatchJob, expand_trials, format_table, run_batch, trials_document
+
+    if policy not in POLICY_NAMES:
+        raise SystemExit(f"unknown policy {policy!r}; available now: {', '.join(POLICY_NAMES)}")
+    if mode == "realtime":
+        raise SystemExit("--mode realtime runs trials through the Zenoh pipeline, which is not built yet; use lockstep")
+    if db is not None:
+        raise SystemExit("--db needs the study store, which is not built yet")
+    try:
+        trial_config = load_config(TrialConfig, config)
+        spec = load_trial_spec(trial_spec, trial_config.motion) if trial_spec else None
+        if object_spec:
+            load_object_spec(object_spec)  # fail early, with the file's own message
+    except SpecError as e:
+        raise SystemExit(f"error: {e}") from None
+    object_names = [str(object_spec)] if object_spec else _choose(objects, HOUSEHOLD_OBJECTS, "object")
+    setting_names = [spec.name] if spec else _choose(settings, SETTINGS, "setting")
+    keys = expand_trials(object_names, setting_names, repeats, seed)
+    jobs = [BatchJob(k, functools.partial(make_policy, policy), trial_config, spec, video) for k in keys]
+    results = run_batch(jobs, workers=workers, progress=progress)
+    doc = trials_document(results, policy=policy, checkpoint=None, version=software_version(), seed=seed,
+                          mode=mode, config=as_dict(trial_config))
+    print(format_table(doc))
+    errors = [t for t in doc["trials"] if t["outcome"] == "error"]
+    for t in errors[:3]:
+        print(f"\nerror in {t['object']}/{t['setting']}/r{t['repeat']}:\n{t['error']}", file=sys.stderr)
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(doc, indent=1))
+        print(f"wrote {out}")
+
+
+def bench(which: Literal["sim", "all"] = "all", out: Path | None = None, trials: int = 6, frames: int = 200,
+          seed: int = 0) -> None:
+    """Benchmarks; prints a table and writes the Bench JSON.
+
+    Args:
+        which: sim (trial throughput and camera frame cost); pipeline and policy arrive with their issues.
+        out: write the Bench JSON here.
+        trials: headless expert trials timed for throughput.
+        frames: camera frames timed for frame cost.
+        seed: seed of the benchmark trials.
+    """
+    from app.bench import run_benchmarks
+
+    doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed)
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(doc, indent=1))
+        print(f"wrote {out}")
+
+
+def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed: int = 0,
+        headless: bool = True, config: Path | None = None) -> None:
+    """Live session: trials run continuously in real time, shown in the browser on host:port.
+
+    Args:
+        host: address the dashboard binds (loopback by default).
+        port: dashboard port.
+        policy: policy controlling the robot.
+        seed: seed of the first trial; each next trial takes the next repeat.
+        headless: no PyBullet window (pass --no-headless for the PyBullet GUI as well).
+        config: TOML overriding the trial configuration.
+    """
+    from app.live_view import serve_live_trials
+
+    serve_live_trials(host=host, port=port, policy=policy, seed=seed, gui=not headless,
+                      config=load_config(TrialConfig, config))
+
+
+def main() -> None:
+    tyro.extras.subcommand_cli_from_dict(
+        {"trials": trials, "bench": bench, "run": run},
+        description="Human-to-robot handover: simulation, evaluation and live sessions.",
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""Typed configuration: nested frozen dataclasses with their defaults, overridden from TOML.
+
+A TOML file mirrors the dataclass tree (``[world]``, ``[camera]``, ...); unknown keys and
+wrongly typed values fail with the file, the dotted field and what was expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+
+from sim_handover.specs import SpecError, load_toml
+
+
+def _coerce(path: Path, field: str, hint, value):
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise SpecError(path, field, f"a table [{field}]", value)
+        return override(hint(), value, path, field + ".")
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise SpecError(path, field, "true or false", value)
+        return value
+    if hint in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (hint is int and not isinstance(value, int)):
+            raise SpecError(path, field, f"a{'n integer' if hint is int else ' number'}", value)
+        return hint(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise SpecError(path, field, "a string", value)
+        return value
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise SpecError(path, field, "an array", value)
+        args = typing.get_args(hint)
+        item = args[0]
+        if len(args) != 2 or args[1] is not Ellipsis:
+            if len(value) != len(args):
+                raise SpecError(path, field, f"an array of {len(args)} values", value)
+        return tuple(_coerce(path, f"{field}[{i}]", item, v) for i, v in enumerate(value))
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _coerce(path, field, options[0], value)
+    return value
+
+
+def override(base, table: dict, path: Path, prefix: str = ""):
+    """A copy of dataclass ``base`` with the TOML table's values applied."""
+    hints = typing.get_type_hints(type(base))
+    names = {f.name for f in dataclasses.fields(base)}
+    changes = {}
+    for key, value in table.items():
+        if key not in names:
+            raise SpecError(path, prefix + key, f"a known field ({', '.join(sorted(names))})", key)
+        current = getattr(base, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise SpecError(path, prefix + key, f"a table [{prefix}{key}]", value)
+            changes[key] = override(current, value, path, prefix + key + ".")
+        else:
+            changes[key] = _coerce(path, prefix + key, hints[key], value)
+    return dataclasses.replace(base, **changes)
+
+
+def load_config(cls, path: Path | str | None):
+    """Defaults of ``cls``, overridden by the TOML file if one is given."""
+    if path is None:
+        return cls()
+    path = Path(path)
+    return override(cls(), load_toml(path), path)
+
+
+def as_dict(config) -> dict:
+    """JSON-ready form of a config, recorded next to every result."""
+    return dataclasses.asdict(config)

@@ -1,0 +1,140 @@
+"""Batch evaluation: every object x setting x repeat, in worker processes, with a progress bar,
+the paper's object x setting success table and the Trials JSON (DESIGN.md)."""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import traceback
+from collections import defaultdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from sim_handover.interface import Policy
+from sim_handover.judge import FAILURES
+from sim_handover.motions import TrialSpec
+from sim_handover.objects import resolve_object
+from sim_handover.trial import TrialConfig, TrialKey, TrialResult, TrialRunner
+from sim_handover.video import ClipRecorder
+
+TRIALS_SCHEMA = "handover.trials/1"
+
+
+def expand_trials(objects: list[str], settings: list[str], repeats: int, seed: int) -> list[TrialKey]:
+    return [TrialKey(o, s, r, seed) for o in objects for s in settings for r in range(repeats)]
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchJob:
+    """Everything a worker needs to run one trial; picklable."""
+
+    key: TrialKey
+    make_policy: Callable[[], Policy]
+    config: TrialConfig
+    trial_spec: TrialSpec | None
+    video_dir: Path | None
+
+
+def run_job(job: BatchJob) -> TrialResult | dict:
+    """One trial; an exception becomes an ``error`` outcome instead of killing the batch."""
+    try:
+        clip = ClipRecorder(job.config.policy_dt_s) if job.video_dir else None
+        runner = TrialRunner(job.key, job.make_policy(), job.config, job.trial_spec,
+                             model=resolve_object(job.key.object))
+        result = runner.run(before_step=clip.capture if clip else None)
+        if clip:
+            k = job.key
+            name = Path(k.object).stem if k.object.endswith(".toml") else k.object
+            clip.save(job.video_dir / f"{name}_{k.setting}_r{k.repeat}_{result.outcome}.gif")
+        return result
+    except Exception:
+        return {"key": job.key, "error": traceback.format_exc()}
+
+
+def run_batch(jobs: list[BatchJob], workers: int = 1, progress: bool = True) -> list[TrialResult | dict]:
+    bar = tqdm(total=len(jobs), desc="trials", unit="trial", disable=not progress, dynamic_ncols=True)
+    results = []
+    if workers <= 1:
+        for job in jobs:
+            results.append(run_job(job))
+            bar.update()
+    else:
+        with mp.get_context("fork").Pool(workers, maxtasksperchild=20) as pool:
+            for result in pool.imap(run_job, jobs):
+                results.append(result)
+                bar.update()
+    bar.close()
+    return results
+
+
+def _rate(rows: list[dict]) -> dict:
+    n = len(rows)
+    return {"n": n, "success_rate": (sum(r["outcome"] == "success" for r in rows) / n) if n else 0.0}
+
+
+def summarize(trials: list[dict]) -> dict:
+    by_setting, by_object = defaultdict(list), defaultdict(list)
+    for t in trials:
+        by_setting[t["setting"]].append(t)
+        by_object[t["object"]].append(t)
+    n = len(trials)
+    times = [t["time_to_handover_s"] for t in trials if t["time_to_handover_s"] is not None]
+    return {
+        "n": n,
+        "success_rate": _rate(trials)["success_rate"],
+        "by_setting": {k: _rate(v) for k, v in by_setting.items()},
+        "by_object": {k: _rate(v) for k, v in by_object.items()},
+        "failure_rates": {f: (sum(f in t["failures"] for t in trials) / n if n else 0.0) for f in FAILURES},
+        "error_rate": (sum(t["outcome"] == "error" for t in trials) / n) if n else 0.0,
+        "mean_time_to_handover_s": float(np.mean(times)) if times else None,
+        "mean_grasp_attempts": float(np.mean([t["grasp_attempts"] for t in trials])) if n else 0.0,
+    }
+
+
+def error_trial(key: TrialKey, message: str) -> dict:
+    return {"object": key.object, "setting": key.setting, "repeat": key.repeat, "seed": key.trial_seed,
+            "outcome": "error", "failures": [], "time_to_handover_s": None, "grasp_attempts": 0,
+            "min_hand_distance_m": None, "max_ee_speed_mps": None, "protective_stops": 0, "error": message}
+
+
+def trials_document(results: list[TrialResult | dict], policy: str, checkpoint: str | None, version: str,
+                    seed: int, mode: str, config: dict) -> dict:
+    trials = [r.to_json() if isinstance(r, TrialResult) else error_trial(r["key"], r["error"]) for r in results]
+    return {"schema": TRIALS_SCHEMA, "policy": policy, "checkpoint": checkpoint, "version": version, "seed": seed,
+            "mode": mode, "config": config, "trials": trials, "summary": summarize(trials)}
+
+
+def format_table(doc: dict) -> str:
+    """Object x setting success table (successes/trials), as in the paper's Table 6."""
+    trials = doc["trials"]
+    objects = list(dict.fromkeys(t["object"] for t in trials))
+    settings = list(dict.fromkeys(t["setting"] for t in trials))
+    cell = defaultdict(lambda: [0, 0])
+    for t in trials:
+        c = cell[(t["object"], t["setting"])]
+        c[0] += t["outcome"] == "success"
+        c[1] += 1
+    width = max([len(o) for o in objects] + [8])
+    col = max([len(s) for s in settings] + [7])
+    lines = [" " * width + " | " + " | ".join(s.rjust(col) for s in settings) + " | success"]
+    lines.append("-" * len(lines[0]))
+    for o in objects:
+        cells = [f"{cell[(o, s)][0]}/{cell[(o, s)][1]}".rjust(col) for s in settings]
+        row = [t for t in trials if t["object"] == o]
+        lines.append(o.ljust(width) + " | " + " | ".join(cells) + f" | {_rate(row)['success_rate']:6.1%}")
+    lines.append("-" * len(lines[0]))
+    summary = doc["summary"]
+    totals = [f"{summary['by_setting'][s]['success_rate']:.0%}".rjust(col) for s in settings]
+    lines.append("success".ljust(width) + " | " + " | ".join(totals) + f" | {summary['success_rate']:6.1%}")
+    fr = summary["failure_rates"]
+    mean_t = summary["mean_time_to_handover_s"]
+    lines.append(
+        f"n={summary['n']}  hand contact {fr['hand_contact']:.1%}  drop {fr['drop']:.1%}  timeout {fr['timeout']:.1%}"
+        f"  errors {summary['error_rate']:.1%}  mean time to handover "
+        + (f"{mean_t:.2f} s" if mean_t is not None else "n/a")
+        + f"  mean grasp attempts {summary['mean_grasp_attempts']:.2f}"
+    )
+    return "\n".join(lines)

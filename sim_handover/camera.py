@@ -1,0 +1,319 @@
+"""Simulated external RGB-D camera (Azure Kinect-like) that renders labelled depth.
+
+The simulator hands this module the world-frame triangle meshes of every body (table,
+hand, object, robot links), each tagged with a ``Label``. ``RaycastCamera.render`` ray
+casts them with Open3D's Embree-backed ``RaycastingScene`` and returns a ``Frame``: a
+z-depth image with a per-pixel label image, after a sensor model (depth-dependent
+Gaussian noise, random missing pixels, flying-pixel dropout at depth edges, operating
+range). ``frame_to_points`` turns a frame into the labelled world-frame point cloud the
+perception stack consumes.
+
+Conventions:
+
+* World frame = robot base frame (x forward toward the person, y left, z up), metres.
+* Camera frame is OpenCV's: z along the optical axis, x right, y down in the image.
+* Pixel (u, v) = (column, row); the ray of a pixel goes through its centre, and pixel
+  centres sit at integer coordinates (OpenCV), so the exact image centre is
+  ((W - 1) / 2, (H - 1) / 2).
+* Depth is z-depth (distance along the optical axis, what a depth camera reports), not
+  ray length; 0 means "no measurement".
+
+This module is deliberately free of PyBullet and of the rest of the project (only
+``sim_handover.transforms``), so it can be tested and profiled on its own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from collections.abc import Sequence
+
+import numpy as np
+import open3d as o3d
+
+from sim_handover.transforms import invert, make_pose, transform_points
+
+
+class Label(enum.IntEnum):
+    """Per-pixel semantic label. The table (and anything static) counts as BACKGROUND."""
+
+    BACKGROUND = 0
+    OBJECT = 1
+    HAND = 2
+    ROBOT = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """Every camera default lives here: resolution, intrinsics, placement, sensor model."""
+
+    # Azure Kinect depth mode NFOV 2x2 binned: 320 x 288 at up to 30 fps.
+    width: int = 320
+    height: int = 288
+    # Pinhole intrinsics of the (undistorted) depth image. The Azure Kinect depth camera's
+    # factory calibration stores fx, fy normalised by its 1024 px sensor; typical units
+    # read fx ~= fy ~= 0.492 * 1024 ~= 504 px, and the NFOV modes crop the sensor without
+    # scaling, so NFOV unbinned (640 x 576) has fx ~= 504 and 2x2 binning halves it to
+    # ~252. (The datasheet's 75 x 65 deg NFOV is wider than 2*atan(160/252) = 65 deg
+    # because the real lens is strongly distorted; we render an ideal pinhole image.)
+    # Real units have their principal point a few pixels off centre; we use the centre.
+    fx: float = 252.0
+    fy: float = 252.0
+    cx: float = 159.5
+    cy: float = 143.5
+    # Frame rate the simulator captures at (the camera itself renders on request).
+    fps: float = 15.0
+    # Pose: on the robot's right, 1 m to the side of the handover zone, slightly above it.
+    position: tuple[float, float, float] = (0.6, -1.0, 0.65)
+    look_at: tuple[float, float, float] = (0.6, 0.0, 0.3)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    # NFOV binned operating range is 0.5-5.46 m on the datasheet; we keep readings from
+    # 0.25 m (hand close to the sensor) and cut at 2.5 m so the far room is never seen.
+    depth_min_m: float = 0.25
+    depth_max_m: float = 2.5
+    # sigma(z) = base + quadratic * z**2: ToF noise grows roughly with the square of the
+    # distance (signal falls off as 1/z^2). 2 mm at 1 m, 7 mm at 2.5 m, in line with
+    # published Azure Kinect NFOV measurements (1-3 mm std at 1 m; datasheet bound 17 mm).
+    noise_std_base_m: float = 0.001
+    noise_std_quadratic: float = 0.001
+    # Fraction of pixels that randomly return no depth (low IR return, multipath).
+    dropout_prob: float = 0.015
+    # A pixel whose true depth differs from a 4-neighbour by more than this is dropped,
+    # like the sensor's invalidation of "flying pixels" that mix foreground and background.
+    edge_dropout_m: float = 0.05
+    # Optional world-frame box (min and max corners). When set, only the pixels in the
+    # bounding rectangle of the box's projection are cast; the rest are missing. This cuts
+    # render time when the perception stack only needs the handover workspace.
+    roi_min: tuple[float, float, float] | None = None
+    roi_max: tuple[float, float, float] | None = None
+    # Threads for Open3D's BVH build and ray cast. 1 keeps a trial on one core, so that
+    # trials run in parallel processes do not oversubscribe the CPU; 0 = Open3D's choice.
+    raycast_threads: int = 1
+
+    def __post_init__(self):
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError("width and height must be positive")
+        if not 0.0 < self.depth_min_m < self.depth_max_m:
+            raise ValueError("need 0 < depth_min_m < depth_max_m")
+        if (self.roi_min is None) != (self.roi_max is None):
+            raise ValueError("roi_min and roi_max must be given together")
+        if self.roi_min is not None and np.any(np.asarray(self.roi_min) > np.asarray(self.roi_max)):
+            raise ValueError("roi_min must be <= roi_max on every axis")
+        forward = np.subtract(self.look_at, self.position)
+        up = np.asarray(self.up, dtype=float)
+        if np.linalg.norm(np.cross(forward, up)) <= 1e-9 * np.linalg.norm(forward) * np.linalg.norm(up):
+            raise ValueError("look_at must differ from position and not lie along up")
+
+    def intrinsics(self) -> np.ndarray:
+        """3x3 pinhole matrix K (float64)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def T_world_camera(self) -> np.ndarray:
+        """4x4 camera pose in the world, OpenCV axes: z toward look_at, x right, y down.
+
+        Right = forward x up, so ``up`` appears at the top of the image (down = -up,
+        projected onto the image plane).
+        """
+        position = np.asarray(self.position, dtype=float)
+        z = np.asarray(self.look_at, dtype=float) - position
+        z /= np.linalg.norm(z)
+        x = np.cross(z, self.up)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        return make_pose(position, np.column_stack([x, y, z]))
+
+
+@dataclasses.dataclass
+class LabelledMesh:
+    """A triangle mesh already placed in the WORLD frame, with the label its pixels get."""
+
+    vertices: np.ndarray  # (N, 3) float32, world frame
+    triangles: np.ndarray  # (M, 3) uint32 vertex indices
+    label: int  # a Label value
+
+
+@dataclasses.dataclass
+class Frame:
+    """One depth frame. Pixels outside the ROI rectangle are missing like any other."""
+
+    depth: np.ndarray  # (H, W) float32 z-depth in metres; 0 = missing
+    labels: np.ndarray  # (H, W) uint8 Label values; BACKGROUND where missing
+    T_world_camera: np.ndarray  # 4x4 float64
+    intrinsics: np.ndarray  # 3x3 K, float64
+    capture_time: float  # simulation time of the exposure, seconds
+
+
+def project_points(K: np.ndarray, T_world_camera: np.ndarray, points) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) -> pixel coordinates (N, 2) as (u, v) and z-depth (N,).
+
+    Points at or behind the camera plane get non-finite or meaningless pixel coordinates:
+    check ``z > 0`` before using ``uv``.
+    """
+    p_cam = transform_points(invert(T_world_camera), points)
+    z = p_cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = p_cam[:, :2] / z[:, None] * np.diag(K)[:2] + K[:2, 2]
+    return uv, z
+
+
+def backproject_pixels(K: np.ndarray, T_world_camera: np.ndarray, uv, depth) -> np.ndarray:
+    """Pixel coordinates (N, 2) as (u, v) with z-depth (N,) -> world points (N, 3).
+
+    Computes in the floating dtype of ``depth`` (float32 in, float32 out), so the per-frame
+    point cloud never goes through float64. The camera-frame points are built as a (4, N)
+    homogeneous array and moved to the world in one matrix product: numpy broadcasting over
+    a trailing axis of length 2 or 3 is several times slower than this.
+    """
+    uv = np.asarray(uv)
+    depth = np.asarray(depth)
+    dtype = depth.dtype if depth.dtype.kind == "f" else np.float64
+    K = K.astype(dtype, copy=False)
+    p_cam = np.empty((4, len(depth)), dtype)
+    np.multiply(uv[:, 0] - K[0, 2], depth / K[0, 0], out=p_cam[0])
+    np.multiply(uv[:, 1] - K[1, 2], depth / K[1, 1], out=p_cam[1])
+    p_cam[2] = depth
+    p_cam[3] = 1.0
+    return p_cam.T @ T_world_camera[:3].T.astype(dtype)
+
+
+def frame_to_points(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+    """Labelled world-frame point cloud of a frame: (P, 3) float32 points, (P,) uint8 labels.
+
+    Missing pixels (depth 0) are dropped; points come in row-major pixel order.
+    """
+    v, u = np.nonzero(frame.depth)
+    uv = np.column_stack([u, v]).astype(np.float32)
+    return backproject_pixels(frame.intrinsics, frame.T_world_camera, uv, frame.depth[v, u]), frame.labels[v, u]
+
+
+class RaycastCamera:
+    """Renders ``Frame``s of a set of labelled world-frame meshes by ray casting.
+
+    The camera is static, so the rays (world-frame origin and direction per pixel of the
+    cast rectangle) are built once here; ``render`` only rebuilds the BVH of the moving
+    meshes and casts.
+    """
+
+    def __init__(self, config: CameraConfig):
+        self.config = config
+        self.T_world_camera = config.T_world_camera()
+        self.K = config.intrinsics()
+        self.roi_rect = self._roi_rect()
+        u0, v0, u1, v1 = self.roi_rect
+        # The edge test of a pixel needs its 4-neighbours, so cast a 1-pixel margin around
+        # the ROI rectangle (where the image allows) and crop it off after the test. This
+        # way a pixel inside the ROI sees exactly what it sees in a full-image render.
+        cu0, cv0 = max(u0 - 1, 0), max(v0 - 1, 0)
+        cu1, cv1 = min(u1 + 1, config.width), min(v1 + 1, config.height)
+        self._crop = (slice(v0 - cv0, v1 - cv0), slice(u0 - cu0, u1 - cu0))
+        if u1 > u0 and v1 > v0:
+            u, v = np.meshgrid(np.arange(cu0, cu1), np.arange(cv0, cv1))
+            uv = np.column_stack([u.ravel(), v.ravel()]).astype(float)
+            # Directions to the points at z-depth 1 are left unnormalised: their camera-z
+            # component is 1, so the hit distance Open3D returns (in units of the direction
+            # length) already is the z-depth, with no per-frame conversion.
+            origin = self.T_world_camera[:3, 3]
+            directions = backproject_pixels(self.K, self.T_world_camera, uv, np.ones(len(uv))) - origin
+            rays = np.concatenate([np.broadcast_to(origin, directions.shape), directions], axis=1)
+            self._rays = o3d.core.Tensor(rays.reshape(cv1 - cv0, cu1 - cu0, 6).astype(np.float32))
+        else:
+            self._rays = None  # the ROI is out of view: nothing to cast
+
+    def _roi_rect(self) -> tuple[int, int, int, int]:
+        """Half-open pixel rectangle (u0, v0, u1, v1) that is cast; the full image without ROI.
+
+        A ray through a pixel centre can only hit the ROI box if the centre lies in the
+        convex hull of the box's projected corners, hence in their bounding rectangle
+        (rounded outward, so float error never loses a pixel).
+        """
+        cfg = self.config
+        if cfg.roi_min is None:
+            return 0, 0, cfg.width, cfg.height
+        corners = np.array(np.meshgrid(*zip(cfg.roi_min, cfg.roi_max), indexing="ij")).reshape(3, 8).T
+        uv, z = project_points(self.K, self.T_world_camera, corners)
+        if np.all(z <= 0.0):
+            return 0, 0, 0, 0  # box entirely behind the camera
+        if np.any(z <= 0.0):
+            # The box straddles the camera plane: its projection is unbounded, so every
+            # pixel may see it.
+            return 0, 0, cfg.width, cfg.height
+        u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int), 0)
+        u1 = min(int(np.ceil(uv[:, 0].max())) + 1, cfg.width)
+        v1 = min(int(np.ceil(uv[:, 1].max())) + 1, cfg.height)
+        if u1 <= u0 or v1 <= v0:
+            return 0, 0, 0, 0  # projects outside the image
+        return int(u0), int(v0), u1, v1
+
+    def render(
+        self,
+        meshes: Sequence[LabelledMesh],
+        rng: np.random.Generator,
+        capture_time: float = 0.0,
+        noise: bool = True,
+    ) -> Frame:
+        """Labelled depth of ``meshes`` as the sensor would report it.
+
+        With ``noise=False`` the frame is the ideal geometric render (only the depth range
+        applies) and ``rng`` is not used. With ``noise=True`` the sensor model draws from
+        ``rng``, so a given rng state always gives the same frame.
+        """
+        cfg = self.config
+        depth = np.zeros((cfg.height, cfg.width), np.float32)
+        labels = np.zeros((cfg.height, cfg.width), np.uint8)
+        frame = Frame(depth, labels, self.T_world_camera.copy(), self.K.copy(), capture_time)
+        if self._rays is None:
+            return frame
+
+        # The bodies move every frame, so the BVH is rebuilt from scratch. On one core that
+        # costs ~0.4 us per triangle (~8 ms for 20k, as much as casting a full frame), so the
+        # triangle count of the meshes handed in sets a large part of the frame time.
+        scene = o3d.t.geometry.RaycastingScene(nthreads=cfg.raycast_threads)
+        # Label lookup indexed by geometry id + 1: INVALID_ID (no hit) is 2**32 - 1, so in
+        # uint32 arithmetic it wraps to entry 0, BACKGROUND, with no extra masking pass.
+        label_of_id_plus_1 = np.full(len(meshes) + 1, Label.BACKGROUND, np.uint8)
+        for mesh in meshes:
+            geometry_id = scene.add_triangles(
+                o3d.core.Tensor.from_numpy(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
+                o3d.core.Tensor.from_numpy(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)),
+            )
+            label_of_id_plus_1[geometry_id + 1] = mesh.label
+        hits = scene.cast_rays(self._rays, nthreads=cfg.raycast_threads)
+        t_hit = hits["t_hit"].numpy()  # z-depth (see __init__), inf where nothing is hit
+        geometry_ids = hits["geometry_ids"].numpy()
+
+        z = t_hit[self._crop]
+        valid = np.isfinite(z)
+        z = np.where(valid, z, np.float32(0.0))  # keep inf out of the noise arithmetic
+        if noise:
+            valid &= ~self._edge_mask(t_hit)[self._crop]
+            valid &= rng.random(z.shape, dtype=np.float32) >= cfg.dropout_prob
+            # Real ToF noise is along the ray, so its z part shrinks by cos(ray angle), by up
+            # to 24% at the image corners; we neglect that, it is within unit-to-unit spread.
+            sigma = np.float32(cfg.noise_std_base_m) + np.float32(cfg.noise_std_quadratic) * z * z
+            z = z + sigma * rng.standard_normal(z.shape, dtype=np.float32)
+        # Out-of-range readings are invalidated (not clamped), as the sensor does.
+        valid &= (z >= cfg.depth_min_m) & (z <= cfg.depth_max_m)
+
+        u0, v0, u1, v1 = self.roi_rect
+        depth[v0:v1, u0:u1] = np.where(valid, z, np.float32(0.0))
+        cast_labels = label_of_id_plus_1[geometry_ids[self._crop] + np.uint32(1)]
+        labels[v0:v1, u0:u1] = np.where(valid, cast_labels, np.uint8(Label.BACKGROUND))
+        return frame
+
+    def _edge_mask(self, t_hit: np.ndarray) -> np.ndarray:
+        """Pixels whose true depth jumps by more than ``edge_dropout_m`` to a 4-neighbour.
+
+        Both sides of a jump are flagged (the sensor loses the mixed pixels on both). A
+        pixel that sees nothing counts as infinitely far, so silhouettes against empty space
+        are edges too; it is replaced by a large finite depth so differences stay finite.
+        """
+        z = np.minimum(t_hit, np.float32(1e4))
+        threshold = self.config.edge_dropout_m
+        jump_u = np.abs(np.diff(z, axis=1)) > threshold
+        jump_v = np.abs(np.diff(z, axis=0)) > threshold
+        edge = np.zeros(z.shape, bool)
+        edge[:, 1:] |= jump_u
+        edge[:, :-1] |= jump_u
+        edge[1:, :] |= jump_v
+        edge[:-1, :] |= jump_v
+        return edge

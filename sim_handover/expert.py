@@ -1,0 +1,128 @@
+"""Privileged expert planner: knows the object pose, re-plans every policy step.
+
+From any hand pose it picks the nearest reachable grasp of the object's grasp set (by the
+point-matching distance of the gripper keypoints, with hysteresis so it does not flicker
+between near-equal grasps), approaches through a standoff pose behind the grasp, and moves
+within the per-step action bounds. Each step yields the delta-pose action and the grasp goal
+relative to the current hand: the labels for BC, DAgger and the goal heads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from sim_handover.grasps import with_finger_swaps
+from sim_handover.interface import Action, Observation
+from sim_handover.transforms import (
+    delta_from_pose,
+    invert,
+    make_pose,
+    point_matching_distances,
+    rotation_angle,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+    standoff_m: float = 0.08
+    max_translation_m: float = 0.06  # per step and axis (REFERENCE.md)
+    max_rotation_rad: float = np.deg2rad(30.0)
+    final_approach_m: float = 0.03  # per-step cap inside the standoff, gentle near the hand
+    align_tolerance_m: float = 0.012
+    align_tolerance_rad: float = np.deg2rad(12.0)
+    close_tolerance_m: float = 0.008
+    close_tolerance_rad: float = np.deg2rad(8.0)
+    switch_ratio: float = 0.75  # switch grasps only when the new one is this much nearer
+    min_approach_dot_x: float = -0.1  # never approach pointing back at the robot
+    max_approach_dot_z: float = 0.5  # nor steeply from below
+    policy_dt_s: float = 0.15
+    reach_checks: int = 20  # IK checks per step, nearest grasps first
+
+
+def limit_delta(T_delta: np.ndarray, max_translation: float, max_rotation: float) -> np.ndarray:
+    """Shorten a relative pose along its screw path until it fits the per-step bounds."""
+    t = T_delta[:3, 3]
+    angle = rotation_angle(T_delta[:3, :3])
+    s = 1.0
+    if np.abs(t).max() > max_translation:
+        s = min(s, max_translation / np.abs(t).max())
+    if angle > max_rotation:
+        s = min(s, max_rotation / angle)
+    if s >= 1.0:
+        return T_delta
+    # geodesic fraction: scale the axis-angle and the translation together
+    rotvec = Rotation.from_matrix(T_delta[:3, :3]).as_rotvec()
+    return make_pose(t * s, Rotation.from_rotvec(rotvec * s).as_matrix())
+
+
+class ExpertPlanner:
+    name = "expert"
+    needs_camera = False
+
+    def __init__(self, config: ExpertConfig = ExpertConfig()):
+        self.config = config
+        self._goal_obj: np.ndarray | None = None  # current grasp in the object frame
+
+    def reset(self, seed: int) -> None:
+        self._goal_obj = None
+
+    def _candidates(self, T_world_obj: np.ndarray, grasps_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        grasps_obj = with_finger_swaps(grasps_obj)
+        world = T_world_obj @ grasps_obj
+        z = world[:, :3, 2]
+        ok = (z[:, 0] > self.config.min_approach_dot_x) & (z[:, 2] < self.config.max_approach_dot_z)
+        return grasps_obj[ok], world[ok]
+
+    def choose_grasp(self, T_world_ee, T_world_obj, grasps_obj, reachable) -> np.ndarray | None:
+        """World grasp pose to aim for, or None when no grasp is reachable."""
+        cand_obj, cand_world = self._candidates(T_world_obj, grasps_obj)
+        if len(cand_obj) == 0:
+            return None
+        dist = point_matching_distances(T_world_ee, cand_world)
+        order = np.argsort(dist)
+        if self._goal_obj is not None:
+            current_world = T_world_obj @ self._goal_obj
+            d_current = point_matching_distances(T_world_ee, current_world[None])[0]
+            if d_current * self.config.switch_ratio <= dist[order[0]] and reachable(current_world):
+                return current_world
+        for i in order[: self.config.reach_checks]:
+            if reachable(cand_world[i]):
+                self._goal_obj = cand_obj[i]
+                return cand_world[i]
+        # nothing verifiably reachable from here: head for the nearest; IK is re-tried next step
+        self._goal_obj = cand_obj[order[0]]
+        return cand_world[order[0]]
+
+    def plan(self, T_world_ee, T_world_obj, object_velocity, grasps_obj, reachable, remaining_steps: int) -> Action:
+        c = self.config
+        # aim where the object will be when this step's motion ends
+        T_obj_next = T_world_obj.copy()
+        T_obj_next[:3, 3] += np.asarray(object_velocity) * c.policy_dt_s
+        grasp = self.choose_grasp(T_world_ee, T_obj_next, grasps_obj, reachable)
+        if grasp is None:
+            return Action(np.zeros(6), close=False, T_ee_goal=None)
+        T_ee_goal = invert(T_world_ee) @ grasp
+        e = invert(grasp) @ T_world_ee  # the hand in the grasp frame
+        lateral = np.linalg.norm(e[:2, 3])
+        along = e[2, 3]  # -standoff at the standoff pose, 0 at the grasp
+        rot = rotation_angle(e[:3, :3])
+        if np.linalg.norm(e[:3, 3]) < c.close_tolerance_m and rot < c.close_tolerance_rad:
+            return Action(np.zeros(6), close=True, T_ee_goal=T_ee_goal)
+        standoff = grasp @ make_pose((0, 0, -c.standoff_m))
+        on_final_line = lateral < c.align_tolerance_m and rot < c.align_tolerance_rad and -c.standoff_m - 0.03 < along < 0.01
+        to_standoff = np.linalg.norm(invert(T_world_ee)[:3, :3] @ (standoff[:3, 3] - T_world_ee[:3, 3]))
+        steps_via_standoff = np.ceil(to_standoff / c.max_translation_m) + np.ceil(c.standoff_m / c.final_approach_m)
+        if on_final_line or remaining_steps < steps_via_standoff:
+            delta = limit_delta(T_ee_goal, c.final_approach_m if on_final_line else c.max_translation_m,
+                                c.max_rotation_rad)
+        else:
+            delta = limit_delta(invert(T_world_ee) @ standoff, c.max_translation_m, c.max_rotation_rad)
+        return Action(delta_from_pose(delta), close=False, T_ee_goal=T_ee_goal)
+
+    def act(self, obs: Observation) -> Action:
+        s = obs.privileged
+        return self.plan(obs.T_world_ee, s.T_world_obj, s.object_velocity, s.grasps_obj, s.reachable,
+                         obs.remaining_steps)

@@ -1,0 +1,53 @@
+"""What a policy sees and returns each policy step of a trial.
+
+Policies live in other packages (``policy/``, ``app/``) and implement ``Policy``; the
+simulator calls them in lock-step. Only the privileged expert may read ``privileged``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Protocol
+
+import numpy as np
+
+from sim_handover.camera import Frame
+
+
+@dataclasses.dataclass
+class PrivilegedState:
+    """Simulator truth, for the expert planner and for training labels only."""
+
+    T_world_obj: np.ndarray
+    object_velocity: np.ndarray  # (3,) m/s
+    grasps_obj: np.ndarray  # (N, 4, 4) feasible grasps in the object frame (hand-proxy filtered)
+    reachable: Callable[[np.ndarray], bool]  # IK check of a world hand pose
+
+
+@dataclasses.dataclass
+class Observation:
+    time_s: float  # since the start of robot motion
+    step: int
+    remaining_steps: int
+    T_world_ee: np.ndarray
+    joint_positions: np.ndarray
+    finger_width_m: float
+    gripper_closed: bool
+    frames: list[Frame]  # camera frames captured since the previous step (empty without camera)
+    privileged: PrivilegedState
+
+
+@dataclasses.dataclass
+class Action:
+    delta: np.ndarray  # (6,) [dx, dy, dz, rx, ry, rz] in the hand frame, T_new = T_cur @ delta
+    close: bool = False
+    T_ee_goal: np.ndarray | None = None  # predicted grasp relative to the current hand
+
+
+class Policy(Protocol):
+    name: str
+    needs_camera: bool
+
+    def reset(self, seed: int) -> None: ...
+
+    def act(self, obs: Observation) -> Action: ...

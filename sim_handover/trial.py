@@ -1,0 +1,250 @@
+"""One handover trial in lock-step: world, camera, policy, post-grasp retreat, judge.
+
+The policy runs every ``policy_dt_s`` (0.15 s, as in HandoverSim); physics runs in between.
+After the policy closes the gripper, the shared post-grasp behaviour takes over for every
+policy alike: wait for the fingers to close, then carry the object to the goal point; if
+nothing is between the fingers the gripper reopens, backs off and the policy tries again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import zlib
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from sim_handover.camera import CameraConfig, RaycastCamera
+from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps
+from sim_handover.hand import candidate_grips, hand_parts, sample_hold, Grip
+from sim_handover.interface import Observation, Policy, PrivilegedState
+from sim_handover.judge import JudgeConfig, OutcomeJudge
+from sim_handover.motions import MotionConfig, TrialSpec, setting_motion
+from sim_handover.objects import ObjectModel, resolve_object
+from sim_handover.shapes import body_mesh
+from sim_handover.transforms import make_pose, pose_from_delta
+from sim_handover.world import HandoverWorld, WorldConfig
+
+GRASP_CACHE_DIR = Path.home() / ".cache" / "handover" / "grasps"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialConfig:
+    world: WorldConfig = WorldConfig()
+    motion: MotionConfig = MotionConfig()
+    judge: JudgeConfig = JudgeConfig()
+    camera: CameraConfig = CameraConfig()
+    grasps: GraspConfig = GraspConfig()
+    policy_dt_s: float = 0.15
+    camera_on: bool | None = None  # None: only when the policy needs it
+    close_duration_s: float = 0.45
+    empty_grasp_width_m: float = 0.002  # fingers closer than this hold nothing
+    back_off_m: float = 0.05
+    retreat_speed_mps: float = 0.3
+    metrics_every: int = 4  # physics steps between hand-distance and speed samples
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialKey:
+    object: str
+    setting: str
+    repeat: int
+    seed: int  # the batch seed; the trial's own seed is derived from it and the key
+
+    @property
+    def trial_seed(self) -> int:
+        mix = [self.seed, zlib.crc32(self.object.encode()), zlib.crc32(self.setting.encode()), self.repeat]
+        return int(np.random.SeedSequence(mix).generate_state(1)[0])
+
+
+def grasp_set(model: ObjectModel, grip: Grip, config: GraspConfig) -> np.ndarray:
+    """The object's antipodal grasps away from the hand, cached on disk by geometry and config."""
+    key = hashlib.sha256()
+    for part in model.parts:
+        key.update(part.kind.encode())
+        key.update(np.asarray(part.size, dtype=float).tobytes())
+        key.update(np.asarray(part.pose, dtype=float).round(9).tobytes())
+        if part.vertices is not None:
+            key.update(np.asarray(part.vertices, dtype=float).round(9).tobytes())
+    key.update(repr(config).encode())
+    path = GRASP_CACHE_DIR / f"{key.hexdigest()[:24]}.npy"
+    if path.exists():
+        grasps = np.load(path)
+    else:
+        grasps = sample_grasps(model.mesh, np.random.default_rng(zlib.crc32(model.name.encode())), config)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{np.random.randint(1 << 30)}.tmp.npy")
+        np.save(tmp, grasps)
+        tmp.replace(path)  # atomic: parallel workers may race to write the same set
+    hand_mesh = body_mesh(hand_parts(grip, model.extents)).transformed(grip.T_obj_hand(model.extents))
+    hand_points, _ = hand_mesh.sample_surface(1500, np.random.default_rng(0))
+    return away_from_hand(grasps, hand_points, config)
+
+
+@dataclasses.dataclass
+class TrialResult:
+    key: TrialKey
+    trial_seed: int
+    outcome: str
+    failures: list[str]
+    time_to_handover_s: float | None
+    grasp_attempts: int
+    min_hand_distance_m: float
+    max_ee_speed_mps: float
+    protective_stops: int
+    sim_time_s: float
+    grip: str
+
+    def to_json(self) -> dict:
+        return {
+            "object": self.key.object, "setting": self.key.setting, "repeat": self.key.repeat,
+            "seed": self.trial_seed, "outcome": self.outcome, "failures": self.failures,
+            "time_to_handover_s": self.time_to_handover_s, "grasp_attempts": self.grasp_attempts,
+            "min_hand_distance_m": self.min_hand_distance_m, "max_ee_speed_mps": self.max_ee_speed_mps,
+            "protective_stops": self.protective_stops, "sim_time_s": self.sim_time_s, "grip": self.grip,
+        }
+
+
+def build_world(key: TrialKey, config: TrialConfig, trial_spec: TrialSpec | None = None,
+                model: ObjectModel | None = None) -> tuple[HandoverWorld, np.random.Generator]:
+    """The seeded scene of a trial: which object, how it is held, how the person moves."""
+    rng = np.random.default_rng(key.trial_seed)
+    model = model or resolve_object(key.object)
+    grips = candidate_grips(model.extents)
+    grip = grips[int(rng.integers(len(grips)))]
+    hold = sample_hold(rng)
+    motion = trial_spec.motion(rng) if trial_spec is not None else setting_motion(key.setting, config.motion, rng)
+    return HandoverWorld(config.world, model, grip, hold, motion), rng
+
+
+class TrialRunner:
+    """Steps one trial; ``run()`` to the end, or ``step()`` one policy step at a time (live views)."""
+
+    def __init__(self, key: TrialKey, policy: Policy, config: TrialConfig = TrialConfig(),
+                 trial_spec: TrialSpec | None = None, model: ObjectModel | None = None):
+        self.key, self.policy, self.config = key, policy, config
+        self.world, self.rng = build_world(key, config, trial_spec, model)
+        w = self.world
+        self.grasps_obj = grasp_set(w.obj, w.grip, config.grasps)
+        self.judge = OutcomeJudge(config.judge, w.dt)
+        camera_on = policy.needs_camera if config.camera_on is None else config.camera_on
+        self.camera = RaycastCamera(config.camera) if camera_on else None
+        self.camera_rng = np.random.default_rng(self.rng.integers(1 << 63))
+        self.substeps = int(round(config.policy_dt_s * config.world.physics_hz))
+        self.horizon = int(np.ceil(config.judge.timeout_s / config.policy_dt_s))
+        policy.reset(key.trial_seed)
+        self.step_index = 0
+        self.phase = "approach"
+        self.phase_started = 0.0
+        self.attempts = 0
+        self.frames = []
+        self.next_frame_time = 0.0
+        self.min_hand_distance = np.inf
+        self.max_ee_speed = 0.0
+        self._last_ee = w.T_world_ee()[:3, 3]
+        self._last_ee_time = 0.0
+
+    def _reachable(self, T_world_ee: np.ndarray) -> bool:
+        _, position_error, rotation_error = self.world.solve_ik(T_world_ee)
+        return position_error < 0.01 and rotation_error < 0.1
+
+    def observation(self) -> Observation:
+        w = self.world
+        velocity = np.array(w.p.getBaseVelocity(w.object)[0])
+        frames, self.frames = self.frames, []
+        return Observation(
+            time_s=w.time, step=self.step_index, remaining_steps=max(self.horizon - self.step_index, 0),
+            T_world_ee=w.T_world_ee(), joint_positions=w.joint_positions(), finger_width_m=w.finger_width(),
+            gripper_closed=self.phase in ("closing", "retreat"), frames=frames,
+            privileged=PrivilegedState(w.T_world_obj(), velocity, self.grasps_obj, self._reachable),
+        )
+
+    def _set_phase(self, phase: str) -> None:
+        self.phase, self.phase_started = phase, self.world.time
+
+    def _decide(self) -> None:
+        """One policy step: ask the policy (while it is in charge) and command the arm."""
+        w, c = self.world, self.config
+        T_ee = w.T_world_ee()
+        in_phase = w.time - self.phase_started
+        if self.phase == "closing" and in_phase >= c.close_duration_s - 1e-9:
+            if w.finger_width() > c.empty_grasp_width_m:
+                self._set_phase("retreat")
+            else:  # missed: reopen and back off along the approach axis
+                w.set_gripper(closed=False)
+                w.command_ee_pose(T_ee @ make_pose((0, 0, -c.back_off_m)), c.policy_dt_s * 2)
+                self._set_phase("reopening")
+                return
+        if self.phase == "reopening":
+            if in_phase >= 2 * c.policy_dt_s - 1e-9:
+                self._set_phase("approach")
+            else:
+                return
+        if self.phase in ("approach", "closing"):
+            action = self.policy.act(self.observation())
+            if self.phase == "approach" and action.close:
+                w.set_gripper(closed=True)
+                self.attempts += 1
+                self._set_phase("closing")
+            if np.any(action.delta):
+                w.command_ee_pose(T_ee @ pose_from_delta(action.delta), c.policy_dt_s)
+        elif self.phase == "retreat":
+            goal = np.asarray(c.judge.goal_position_m)
+            offset = goal - T_ee[:3, 3]
+            step = c.retreat_speed_mps * c.policy_dt_s
+            target = T_ee.copy()
+            target[:3, 3] += offset * min(1.0, step / max(np.linalg.norm(offset), 1e-9))
+            w.command_ee_pose(target, c.policy_dt_s)
+
+    def _physics(self) -> None:
+        w, c = self.world, self.config
+        for k in range(self.substeps):
+            contacts = w.step()
+            self.judge.update(contacts)
+            if self.camera is not None and w.time >= self.next_frame_time - 1e-9:
+                self.frames.append(self.camera.render(w.scene_meshes(), self.camera_rng, capture_time=w.time))
+                self.next_frame_time += 1.0 / c.camera.fps
+            if k % c.metrics_every == 0:
+                ee = contacts.ee_position
+                if w.time > self._last_ee_time:
+                    self.max_ee_speed = max(self.max_ee_speed, float(np.linalg.norm(ee - self._last_ee) / (w.time - self._last_ee_time)))
+                self._last_ee, self._last_ee_time = ee, w.time
+                closest = w.p.getClosestPoints(w.robot, w.hand, 1.0)
+                if closest:
+                    self.min_hand_distance = min(self.min_hand_distance, min(pt[8] for pt in closest))
+            if self.judge.done:
+                return
+
+    def step(self) -> bool:
+        """One policy step; returns True while the trial goes on."""
+        if self.judge.done:
+            return False
+        self._decide()
+        self._physics()
+        self.step_index += 1
+        return not self.judge.done
+
+    def result(self) -> TrialResult:
+        j = self.judge
+        return TrialResult(
+            key=self.key, trial_seed=self.key.trial_seed, outcome=j.outcome, failures=list(j.failures),
+            time_to_handover_s=j.success_time if j.outcome == "success" else None,
+            grasp_attempts=self.attempts,
+            min_hand_distance_m=float(max(self.min_hand_distance, 0.0)) if np.isfinite(self.min_hand_distance) else 1.0,
+            max_ee_speed_mps=self.max_ee_speed, protective_stops=0, sim_time_s=self.world.time,
+            grip=f"axis{self.world.grip.held_axis}{'+' if self.world.grip.held_sign > 0 else '-'}",
+        )
+
+    def run(self, before_step: Callable[[HandoverWorld], None] | None = None) -> TrialResult:
+        """Run to the end; ``before_step`` sees the world before every policy step (video)."""
+        try:
+            while True:
+                if before_step is not None:
+                    before_step(self.world)
+                if not self.step():
+                    break
+            return self.result()
+        finally:
+            self.world.close()

@@ -1,0 +1,432 @@
+"""The PyBullet handover world: table, Panda, the held object and the human-hand proxy.
+
+World frame = robot base (x toward the person, y to the robot's left, z up); the table top
+is the z = 0 plane in front of the robot. Until release, the object follows the person's
+hand through a force-limited fixed constraint (the hand's grip); the hand itself is a static
+body moved kinematically. After release the object is a free dynamic body and the hand pulls
+back toward the person.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import os
+import sys
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+from pybullet_utils.bullet_client import BulletClient
+
+from sim_handover.camera import LabelledMesh, Label
+from sim_handover.hand import Grip, HoldPose, R_world_hand, hand_parts
+from sim_handover.motions import Motion
+from sim_handover.objects import ObjectModel
+from sim_handover.shapes import Part, TriMesh, body_mesh
+from sim_handover.transforms import (
+    invert,
+    make_pose,
+    quat_from_rotation,
+    quat_wxyz_from_xyzw,
+    quat_xyzw_from_wxyz,
+    rotation_angle,
+    transform_points,
+)
+
+ARM_JOINTS = tuple(range(7))
+FINGER_JOINTS = (9, 10)
+HAND_LINK = 8
+FINGER_LINKS = (9, 10)
+FINGER_OPEN_M = 0.04  # per finger; 0.08 m total opening
+ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
+# Panda limits (REFERENCE.md section 3), used for IK
+Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+# Release region in each finger's frame (HandoverSim): x +-11 mm, y +-9 mm, z 0..55 mm
+RELEASE_REGION_MIN = np.array([-0.011, -0.009, 0.0])
+RELEASE_REGION_MAX = np.array([0.011, 0.009, 0.055])
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldConfig:
+    physics_hz: int = 240
+    gui: bool = False
+    # hand 0.5 m above the table pointing forward-down at the person, fingers opening sideways
+    home_joints: tuple[float, ...] = (0.0, -0.4, 0.0, -2.6, 0.0, 3.1, 0.785)
+    gripper_force_n: float = 60.0  # per finger; the Panda gripper holds 70 N continuously
+    finger_friction: float = 1.5
+    grip_force_n: float = 40.0  # the person's hold on the object
+    table_size_m: tuple[float, float, float] = (0.9, 1.4, 0.05)
+    table_centre_x_m: float = 0.6
+    release_hold_s: float = 0.1
+    hand_retract_speed_mps: float = 0.25
+
+
+@dataclasses.dataclass
+class ContactState:
+    """Everything the release rule and the outcome judge read, from contacts and poses only."""
+
+    time: float
+    released: bool
+    finger_contacts: tuple[bool, bool]  # each finger touches the object (anywhere)
+    finger_region_contacts: tuple[bool, bool]  # ... inside the region between the fingers
+    robot_pushes_object: bool  # a robot link other than the finger pads touches the object
+    robot_hand_contact: bool  # any robot link touches the human hand
+    object_table_contact: bool
+    object_position: np.ndarray
+    ee_position: np.ndarray
+
+
+@functools.lru_cache(maxsize=None)
+def _obj_mesh(path: str) -> TriMesh:
+    vertices, faces = [], []
+    for line in open(path):
+        if line.startswith("v "):
+            vertices.append([float(v) for v in line.split()[1:4]])
+        elif line.startswith("f "):
+            idx = [int(tok.split("/")[0]) - 1 for tok in line.split()[1:]]
+            faces += [[idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1)]
+    return TriMesh(np.array(vertices), np.array(faces, dtype=np.int64))
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """PyBullet's C core prints 'argv[0]=' on every connect; keep it out of tables and JSON."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _pose_from_pb(position, orientation_xyzw) -> np.ndarray:
+    return make_pose(position, quat_wxyz_from_xyzw(orientation_xyzw))
+
+
+def _pb_from_pose(T) -> tuple[list, list]:
+    return list(T[:3, 3]), list(quat_xyzw_from_wxyz(quat_from_rotation(T[:3, :3])))
+
+
+class HandoverWorld:
+    def __init__(self, config: WorldConfig, obj: ObjectModel, grip: Grip, hold: HoldPose, motion: Motion):
+        self.config, self.obj, self.grip, self.motion = config, obj, grip, motion
+        self.dt = 1.0 / config.physics_hz
+        self.time = 0.0
+        with _quiet_stdout():
+            self.p = BulletClient(pb.GUI if config.gui else pb.DIRECT)
+        p = self.p
+        p.setAdditionalSearchPath(pybullet_data.getDataPath())
+        p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=50, deterministicOverlappingPairs=1)
+        p.setGravity(0, 0, -9.81)
+
+        size = np.asarray(config.table_size_m)
+        self.table_parts = [Part("box", tuple(size), make_pose((config.table_centre_x_m, 0, -size[2] / 2)))]
+        self.table = self._create_body(self.table_parts, mass=0.0, rgba=(0.55, 0.45, 0.35, 1))
+        self.robot = p.loadURDF("franka_panda/panda.urdf", [0, 0, 0], useFixedBase=True,
+                                flags=pb.URDF_USE_INERTIA_FROM_FILE)
+        for link in FINGER_LINKS:
+            p.changeDynamics(self.robot, link, lateralFriction=config.finger_friction,
+                             spinningFriction=0.01, frictionAnchor=True)
+        self.reset_arm(np.asarray(config.home_joints))
+        self.set_gripper(closed=False, instant=True)
+
+        # held object and the hand holding it
+        self.T_obj_hand = grip.T_obj_hand(obj.extents)
+        R_hand = R_world_hand(hold)
+        self.R_world_obj = R_hand @ self.T_obj_hand[:3, :3].T
+        self.object = self._create_body(list(obj.parts), mass=obj.mass_kg, rgba=(0.2, 0.5, 0.9, 1),
+                                        friction=obj.friction)
+        self.hand_parts = hand_parts(grip, obj.extents)
+        self.hand = self._create_body(self.hand_parts, mass=0.0, rgba=(0.9, 0.75, 0.6, 1))
+        p.setCollisionFilterPair(self.object, self.hand, -1, -1, 0)
+        T_obj = self.T_world_obj_held(0.0)
+        pos, orn = _pb_from_pose(T_obj)
+        p.resetBasePositionAndOrientation(self.object, pos, orn)
+        self.hold_constraint = p.createConstraint(
+            self.object, -1, -1, -1, pb.JOINT_FIXED, jointAxis=[0, 0, 0], parentFramePosition=[0, 0, 0],
+            childFramePosition=pos, childFrameOrientation=orn)
+        p.changeConstraint(self.hold_constraint, maxForce=config.grip_force_n)
+        self._place_hand(T_obj @ self.T_obj_hand)
+        self.released = False
+        self.release_time: float | None = None
+        self._release_timer = 0.0
+        self.T_world_hand_at_release: np.ndarray | None = None
+        self._arm_from = self.joint_positions()
+        self._arm_to = self._arm_from.copy()
+        self._arm_t0, self._arm_t1 = 0.0, 0.0
+
+    # --- bodies ---------------------------------------------------------------------------
+
+    def _create_body(self, parts: list[Part], mass: float, rgba, friction: float = 0.8) -> int:
+        p = self.p
+        col_ids, vis_ids = [], []
+        for part in parts:
+            pos, orn = _pb_from_pose(part.pose)
+            if part.kind == "box":
+                kw = dict(shapeType=pb.GEOM_BOX, halfExtents=[s / 2 for s in part.size])
+                vkw = kw
+            elif part.kind == "cylinder":
+                kw = dict(shapeType=pb.GEOM_CYLINDER, radius=part.size[0], height=part.size[1])
+                vkw = dict(shapeType=pb.GEOM_CYLINDER, radius=part.size[0], length=part.size[1])
+            elif part.kind == "sphere":
+                kw = dict(shapeType=pb.GEOM_SPHERE, radius=part.size[0])
+                vkw = kw
+            else:
+                mesh = part.mesh().transformed(invert(part.pose))
+                kw = dict(shapeType=pb.GEOM_MESH, vertices=mesh.vertices.tolist())
+                vkw = dict(shapeType=pb.GEOM_MESH, vertices=mesh.vertices.tolist(),
+                           indices=mesh.triangles.reshape(-1).tolist())
+            col_ids.append((kw, pos, orn))
+            vis_ids.append((vkw, pos, orn))
+        if len(parts) == 1:
+            kw, pos, orn = col_ids[0]
+            col = p.createCollisionShape(collisionFramePosition=pos, collisionFrameOrientation=orn, **kw)
+            vkw, _, _ = vis_ids[0]
+            vis = p.createVisualShape(rgbaColor=rgba, visualFramePosition=pos, visualFrameOrientation=orn, **vkw) \
+                if self.config.gui else -1
+        else:
+            if any(part.kind == "hull" for part in parts):
+                raise ValueError("a body with several parts must use primitives only")
+            col = p.createCollisionShapeArray(
+                shapeTypes=[k["shapeType"] for k, _, _ in col_ids],
+                halfExtents=[k.get("halfExtents", [0, 0, 0]) for k, _, _ in col_ids],
+                radii=[k.get("radius", 0.0) for k, _, _ in col_ids],
+                lengths=[k.get("height", 0.0) for k, _, _ in col_ids],
+                collisionFramePositions=[pos for _, pos, _ in col_ids],
+                collisionFrameOrientations=[orn for _, _, orn in col_ids],
+            )
+            vis = p.createVisualShapeArray(
+                shapeTypes=[k["shapeType"] for k, _, _ in col_ids],
+                halfExtents=[k.get("halfExtents", [0, 0, 0]) for k, _, _ in col_ids],
+                radii=[k.get("radius", 0.0) for k, _, _ in col_ids],
+                lengths=[k.get("height", 0.0) for k, _, _ in col_ids],
+                rgbaColors=[rgba] * len(parts),
+                visualFramePositions=[pos for _, pos, _ in col_ids],
+                visualFrameOrientations=[orn for _, _, orn in col_ids],
+            ) if self.config.gui else -1
+        body = p.createMultiBody(baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis)
+        p.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=0.002, rollingFriction=0.0001)
+        return body
+
+    def _place_hand(self, T_world_hand: np.ndarray) -> None:
+        pos, orn = _pb_from_pose(T_world_hand)
+        self.p.resetBasePositionAndOrientation(self.hand, pos, orn)
+
+    # --- poses ----------------------------------------------------------------------------
+
+    def T_world_obj_held(self, t: float) -> np.ndarray:
+        """Where the person's hand keeps the object at time t (before release)."""
+        return make_pose(self.motion.position(t), self.R_world_obj)
+
+    def T_world_obj(self) -> np.ndarray:
+        return _pose_from_pb(*self.p.getBasePositionAndOrientation(self.object))
+
+    def T_world_hand(self) -> np.ndarray:
+        return _pose_from_pb(*self.p.getBasePositionAndOrientation(self.hand))
+
+    def T_world_ee(self) -> np.ndarray:
+        state = self.p.getLinkState(self.robot, HAND_LINK, computeForwardKinematics=True)
+        return _pose_from_pb(state[4], state[5])
+
+    def joint_positions(self) -> np.ndarray:
+        return np.array([s[0] for s in self.p.getJointStates(self.robot, ARM_JOINTS)])
+
+    def finger_width(self) -> float:
+        return float(sum(s[0] for s in self.p.getJointStates(self.robot, FINGER_JOINTS)))
+
+    def ee_speed(self) -> float:
+        state = self.p.getLinkState(self.robot, HAND_LINK, computeLinkVelocity=True)
+        return float(np.linalg.norm(state[6]))
+
+    # --- robot control --------------------------------------------------------------------
+
+    def reset_arm(self, q: np.ndarray) -> None:
+        for j, qj in zip(ARM_JOINTS, q):
+            self.p.resetJointState(self.robot, j, float(qj))
+        self.p.setJointMotorControlArray(self.robot, ARM_JOINTS, pb.POSITION_CONTROL, targetPositions=list(q),
+                                         forces=ARM_FORCES)
+        self._arm_from = np.asarray(q, dtype=float).copy()
+        self._arm_to = self._arm_from.copy()
+
+    def solve_ik(self, T_world_ee: np.ndarray, refinements: int = 3) -> tuple[np.ndarray, float, float]:
+        """Joint positions reaching the hand pose, with the residual position (m) and
+        orientation (rad) errors measured by forward kinematics.
+
+        PyBullet's solver seeds from the current joint state; when it stops short, it is
+        re-run from its own answer. The simulation state is restored afterwards.
+        """
+        p = self.p
+        saved = p.getJointStates(self.robot, ARM_JOINTS)
+        pos, orn = _pb_from_pose(T_world_ee)
+        rest = list(self.config.home_joints) + [FINGER_OPEN_M, FINGER_OPEN_M]
+        lower = list(Q_MIN) + [0.0, 0.0]
+        upper = list(Q_MAX) + [FINGER_OPEN_M, FINGER_OPEN_M]
+        ranges = [u - l for u, l in zip(upper, lower)]
+        for _ in range(refinements):
+            q = np.array(p.calculateInverseKinematics(
+                self.robot, HAND_LINK, pos, orn, lowerLimits=lower, upperLimits=upper, jointRanges=ranges,
+                restPoses=rest, maxNumIterations=60, residualThreshold=1e-4)[:7])
+            q = np.clip(q, Q_MIN, Q_MAX)
+            for j, qj in zip(ARM_JOINTS, q):
+                p.resetJointState(self.robot, j, float(qj))
+            reached = self.T_world_ee()
+            position_error = float(np.linalg.norm(reached[:3, 3] - T_world_ee[:3, 3]))
+            rotation_error = rotation_angle(reached[:3, :3].T @ T_world_ee[:3, :3])
+            if position_error < 1e-3 and rotation_error < 0.02:
+                break
+        for j, s in zip(ARM_JOINTS, saved):
+            p.resetJointState(self.robot, j, s[0], s[1])
+        return q, position_error, rotation_error
+
+    def command_joints(self, q_target: np.ndarray, duration_s: float) -> None:
+        """Move to q_target by linear interpolation over duration_s (smooth, rate-limited)."""
+        self._arm_from = self.joint_positions()
+        self._arm_to = np.asarray(q_target, dtype=float)
+        self._arm_t0, self._arm_t1 = self.time, self.time + max(duration_s, self.dt)
+
+    def command_ee_pose(self, T_world_ee: np.ndarray, duration_s: float) -> float:
+        """IK to the target hand pose and move there over duration_s; returns the IK error."""
+        q, error, _ = self.solve_ik(T_world_ee)
+        self.command_joints(q, duration_s)
+        return error
+
+    def set_gripper(self, closed: bool, instant: bool = False) -> None:
+        target = 0.0 if closed else FINGER_OPEN_M
+        if instant:
+            for j in FINGER_JOINTS:
+                self.p.resetJointState(self.robot, j, target)
+        self.p.setJointMotorControlArray(self.robot, FINGER_JOINTS, pb.POSITION_CONTROL,
+                                         targetPositions=[target, target],
+                                         forces=[self.config.gripper_force_n] * 2,
+                                         targetVelocities=[0.0, 0.0], positionGains=[0.02, 0.02])
+
+    # --- stepping -------------------------------------------------------------------------
+
+    def step(self) -> ContactState:
+        """One physics step: move the person's hand, the arm's interpolated target, then
+        simulate and read contacts. Applies the release rule."""
+        p = self.p
+        t_next = self.time + self.dt
+        if not self.released:
+            T_obj = self.T_world_obj_held(t_next)
+            pos, orn = _pb_from_pose(T_obj)
+            p.changeConstraint(self.hold_constraint, jointChildPivot=pos, jointChildFrameOrientation=orn,
+                               maxForce=self.config.grip_force_n)
+            self._place_hand(T_obj @ self.T_obj_hand)
+        else:
+            retract = self.T_world_hand_at_release.copy()
+            back = self.config.hand_retract_speed_mps * min(t_next - self.release_time, 1.0)
+            retract[:3, 3] += retract[:3, 0] * back
+            self._place_hand(retract)
+        if self._arm_t1 > self._arm_t0:
+            s = np.clip((t_next - self._arm_t0) / (self._arm_t1 - self._arm_t0), 0.0, 1.0)
+            q = self._arm_from + s * (self._arm_to - self._arm_from)
+            p.setJointMotorControlArray(self.robot, ARM_JOINTS, pb.POSITION_CONTROL, targetPositions=list(q),
+                                        forces=ARM_FORCES)
+        p.stepSimulation()
+        self.time = t_next
+        contacts = self.contact_state()
+        self._apply_release_rule(contacts)
+        return contacts
+
+    def _apply_release_rule(self, c: ContactState) -> None:
+        if self.released:
+            return
+        if c.robot_pushes_object:
+            self._release()
+            return
+        if all(c.finger_region_contacts):
+            self._release_timer += self.dt
+            if self._release_timer >= self.config.release_hold_s - 1e-9:
+                self._release()
+        else:
+            self._release_timer = 0.0
+
+    def _release(self) -> None:
+        self.p.removeConstraint(self.hold_constraint)
+        self.released = True
+        self.release_time = self.time
+        self.T_world_hand_at_release = self.T_world_hand()
+
+    def contact_state(self) -> ContactState:
+        p = self.p
+        finger_any, finger_region = [], []
+        for link in FINGER_LINKS:
+            pts = p.getContactPoints(self.robot, self.object, link, -1)
+            finger_any.append(len(pts) > 0)
+            if pts:
+                state = p.getLinkState(self.robot, link, computeForwardKinematics=True)
+                T_finger = _pose_from_pb(state[4], state[5])
+                local = transform_points(invert(T_finger), np.array([c[5] for c in pts]))
+                inside = np.all((local >= RELEASE_REGION_MIN) & (local <= RELEASE_REGION_MAX), axis=1)
+                finger_region.append(bool(inside.any()))
+            else:
+                finger_region.append(False)
+        robot_obj = p.getContactPoints(self.robot, self.object)
+        pushes = any(c[3] not in FINGER_LINKS for c in robot_obj)
+        return ContactState(
+            time=self.time,
+            released=self.released,
+            finger_contacts=(finger_any[0], finger_any[1]),
+            finger_region_contacts=(finger_region[0], finger_region[1]),
+            robot_pushes_object=pushes,
+            robot_hand_contact=len(p.getContactPoints(self.robot, self.hand)) > 0,
+            object_table_contact=len(p.getContactPoints(self.object, self.table)) > 0,
+            object_position=np.array(p.getBasePositionAndOrientation(self.object)[0]),
+            ee_position=self.T_world_ee()[:3, 3],
+        )
+
+    # --- rendering ------------------------------------------------------------------------
+
+    @functools.cached_property
+    def _robot_link_meshes(self) -> list[tuple[int, TriMesh, np.ndarray]]:
+        """(link, mesh in the link's inertial frame) for every robot collision mesh."""
+        out = []
+        for link in range(-1, self.p.getNumJoints(self.robot)):
+            for shape in self.p.getCollisionShapeData(self.robot, link):
+                filename = shape[4].decode() if isinstance(shape[4], bytes) else shape[4]
+                if not filename:
+                    continue
+                T_local = _pose_from_pb(shape[5], shape[6])
+                out.append((link, _obj_mesh(filename), T_local))
+        return out
+
+    @functools.cached_property
+    def _static_meshes(self) -> dict[str, TriMesh]:
+        return {"object": self.obj.mesh, "hand": body_mesh(self.hand_parts), "table": body_mesh(self.table_parts)}
+
+    def scene_bodies(self) -> list[tuple[str, TriMesh, np.ndarray, Label]]:
+        """(name, mesh in its own frame, T_world_mesh, label) for every rendered body; the
+        meshes never change within a trial, only the poses (live views update just those)."""
+        p = self.p
+        bodies = []
+        for link, mesh, T_local in self._robot_link_meshes:
+            if link == -1:
+                T_link = _pose_from_pb(*p.getBasePositionAndOrientation(self.robot))
+            else:
+                state = p.getLinkState(self.robot, link, computeForwardKinematics=True)
+                T_link = _pose_from_pb(state[0], state[1])
+            bodies.append((f"robot/link{link + 1}", mesh, T_link @ T_local, Label.ROBOT))
+        bodies.append(("object", self._static_meshes["object"], self.T_world_obj(), Label.OBJECT))
+        bodies.append(("hand", self._static_meshes["hand"], self.T_world_hand(), Label.HAND))
+        bodies.append(("table", self._static_meshes["table"], np.eye(4), Label.BACKGROUND))
+        return bodies
+
+    def scene_meshes(self) -> list[LabelledMesh]:
+        """World-frame triangle meshes of every body, labelled for the camera."""
+        return [
+            LabelledMesh(transform_points(T, mesh.vertices).astype(np.float32), mesh.triangles.astype(np.uint32), int(label))
+            for _, mesh, T, label in self.scene_bodies()
+        ]
+
+    def close(self) -> None:
+        if self.p is not None:
+            self.p.disconnect()
+            self.p = None

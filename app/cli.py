@@ -14,7 +14,7 @@ from app.config import as_dict, load_config
 from app.policies import POLICY_NAMES, make_policy
 from app.version import software_version
 from sim_handover.motions import SETTINGS, load_trial_spec
-from sim_handover.objects import HOUSEHOLD_OBJECTS, load_object_spec
+from sim_handover.objects import HOUSEHOLD_OBJECTS, load_object_spec, pool_split
 from sim_handover.specs import SpecError
 from sim_handover.trial import TrialConfig
 
@@ -23,9 +23,11 @@ def _choose(value: str, vocabulary: tuple[str, ...], what: str) -> list[str]:
     if value == "all":
         return list(vocabulary)
     chosen = [v.strip() for v in value.split(",") if v.strip()]
-    unknown = [v for v in chosen if v not in vocabulary and not v.startswith("pool_")]
+    pool = set(pool_split("train")) | set(pool_split("test")) if what == "object" else set()
+    unknown = [v for v in chosen if v not in vocabulary and v not in pool]
     if unknown or not chosen:
-        raise SystemExit(f"unknown {what} {', '.join(unknown) or value!r}; choose from: all, {', '.join(vocabulary)}")
+        raise SystemExit(f"unknown {what} {', '.join(unknown) or value!r}; choose from: all, {', '.join(vocabulary)}"
+                         + (", pool_000..pool_999" if what == "object" else ""))
     return chosen
 
 

@@ -33,8 +33,8 @@ class ExpertConfig:
     final_approach_m: float = 0.03  # per-step cap inside the standoff, gentle near the hand
     align_tolerance_m: float = 0.012
     align_tolerance_rad: float = np.deg2rad(12.0)
-    close_tolerance_m: float = 0.008
-    close_tolerance_rad: float = np.deg2rad(8.0)
+    close_tolerance_m: float = 0.004  # handles and rims leave little room
+    close_tolerance_rad: float = np.deg2rad(6.0)
     switch_ratio: float = 0.75  # switch grasps only when the new one is this much nearer
     min_approach_dot_x: float = -0.1  # never approach pointing back at the robot
     max_approach_dot_z: float = 0.5  # nor steeply from below

@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 
-from sim_handover.shapes import Part
+from sim_handover.shapes import Part, TriMesh
 from sim_handover.transforms import make_pose, rotation_about_axis
 
 FINGER_WIDTH_M = 0.080  # four fingers side by side
@@ -41,6 +41,11 @@ class Grip:
         return make_pose(x * extents[self.held_axis] / 2, R)
 
 
+def hand_parts_for(model, grip: Grip) -> list[Part]:
+    """The hand holding ``model`` (an ObjectModel) with ``grip``."""
+    return hand_parts(grip, model.extents, held_thickness(model.mesh, grip, model.extents))
+
+
 def candidate_grips(extents) -> list[Grip]:
     """Grips a person would use: either end of the longest axis, and of the second-longest
     when the object is long enough that way; the fingers clamp the thinnest remaining axis."""
@@ -54,10 +59,21 @@ def candidate_grips(extents) -> list[Grip]:
     return grips
 
 
-def hand_parts(grip: Grip, extents) -> list[Part]:
-    """Palm, fingers, thumb and forearm as boxes in the hand frame."""
+def held_thickness(mesh: TriMesh, grip: Grip, extents) -> float:
+    """How thick the object is between finger and thumb: its extent along the pinch axis
+    within the gripped end only (a mug's handle, not its body)."""
+    points, _ = mesh.sample_surface(4000, np.random.default_rng(0))
+    along = points[:, grip.held_axis] * grip.held_sign
+    held = points[along > extents[grip.held_axis] / 2 - grip.grip_depth(extents)]
+    across = np.abs(held[:, grip.pinch_axis])  # fingers are centred on the object's axis
+    return float(2 * across.max()) if len(held) else float(extents[grip.pinch_axis])
+
+
+def hand_parts(grip: Grip, extents, thickness: float) -> list[Part]:
+    """Palm, fingers, thumb and forearm as boxes in the hand frame; the fingers and thumb
+    clamp ``thickness`` of object between them."""
     depth = grip.grip_depth(extents)
-    half_gap = extents[grip.pinch_axis] / 2 + 0.001
+    half_gap = thickness / 2 + 0.001
     thumb_depth = 0.8 * depth
     palm_height = 2 * half_gap + 2 * FINGER_THICKNESS_M
     return [

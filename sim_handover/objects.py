@@ -58,7 +58,7 @@ def _cyl(r, length, at=(0, 0, 0), rpy=(0, 0, 0)) -> Part:
 def _mug() -> list[Part]:
     """Hollow cylinder (wall segments and a bottom) with a C-shaped handle on +x."""
     r_out, wall, height, bottom = 0.040, 0.005, 0.095, 0.006
-    n = 16
+    n = 12  # with bottom and handle: 16 parts, PyBullet's most for one compound shape
     seg_len = 2 * r_out * np.tan(np.pi / n) * 1.02
     parts = [_cyl(r_out, bottom, at=(0, 0, bottom / 2))]
     for k in range(n):
@@ -113,6 +113,8 @@ def household_object(name: str) -> ObjectModel:
 
 # --- meshes and URDFs ------------------------------------------------------------------------
 
+MAX_PARTS = 16  # PyBullet builds at most this many children into one compound shape
+
 
 def read_mesh_vertices(path: Path) -> np.ndarray:
     """Vertices of an OBJ or STL file (all we need: collision is the convex hull)."""
@@ -141,8 +143,20 @@ def _mesh_part(path: Path, scale: np.ndarray, pose: np.ndarray, spec_path: Path,
     return Part("hull", vertices=vertices * scale, pose=pose)
 
 
+def _urdf_numbers(path: Path, field: str, element, attribute: str, count: int, default: str | None = None) -> np.ndarray:
+    raw = element.get(attribute, default) if element is not None else default
+    try:
+        values = np.array(raw.split(), dtype=float)
+    except (AttributeError, ValueError):
+        values = np.zeros(0)
+    if len(values) != count:
+        raise SpecError(path, f"{field}.{attribute}", f"{count} number{'s' if count > 1 else ''}", raw)
+    return values
+
+
 def parts_from_urdf(path: Path, scale: float = 1.0) -> tuple[list[Part], float | None, float | None]:
-    """Collision parts, mass and lateral friction of a single-link URDF."""
+    """Collision parts, mass and lateral friction of a single-link URDF: either primitives
+    (box, cylinder, sphere) or one mesh, taken as its convex hull."""
     try:
         root = ET.parse(path).getroot()
     except (ET.ParseError, OSError) as e:
@@ -155,8 +169,8 @@ def parts_from_urdf(path: Path, scale: float = 1.0) -> tuple[list[Part], float |
     for i, col in enumerate(link.findall("collision")):
         field = f"link.collision[{i}]"
         origin = col.find("origin")
-        xyz = np.array((origin.get("xyz", "0 0 0") if origin is not None else "0 0 0").split(), dtype=float)
-        rpy = np.array((origin.get("rpy", "0 0 0") if origin is not None else "0 0 0").split(), dtype=float)
+        xyz = _urdf_numbers(path, field + ".origin", origin, "xyz", 3, "0 0 0")
+        rpy = _urdf_numbers(path, field + ".origin", origin, "rpy", 3, "0 0 0")
         # URDF rpy is fixed-axis roll, pitch, yaw: R = Rz(y) Ry(p) Rx(r)
         R = rotation_from_euler_xyz(0, 0, rpy[2]) @ rotation_from_euler_xyz(0, rpy[1], 0) @ rotation_from_euler_xyz(rpy[0], 0, 0)
         pose = make_pose(xyz * scale, R)
@@ -164,20 +178,28 @@ def parts_from_urdf(path: Path, scale: float = 1.0) -> tuple[list[Part], float |
         shape = geom[0] if geom is not None and len(geom) else None
         if shape is None:
             raise SpecError(path, field + ".geometry", "box, cylinder, sphere or mesh")
+        where = f"{field}.geometry.{shape.tag}"
         if shape.tag == "box":
-            parts.append(Part("box", tuple(np.array(shape.get("size").split(), dtype=float) * scale), pose))
+            parts.append(Part("box", tuple(_urdf_numbers(path, where, shape, "size", 3) * scale), pose))
         elif shape.tag == "cylinder":
-            parts.append(Part("cylinder", (float(shape.get("radius")) * scale, float(shape.get("length")) * scale), pose))
+            radius = _urdf_numbers(path, where, shape, "radius", 1)[0]
+            length = _urdf_numbers(path, where, shape, "length", 1)[0]
+            parts.append(Part("cylinder", (radius * scale, length * scale), pose))
         elif shape.tag == "sphere":
-            parts.append(Part("sphere", (float(shape.get("radius")) * scale,), pose))
+            parts.append(Part("sphere", (_urdf_numbers(path, where, shape, "radius", 1)[0] * scale,), pose))
         elif shape.tag == "mesh":
-            mesh_scale = np.array(shape.get("scale", "1 1 1").split(), dtype=float) * scale
+            mesh_scale = _urdf_numbers(path, where, shape, "scale", 3, "1 1 1") * scale
             mesh_path = (path.parent / shape.get("filename", "").replace("package://", "")).resolve()
-            parts.append(_mesh_part(mesh_path, mesh_scale, pose, path, field + ".geometry.mesh.filename"))
+            parts.append(_mesh_part(mesh_path, mesh_scale, pose, path, where + ".filename"))
         else:
             raise SpecError(path, field + ".geometry", "box, cylinder, sphere or mesh", shape.tag)
     if not parts:
         raise SpecError(path, "link.collision", "at least one collision element")
+    if len(parts) > 1 and any(p.kind == "hull" for p in parts):
+        raise SpecError(path, "link.collision", "either one mesh or only primitives (box, cylinder, sphere)",
+                        f"{len(parts)} elements including a mesh")
+    if len(parts) > MAX_PARTS:
+        raise SpecError(path, "link.collision", f"at most {MAX_PARTS} collision elements", len(parts))
     mass_el = link.find("inertial/mass")
     friction_el = link.find("contact/lateral_friction")
     mass = float(mass_el.get("value")) if mass_el is not None else None

@@ -25,6 +25,8 @@ def load_toml(path: Path | str) -> dict:
             return tomllib.load(f)
     except tomllib.TOMLDecodeError as e:
         raise SpecError(path, "<file>", f"valid TOML ({e})") from None
+    except UnicodeDecodeError as e:
+        raise SpecError(path, "<file>", f"UTF-8 text ({e.reason} at byte {e.start})") from None
 
 
 class Fields:

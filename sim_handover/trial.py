@@ -18,7 +18,7 @@ import numpy as np
 
 from sim_handover.camera import CameraConfig, RaycastCamera
 from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps
-from sim_handover.hand import candidate_grips, hand_parts, sample_hold, Grip
+from sim_handover.hand import Grip, candidate_grips, hand_parts_for, sample_hold
 from sim_handover.interface import Observation, Policy, PrivilegedState
 from sim_handover.judge import JudgeConfig, OutcomeJudge
 from sim_handover.motions import MotionConfig, TrialSpec, setting_motion
@@ -28,6 +28,7 @@ from sim_handover.transforms import make_pose, pose_from_delta
 from sim_handover.world import HandoverWorld, WorldConfig
 
 GRASP_CACHE_DIR = Path.home() / ".cache" / "handover" / "grasps"
+GRASP_SAMPLER_VERSION = 1  # bump when sim_handover/grasps.py changes what it samples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,11 +40,14 @@ class TrialConfig:
     grasps: GraspConfig = GraspConfig()
     policy_dt_s: float = 0.15
     camera_on: bool | None = None  # None: only when the policy needs it
-    close_duration_s: float = 0.45
+    min_close_s: float = 0.3
+    max_close_s: float = 1.2
+    fingers_still_mps: float = 0.005
     empty_grasp_width_m: float = 0.002  # fingers closer than this hold nothing
     back_off_m: float = 0.05
     retreat_speed_mps: float = 0.3
     metrics_every: int = 4  # physics steps between hand-distance and speed samples
+    min_free_grasps: int = 10  # a grip must leave at least this many grasps to the robot
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,16 +73,19 @@ def grasp_set(model: ObjectModel, grip: Grip, config: GraspConfig) -> np.ndarray
         if part.vertices is not None:
             key.update(np.asarray(part.vertices, dtype=float).round(9).tobytes())
     key.update(repr(config).encode())
-    path = GRASP_CACHE_DIR / f"{key.hexdigest()[:24]}.npy"
+    key.update(str(GRASP_SAMPLER_VERSION).encode())
+    digest = key.hexdigest()
+    path = GRASP_CACHE_DIR / f"{digest[:24]}.npy"
     if path.exists():
         grasps = np.load(path)
     else:
-        grasps = sample_grasps(model.mesh, np.random.default_rng(zlib.crc32(model.name.encode())), config)
+        # seeded by the geometry itself: the same shape always gets the same grasps
+        grasps = sample_grasps(model.mesh, np.random.default_rng(int(digest[:16], 16)), config)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{np.random.randint(1 << 30)}.tmp.npy")
         np.save(tmp, grasps)
         tmp.replace(path)  # atomic: parallel workers may race to write the same set
-    hand_mesh = body_mesh(hand_parts(grip, model.extents)).transformed(grip.T_obj_hand(model.extents))
+    hand_mesh = body_mesh(hand_parts_for(model, grip)).transformed(grip.T_obj_hand(model.extents))
     hand_points, _ = hand_mesh.sample_surface(1500, np.random.default_rng(0))
     return away_from_hand(grasps, hand_points, config)
 
@@ -112,7 +119,15 @@ def build_world(key: TrialKey, config: TrialConfig, trial_spec: TrialSpec | None
     """The seeded scene of a trial: which object, how it is held, how the person moves."""
     rng = np.random.default_rng(key.trial_seed)
     model = model or resolve_object(key.object)
-    grips = candidate_grips(model.extents)
+    # people offer an object so that it can be taken: only grips that leave grasps free
+    # (for a small object, whichever grip leaves the most)
+    free = {g: len(grasp_set(model, g, config.grasps)) for g in candidate_grips(model.extents)}
+    grips = [g for g, n in free.items() if n >= config.min_free_grasps]
+    if not grips:
+        best = max(free, key=free.get)
+        if free[best] == 0:
+            raise ValueError(f"object {model.name!r}: every way of holding it covers all its grasps")
+        grips = [best]
     grip = grips[int(rng.integers(len(grips)))]
     hold = sample_hold(rng)
     motion = trial_spec.motion(rng) if trial_spec is not None else setting_motion(key.setting, config.motion, rng)
@@ -148,7 +163,7 @@ class TrialRunner:
 
     def _reachable(self, T_world_ee: np.ndarray) -> bool:
         _, position_error, rotation_error = self.world.solve_ik(T_world_ee)
-        return position_error < 0.01 and rotation_error < 0.1
+        return position_error < 0.003 and rotation_error < 0.05  # tighter than the close tolerance
 
     def observation(self) -> Observation:
         w = self.world
@@ -169,14 +184,19 @@ class TrialRunner:
         w, c = self.world, self.config
         T_ee = w.T_world_ee()
         in_phase = w.time - self.phase_started
-        if self.phase == "closing" and in_phase >= c.close_duration_s - 1e-9:
-            if w.finger_width() > c.empty_grasp_width_m:
-                self._set_phase("retreat")
-            else:  # missed: reopen and back off along the approach axis
-                w.set_gripper(closed=False)
-                w.command_ee_pose(T_ee @ make_pose((0, 0, -c.back_off_m)), c.policy_dt_s * 2)
-                self._set_phase("reopening")
-                return
+        # closed once the fingers have stopped (on the object or on each other)
+        closed = self.phase == "closing" and (
+            (in_phase >= c.min_close_s - 1e-9 and w.finger_speed() < c.fingers_still_mps)
+            or in_phase >= c.max_close_s - 1e-9)
+        if closed and w.finger_width() > c.empty_grasp_width_m:
+            self._set_phase("retreat")
+        elif closed or (self.phase == "retreat" and w.finger_width() <= c.empty_grasp_width_m):
+            # nothing between the fingers (missed, or pulled out while carrying): reopen and
+            # back off along the approach axis, then the policy tries again
+            w.set_gripper(closed=False)
+            w.command_ee_pose(T_ee @ make_pose((0, 0, -c.back_off_m)), c.policy_dt_s * 2)
+            self._set_phase("reopening")
+            return
         if self.phase == "reopening":
             if in_phase >= 2 * c.policy_dt_s - 1e-9:
                 self._set_phase("approach")
@@ -191,6 +211,7 @@ class TrialRunner:
             if np.any(action.delta):
                 w.command_ee_pose(T_ee @ pose_from_delta(action.delta), c.policy_dt_s)
         elif self.phase == "retreat":
+            self.frames.clear()  # no policy reads frames while carrying; keep memory flat
             goal = np.asarray(c.judge.goal_position_m)
             offset = goal - T_ee[:3, 3]
             step = c.retreat_speed_mps * c.policy_dt_s

@@ -21,9 +21,9 @@ import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
 from sim_handover.camera import LabelledMesh, Label
-from sim_handover.hand import Grip, HoldPose, R_world_hand, hand_parts
+from sim_handover.hand import Grip, HoldPose, R_world_hand, hand_parts_for
 from sim_handover.motions import Motion
-from sim_handover.objects import ObjectModel
+from sim_handover.objects import MAX_PARTS, ObjectModel
 from sim_handover.shapes import Part, TriMesh, body_mesh
 from sim_handover.transforms import (
     invert,
@@ -143,7 +143,7 @@ class HandoverWorld:
         self.R_world_obj = R_hand @ self.T_obj_hand[:3, :3].T
         self.object = self._create_body(list(obj.parts), mass=obj.mass_kg, rgba=(0.2, 0.5, 0.9, 1),
                                         friction=obj.friction)
-        self.hand_parts = hand_parts(grip, obj.extents)
+        self.hand_parts = hand_parts_for(obj, grip)
         self.hand = self._create_body(self.hand_parts, mass=0.0, rgba=(0.9, 0.75, 0.6, 1))
         p.setCollisionFilterPair(self.object, self.hand, -1, -1, 0)
         T_obj = self.T_world_obj_held(0.0)
@@ -194,6 +194,9 @@ class HandoverWorld:
         else:
             if any(part.kind == "hull" for part in parts):
                 raise ValueError("a body with several parts must use primitives only")
+            if len(parts) > MAX_PARTS:
+                # PyBullet silently drops the children past this many
+                raise ValueError(f"a body may have at most {MAX_PARTS} parts, got {len(parts)}")
             col = p.createCollisionShapeArray(
                 shapeTypes=[k["shapeType"] for k, _, _ in col_ids],
                 halfExtents=[k.get("halfExtents", [0, 0, 0]) for k, _, _ in col_ids],
@@ -240,6 +243,9 @@ class HandoverWorld:
 
     def finger_width(self) -> float:
         return float(sum(s[0] for s in self.p.getJointStates(self.robot, FINGER_JOINTS)))
+
+    def finger_speed(self) -> float:
+        return float(sum(abs(s[1]) for s in self.p.getJointStates(self.robot, FINGER_JOINTS)))
 
     def ee_speed(self) -> float:
         state = self.p.getLinkState(self.robot, HAND_LINK, computeLinkVelocity=True)

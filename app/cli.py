@@ -97,7 +97,7 @@ def trials(
         print(f"wrote {out}")
 
 
-def bench(which: Literal["sim", "all"] = "all", out: Path | None = None, trials: int = 6, frames: int = 200,
+def bench(which: tyro.conf.Positional[Literal["sim", "all"]] = "all", out: Path | None = None, trials: int = 6, frames: int = 200,
           seed: int = 0) -> None:
     """Benchmarks; prints a table and writes the Bench JSON.
 

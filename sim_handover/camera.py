@@ -86,6 +86,12 @@ class CameraConfig:
     # render time when the perception stack only needs the handover workspace.
     roi_min: tuple[float, float, float] | None = None
     roi_max: tuple[float, float, float] | None = None
+    # Focus: cast only the pixels that can see the meshes with these labels (their projected
+    # bounding boxes plus a margin), inside the ROI. Rays are the camera's main cost (~100 ns
+    # each on one core), and perception needs only object and hand points; what the focus
+    # leaves out is reported missing. Empty = the whole ROI every frame.
+    focus_labels: tuple[int, ...] = ()
+    focus_margin_px: int = 6
     # Threads for Open3D's BVH build and ray cast. 1 keeps a trial on one core, so that
     # trials run in parallel processes do not oversubscribe the CPU; 0 = Open3D's choice.
     raycast_threads: int = 1
@@ -199,25 +205,16 @@ class RaycastCamera:
         self.T_world_camera = config.T_world_camera()
         self.K = config.intrinsics()
         self.roi_rect = self._roi_rect()
-        u0, v0, u1, v1 = self.roi_rect
-        # The edge test of a pixel needs its 4-neighbours, so cast a 1-pixel margin around
-        # the ROI rectangle (where the image allows) and crop it off after the test. This
-        # way a pixel inside the ROI sees exactly what it sees in a full-image render.
-        cu0, cv0 = max(u0 - 1, 0), max(v0 - 1, 0)
-        cu1, cv1 = min(u1 + 1, config.width), min(v1 + 1, config.height)
-        self._crop = (slice(v0 - cv0, v1 - cv0), slice(u0 - cu0, u1 - cu0))
-        if u1 > u0 and v1 > v0:
-            u, v = np.meshgrid(np.arange(cu0, cu1), np.arange(cv0, cv1))
-            uv = np.column_stack([u.ravel(), v.ravel()]).astype(float)
-            # Directions to the points at z-depth 1 are left unnormalised: their camera-z
-            # component is 1, so the hit distance Open3D returns (in units of the direction
-            # length) already is the z-depth, with no per-frame conversion.
-            origin = self.T_world_camera[:3, 3]
-            directions = backproject_pixels(self.K, self.T_world_camera, uv, np.ones(len(uv))) - origin
-            rays = np.concatenate([np.broadcast_to(origin, directions.shape), directions], axis=1)
-            self._rays = o3d.core.Tensor(rays.reshape(cv1 - cv0, cu1 - cu0, 6).astype(np.float32))
-        else:
-            self._rays = None  # the ROI is out of view: nothing to cast
+        # Rays through every pixel centre, built once (the camera is static); a render casts
+        # the slice it needs. Directions to the points at z-depth 1 are left unnormalised:
+        # their camera-z component is 1, so the hit distance Open3D returns (in units of the
+        # direction length) already is the z-depth, with no per-frame conversion.
+        u, v = np.meshgrid(np.arange(config.width), np.arange(config.height))
+        uv = np.column_stack([u.ravel(), v.ravel()]).astype(float)
+        origin = self.T_world_camera[:3, 3]
+        directions = backproject_pixels(self.K, self.T_world_camera, uv, np.ones(len(uv))) - origin
+        rays = np.concatenate([np.broadcast_to(origin, directions.shape), directions], axis=1)
+        self._rays = np.ascontiguousarray(rays.reshape(config.height, config.width, 6).astype(np.float32))
 
     def _roi_rect(self) -> tuple[int, int, int, int]:
         """Half-open pixel rectangle (u0, v0, u1, v1) that is cast; the full image without ROI.
@@ -230,6 +227,11 @@ class RaycastCamera:
         if cfg.roi_min is None:
             return 0, 0, cfg.width, cfg.height
         corners = np.array(np.meshgrid(*zip(cfg.roi_min, cfg.roi_max), indexing="ij")).reshape(3, 8).T
+        return self._box_rect(corners, margin=0)
+
+    def _box_rect(self, corners: np.ndarray, margin: int) -> tuple[int, int, int, int]:
+        """Bounding pixel rectangle of projected box corners, grown by ``margin`` pixels."""
+        cfg = self.config
         uv, z = project_points(self.K, self.T_world_camera, corners)
         if np.all(z <= 0.0):
             return 0, 0, 0, 0  # box entirely behind the camera
@@ -237,12 +239,31 @@ class RaycastCamera:
             # The box straddles the camera plane: its projection is unbounded, so every
             # pixel may see it.
             return 0, 0, cfg.width, cfg.height
-        u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int), 0)
-        u1 = min(int(np.ceil(uv[:, 0].max())) + 1, cfg.width)
-        v1 = min(int(np.ceil(uv[:, 1].max())) + 1, cfg.height)
+        u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - margin, 0)
+        u1 = min(int(np.ceil(uv[:, 0].max())) + 1 + margin, cfg.width)
+        v1 = min(int(np.ceil(uv[:, 1].max())) + 1 + margin, cfg.height)
         if u1 <= u0 or v1 <= v0:
             return 0, 0, 0, 0  # projects outside the image
         return int(u0), int(v0), u1, v1
+
+    def cast_rect(self, meshes: Sequence[LabelledMesh]) -> tuple[int, int, int, int]:
+        """The pixels a render casts: the ROI, narrowed to the focus meshes if configured."""
+        u0, v0, u1, v1 = self.roi_rect
+        focus = [m for m in meshes if m.label in self.config.focus_labels]
+        if not self.config.focus_labels or not focus:
+            return u0, v0, u1, v1
+        rects = []
+        for m in focus:
+            lo, hi = m.vertices.min(axis=0), m.vertices.max(axis=0)
+            corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, 8).T
+            rects.append(self._box_rect(corners, self.config.focus_margin_px))
+        rects = np.array([r for r in rects if r[2] > r[0] and r[3] > r[1]])
+        if len(rects) == 0:
+            return 0, 0, 0, 0
+        f0, g0 = rects[:, :2].min(axis=0)
+        f1, g1 = rects[:, 2:].max(axis=0)
+        u0, v0, u1, v1 = max(u0, f0), max(v0, g0), min(u1, f1), min(v1, g1)
+        return (int(u0), int(v0), int(u1), int(v1)) if u1 > u0 and v1 > v0 else (0, 0, 0, 0)
 
     def render(
         self,
@@ -261,8 +282,16 @@ class RaycastCamera:
         depth = np.zeros((cfg.height, cfg.width), np.float32)
         labels = np.zeros((cfg.height, cfg.width), np.uint8)
         frame = Frame(depth, labels, self.T_world_camera.copy(), self.K.copy(), capture_time)
-        if self._rays is None:
-            return frame
+        u0, v0, u1, v1 = self.cast_rect(meshes)
+        if u1 <= u0 or v1 <= v0:
+            return frame  # nothing to cast
+        # The edge test of a pixel needs its 4-neighbours, so cast a 1-pixel margin around
+        # the rectangle (where the image allows) and crop it off after the test. This way a
+        # pixel inside the rectangle sees exactly what it sees in a full-image render.
+        cu0, cv0 = max(u0 - 1, 0), max(v0 - 1, 0)
+        cu1, cv1 = min(u1 + 1, cfg.width), min(v1 + 1, cfg.height)
+        crop = (slice(v0 - cv0, v1 - cv0), slice(u0 - cu0, u1 - cu0))
+        rays = o3d.core.Tensor.from_numpy(np.ascontiguousarray(self._rays[cv0:cv1, cu0:cu1]))
 
         # The bodies move every frame, so the BVH is rebuilt from scratch. On one core that
         # costs ~0.4 us per triangle (~8 ms for 20k, as much as casting a full frame), so the
@@ -277,15 +306,15 @@ class RaycastCamera:
                 o3d.core.Tensor.from_numpy(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)),
             )
             label_of_id_plus_1[geometry_id + 1] = mesh.label
-        hits = scene.cast_rays(self._rays, nthreads=cfg.raycast_threads)
+        hits = scene.cast_rays(rays, nthreads=cfg.raycast_threads)
         t_hit = hits["t_hit"].numpy()  # z-depth (see __init__), inf where nothing is hit
         geometry_ids = hits["geometry_ids"].numpy()
 
-        z = t_hit[self._crop]
+        z = t_hit[crop]
         valid = np.isfinite(z)
         z = np.where(valid, z, np.float32(0.0))  # keep inf out of the noise arithmetic
         if noise:
-            valid &= ~self._edge_mask(t_hit)[self._crop]
+            valid &= ~self._edge_mask(t_hit)[crop]
             valid &= rng.random(z.shape, dtype=np.float32) >= cfg.dropout_prob
             # Real ToF noise is along the ray, so its z part shrinks by cos(ray angle), by up
             # to 24% at the image corners; we neglect that, it is within unit-to-unit spread.
@@ -294,9 +323,8 @@ class RaycastCamera:
         # Out-of-range readings are invalidated (not clamped), as the sensor does.
         valid &= (z >= cfg.depth_min_m) & (z <= cfg.depth_max_m)
 
-        u0, v0, u1, v1 = self.roi_rect
         depth[v0:v1, u0:u1] = np.where(valid, z, np.float32(0.0))
-        cast_labels = label_of_id_plus_1[geometry_ids[self._crop] + np.uint32(1)]
+        cast_labels = label_of_id_plus_1[geometry_ids[crop] + np.uint32(1)]
         labels[v0:v1, u0:u1] = np.where(valid, cast_labels, np.uint8(Label.BACKGROUND))
         return frame
 

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
 import zlib
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from sim_handover.camera import CameraConfig, RaycastCamera
+from sim_handover.camera import CameraConfig, Label, RaycastCamera
 from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps
 from sim_handover.hand import Grip, candidate_grips, hand_parts_for, sample_hold
 from sim_handover.interface import Observation, Policy, PrivilegedState
@@ -36,7 +37,8 @@ class TrialConfig:
     world: WorldConfig = WorldConfig()
     motion: MotionConfig = MotionConfig()
     judge: JudgeConfig = JudgeConfig()
-    camera: CameraConfig = CameraConfig()
+    # the policy and perception read object and hand points: cast only where those can be
+    camera: CameraConfig = CameraConfig(focus_labels=(Label.OBJECT, Label.HAND))
     grasps: GraspConfig = GraspConfig()
     policy_dt_s: float = 0.15
     camera_on: bool | None = None  # None: only when the policy needs it
@@ -63,8 +65,7 @@ class TrialKey:
         return int(np.random.SeedSequence(mix).generate_state(1)[0])
 
 
-def grasp_set(model: ObjectModel, grip: Grip, config: GraspConfig) -> np.ndarray:
-    """The object's antipodal grasps away from the hand, cached on disk by geometry and config."""
+def _geometry_digest(model: ObjectModel, config: GraspConfig) -> str:
     key = hashlib.sha256()
     for part in model.parts:
         key.update(part.kind.encode())
@@ -74,20 +75,42 @@ def grasp_set(model: ObjectModel, grip: Grip, config: GraspConfig) -> np.ndarray
             key.update(np.asarray(part.vertices, dtype=float).round(9).tobytes())
     key.update(repr(config).encode())
     key.update(str(GRASP_SAMPLER_VERSION).encode())
-    digest = key.hexdigest()
-    path = GRASP_CACHE_DIR / f"{digest[:24]}.npy"
-    if path.exists():
-        grasps = np.load(path)
-    else:
-        # seeded by the geometry itself: the same shape always gets the same grasps
-        grasps = sample_grasps(model.mesh, np.random.default_rng(int(digest[:16], 16)), config)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{np.random.randint(1 << 30)}.tmp.npy")
-        np.save(tmp, grasps)
-        tmp.replace(path)  # atomic: parallel workers may race to write the same set
-    hand_mesh = body_mesh(hand_parts_for(model, grip)).transformed(grip.T_obj_hand(model.extents))
-    hand_points, _ = hand_mesh.sample_surface(1500, np.random.default_rng(0))
-    return away_from_hand(grasps, hand_points, config)
+    return key.hexdigest()
+
+
+_IN_MEMORY: dict[Path, np.ndarray] = {}
+
+
+def _cached(name: str, compute: Callable[[], np.ndarray]) -> np.ndarray:
+    """A grasp array from memory or the disk cache; computed and stored atomically when missing."""
+    path = GRASP_CACHE_DIR / f"{name}.npy"
+    if path not in _IN_MEMORY:
+        if path.exists():
+            grasps = np.load(path)
+        else:
+            grasps = compute()
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+            np.save(tmp, grasps)
+            tmp.replace(path)  # parallel workers may race to write the same set
+        _IN_MEMORY[path] = grasps
+    return _IN_MEMORY[path].copy()
+
+
+def grasp_set(model: ObjectModel, grip: Grip, config: GraspConfig) -> np.ndarray:
+    """The object's antipodal grasps that keep clear of the hand holding it with ``grip``,
+    cached on disk (by geometry, grip and config) and in memory."""
+    digest = _geometry_digest(model, config)
+    # seeded by the geometry itself: the same shape always gets the same grasps
+    on_object = lambda: sample_grasps(model.mesh, np.random.default_rng(int(digest[:16], 16)), config)  # noqa: E731
+
+    def away_from_this_hand() -> np.ndarray:
+        hand_mesh = body_mesh(hand_parts_for(model, grip)).transformed(grip.T_obj_hand(model.extents))
+        hand_points, _ = hand_mesh.sample_surface(1500, np.random.default_rng(0))
+        return away_from_hand(_cached(digest[:24], on_object), hand_points, config)
+
+    grip_id = f"{grip.held_axis}{grip.held_sign:+d}{grip.pinch_axis}"
+    return _cached(f"{digest[:24]}_grip{grip_id}", away_from_this_hand)
 
 
 @dataclasses.dataclass

@@ -154,6 +154,10 @@ class HandoverWorld:
             childFramePosition=pos, childFrameOrientation=orn)
         p.changeConstraint(self.hold_constraint, maxForce=config.grip_force_n)
         self._place_hand(T_obj @ self.T_obj_hand)
+        T_world_hand = T_obj @ self.T_obj_hand
+        self._held_orn_xyzw = orn
+        self._hand_orn_xyzw = _pb_from_pose(T_world_hand)[1]
+        self._hand_offset_world = T_world_hand[:3, 3] - T_obj[:3, 3]
         self.released = False
         self.release_time: float | None = None
         self._release_timer = 0.0
@@ -321,11 +325,11 @@ class HandoverWorld:
         p = self.p
         t_next = self.time + self.dt
         if not self.released:
-            T_obj = self.T_world_obj_held(t_next)
-            pos, orn = _pb_from_pose(T_obj)
-            p.changeConstraint(self.hold_constraint, jointChildPivot=pos, jointChildFrameOrientation=orn,
-                               maxForce=self.config.grip_force_n)
-            self._place_hand(T_obj @ self.T_obj_hand)
+            # the held orientation is fixed, so per step only the two positions change
+            position = self.motion.position(t_next)
+            p.changeConstraint(self.hold_constraint, jointChildPivot=position,
+                               jointChildFrameOrientation=self._held_orn_xyzw, maxForce=self.config.grip_force_n)
+            p.resetBasePositionAndOrientation(self.hand, position + self._hand_offset_world, self._hand_orn_xyzw)
         else:
             retract = self.T_world_hand_at_release.copy()
             back = self.config.hand_retract_speed_mps * min(t_next - self.release_time, 1.0)
@@ -386,7 +390,7 @@ class HandoverWorld:
             robot_hand_contact=len(p.getContactPoints(self.robot, self.hand)) > 0,
             object_table_contact=len(p.getContactPoints(self.object, self.table)) > 0,
             object_position=np.array(p.getBasePositionAndOrientation(self.object)[0]),
-            ee_position=self.T_world_ee()[:3, 3],
+            ee_position=np.array(p.getLinkState(self.robot, HAND_LINK, computeForwardKinematics=True)[4]),
         )
 
     # --- rendering ------------------------------------------------------------------------
@@ -412,13 +416,13 @@ class HandoverWorld:
         """(name, mesh in its own frame, T_world_mesh, label) for every rendered body; the
         meshes never change within a trial, only the poses (live views update just those)."""
         p = self.p
+        links = sorted({link for link, _, _ in self._robot_link_meshes if link >= 0})
+        # one call for all links: per-call overhead dominates at 15-30 frames per second
+        states = dict(zip(links, p.getLinkStates(self.robot, links, computeForwardKinematics=True)))
+        base = _pose_from_pb(*p.getBasePositionAndOrientation(self.robot))
         bodies = []
         for link, mesh, T_local in self._robot_link_meshes:
-            if link == -1:
-                T_link = _pose_from_pb(*p.getBasePositionAndOrientation(self.robot))
-            else:
-                state = p.getLinkState(self.robot, link, computeForwardKinematics=True)
-                T_link = _pose_from_pb(state[0], state[1])
+            T_link = base if link == -1 else _pose_from_pb(states[link][0], states[link][1])
             bodies.append((f"robot/link{link + 1}", mesh, T_link @ T_local, Label.ROBOT))
         bodies.append(("object", self._static_meshes["object"], self.T_world_obj(), Label.OBJECT))
         bodies.append(("hand", self._static_meshes["hand"], self.T_world_hand(), Label.HAND))

@@ -212,6 +212,31 @@ def test_roi_casts_only_its_rectangle_and_sees_the_same_inside():
         assert np.any(full.depth[~inside] > 0)  # there was something to see outside
 
 
+def test_focus_casts_only_around_focus_meshes_and_sees_every_focus_pixel():
+    base = dataclasses.replace(CameraConfig(), noise_std_base_m=0.0, noise_std_quadratic=0.0, dropout_prob=0.0)
+    focus_config = dataclasses.replace(base, focus_labels=(Label.OBJECT, Label.HAND))
+    obj = box((0.6, 0.0, 0.3), (0.1, 0.06, 0.04), Label.OBJECT)
+    hand = box((0.72, 0.0, 0.3), (0.1, 0.08, 0.03), Label.HAND)
+    robot = box((0.3, -0.2, 0.4), (0.1, 0.1, 0.3), Label.ROBOT)  # away from the object
+    table = box((0.6, 0.0, -0.02), (1.5, 1.5, 0.04), Label.BACKGROUND)
+    meshes = [obj, hand, robot, table]
+    full_camera, focus_camera = RaycastCamera(base), RaycastCamera(focus_config)
+    u0, v0, u1, v1 = focus_camera.cast_rect(meshes)
+    assert 0 < (u1 - u0) * (v1 - v0) < base.width * base.height / 4  # far fewer rays
+    for noise in (False, True):
+        full = full_camera.render(meshes, np.random.default_rng(0), noise=noise)
+        focus = focus_camera.render(meshes, np.random.default_rng(0), noise=noise)
+        for label in (Label.OBJECT, Label.HAND):  # every object and hand pixel is still seen
+            np.testing.assert_array_equal(focus.labels == label, full.labels == label)
+        inside = np.zeros(full.depth.shape, bool)
+        inside[v0:v1, u0:u1] = True
+        np.testing.assert_array_equal(focus.depth[inside], full.depth[inside])
+        assert np.all(focus.depth[~inside] == 0.0)
+        assert np.any(full.labels == Label.ROBOT) and not np.any(focus.labels == Label.ROBOT)
+    # without any focus mesh in the scene the whole ROI is cast
+    assert focus_camera.cast_rect([robot, table]) == focus_camera.roi_rect
+
+
 def test_roi_out_of_view_and_roi_around_the_camera():
     behind = dataclasses.replace(AXIS_CONFIG, roi_min=(-2.0, -0.5, -0.5), roi_max=(-1.0, 0.5, 0.5))
     camera = RaycastCamera(behind)

@@ -98,12 +98,15 @@ def test_different_seeds_change_the_scene():
 def test_grasp_set_cache_round_trip(tmp_path, monkeypatch):
     """Sampled then cached grasps are the same set as those read back from the cache."""
     monkeypatch.setattr(trial_module, "GRASP_CACHE_DIR", tmp_path)
+    monkeypatch.setattr(trial_module, "_IN_MEMORY", {})
     model = household_object("pen")
     world, _ = build_world(TrialKey("pen", "middle", 0, 0), TrialConfig())
     grip = world.grip
     world.close()
     fresh = grasp_set(model, grip, TrialConfig().grasps)
-    assert len(list(tmp_path.glob("*.npy"))) == 1
+    # one file of grasps on the object, one per grip filtered against the hand
+    assert len(list(tmp_path.glob("*.npy"))) == 1 + len(candidate_grips(model.extents))
+    monkeypatch.setattr(trial_module, "_IN_MEMORY", {})  # read back from disk, not memory
     cached = grasp_set(model, grip, TrialConfig().grasps)
     np.testing.assert_array_equal(fresh, cached)
     assert len(fresh) > 0 and fresh.shape[1:] == (4, 4)

@@ -76,6 +76,10 @@ class ExpertPlanner:
         ok = (z[:, 0] > self.config.min_approach_dot_x) & (z[:, 2] < self.config.max_approach_dot_z)
         return grasps_obj[ok], world[ok]
 
+    def _reachable(self, grasp_world: np.ndarray, reachable) -> bool:
+        """The grasp and its standoff pose both have IK solutions."""
+        return reachable(grasp_world) and reachable(grasp_world @ make_pose((0, 0, -self.config.standoff_m)))
+
     def choose_grasp(self, T_world_ee, T_world_obj, grasps_obj, reachable) -> np.ndarray | None:
         """World grasp pose to aim for, or None when no grasp is reachable."""
         cand_obj, cand_world = self._candidates(T_world_obj, grasps_obj)
@@ -86,10 +90,10 @@ class ExpertPlanner:
         if self._goal_obj is not None:
             current_world = T_world_obj @ self._goal_obj
             d_current = point_matching_distances(T_world_ee, current_world[None])[0]
-            if d_current * self.config.switch_ratio <= dist[order[0]] and reachable(current_world):
+            if d_current * self.config.switch_ratio <= dist[order[0]] and self._reachable(current_world, reachable):
                 return current_world
         for i in order[: self.config.reach_checks]:
-            if reachable(cand_world[i]):
+            if self._reachable(cand_world[i], reachable):
                 self._goal_obj = cand_obj[i]
                 return cand_world[i]
         # nothing verifiably reachable from here: head for the nearest; IK is re-tried next step

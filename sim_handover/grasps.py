@@ -29,8 +29,8 @@ WRIST_LENGTH_M = 0.20
 
 @dataclasses.dataclass(frozen=True)
 class GraspConfig:
-    surface_samples: int = 400
-    approach_angles: int = 12
+    surface_samples: int = 800
+    approach_angles: int = 16
     grasp_depth_m: float = 0.094  # hand origin to the grasp centre along the approach: mid-pad
     min_width_m: float = 0.003
     max_width_m: float = 0.072
@@ -39,6 +39,8 @@ class GraspConfig:
     hand_clearance_m: float = 0.025
     standoff_m: float = 0.08  # the expert's approach line, kept clear of the hand
     max_grasps: int = 400
+    pad_support_m: float = 0.005  # the object must extend this far along each pad's width
+    pad_support_slack_m: float = 0.006  # ... with its surface this close to the contact plane
     collision_samples: int = 1200
 
 
@@ -100,6 +102,7 @@ def sample_grasps(mesh: TriMesh, rng: np.random.Generator, config: GraspConfig =
             R = np.stack([np.cross(y, z), y, z], axis=1)
             grasps.append(make_pose(c - z * config.grasp_depth_m, R))
     grasps = np.array(grasps)
+    grasps = grasps[_pads_supported(grasps, widths=np.repeat(dist[ok], len(angles)), scene=scene, config=config)]
 
     dense, _ = mesh.sample_surface(config.collision_samples, rng)
     keep = ~gripper_collides(grasps, dense, config.object_clearance_m)
@@ -107,6 +110,23 @@ def sample_grasps(mesh: TriMesh, rng: np.random.Generator, config: GraspConfig =
     if len(grasps) > config.max_grasps:
         grasps = grasps[rng.choice(len(grasps), config.max_grasps, replace=False)]
     return grasps
+
+
+def _pads_supported(grasps: np.ndarray, widths: np.ndarray, scene, config: GraspConfig) -> np.ndarray:
+    """(N,) bool: both finger pads find the object under them ``pad_support_m`` to either
+    side of the grasp centre along the pad's width (x), so a grasp does not pinch an edge or a
+    corner and squeeze the object out."""
+    centres = grasps[:, :3, 3] + grasps[:, :3, 2] * config.grasp_depth_m
+    x, y = grasps[:, :3, 0], grasps[:, :3, 1]
+    start = 0.05  # begin the rays this far out, beyond either pad
+    ok = np.ones(len(grasps), dtype=bool)
+    for side in (1.0, -1.0):
+        for offset in (config.pad_support_m, -config.pad_support_m):
+            origins = centres + offset * x + side * start * y
+            rays = np.concatenate([origins, -side * y], axis=1).astype(np.float32)
+            t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+            ok &= t < start - widths / 2 + config.pad_support_slack_m
+    return ok
 
 
 def away_from_hand(grasps: np.ndarray, hand_points_obj: np.ndarray, config: GraspConfig = GraspConfig()) -> np.ndarray:

@@ -18,6 +18,7 @@ from typing import Callable
 import numpy as np
 
 from sim_handover.camera import CameraConfig, Label, RaycastCamera
+from sim_handover.expert import limit_delta
 from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps
 from sim_handover.hand import Grip, candidate_grips, hand_parts_for, sample_hold
 from sim_handover.interface import Observation, Policy, PrivilegedState
@@ -29,7 +30,7 @@ from sim_handover.transforms import make_pose, pose_from_delta
 from sim_handover.world import HandoverWorld, WorldConfig
 
 GRASP_CACHE_DIR = Path.home() / ".cache" / "handover" / "grasps"
-GRASP_SAMPLER_VERSION = 1  # bump when sim_handover/grasps.py changes what it samples
+GRASP_SAMPLER_VERSION = 2  # bump when sim_handover/grasps.py changes what it samples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,11 +46,13 @@ class TrialConfig:
     min_close_s: float = 0.3
     max_close_s: float = 1.2
     fingers_still_mps: float = 0.005
+    closing_track_m: float = 0.01  # per-step motion allowed while the fingers close
+    closing_track_rad: float = 0.08
     empty_grasp_width_m: float = 0.002  # fingers closer than this hold nothing
     back_off_m: float = 0.05
     retreat_speed_mps: float = 0.3
     metrics_every: int = 4  # physics steps between hand-distance and speed samples
-    min_free_grasps: int = 10  # a grip must leave at least this many grasps to the robot
+    min_free_grasps: int = 20  # a grip must leave at least this many grasps to the robot
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,7 +235,10 @@ class TrialRunner:
                 self.attempts += 1
                 self._set_phase("closing")
             if np.any(action.delta):
-                w.command_ee_pose(T_ee @ pose_from_delta(action.delta), c.policy_dt_s)
+                delta = pose_from_delta(action.delta)
+                if self.phase == "closing":  # follow the object gently while the fingers close
+                    delta = limit_delta(delta, c.closing_track_m, c.closing_track_rad)
+                w.command_ee_pose(T_ee @ delta, c.policy_dt_s)
         elif self.phase == "retreat":
             self.frames.clear()  # no policy reads frames while carrying; keep memory flat
             goal = np.asarray(c.judge.goal_position_m)

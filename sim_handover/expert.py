@@ -33,6 +33,7 @@ class ExpertConfig:
     final_approach_m: float = 0.03  # per-step cap inside the standoff, gentle near the hand
     align_tolerance_m: float = 0.012
     align_tolerance_rad: float = np.deg2rad(12.0)
+    final_line_slack: float = 2.5  # leave the approach line only past this many tolerances
     close_tolerance_m: float = 0.004  # handles and rims leave little room
     close_tolerance_rad: float = np.deg2rad(6.0)
     switch_ratio: float = 0.75  # switch grasps only when the new one is this much nearer
@@ -65,9 +66,11 @@ class ExpertPlanner:
     def __init__(self, config: ExpertConfig = ExpertConfig()):
         self.config = config
         self._goal_obj: np.ndarray | None = None  # current grasp in the object frame
+        self._on_final_line = False
 
     def reset(self, seed: int) -> None:
         self._goal_obj = None
+        self._on_final_line = False
 
     def _candidates(self, T_world_obj: np.ndarray, grasps_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         grasps_obj = with_finger_swaps(grasps_obj)
@@ -94,9 +97,12 @@ class ExpertPlanner:
                 return current_world
         for i in order[: self.config.reach_checks]:
             if self._reachable(cand_world[i], reachable):
+                if self._goal_obj is None or not np.array_equal(cand_obj[i], self._goal_obj):
+                    self._on_final_line = False
                 self._goal_obj = cand_obj[i]
                 return cand_world[i]
         # nothing verifiably reachable from here: head for the nearest; IK is re-tried next step
+        self._on_final_line = False
         self._goal_obj = cand_obj[order[0]]
         return cand_world[order[0]]
 
@@ -116,7 +122,11 @@ class ExpertPlanner:
         if np.linalg.norm(e[:3, 3]) < c.close_tolerance_m and rot < c.close_tolerance_rad:
             return Action(np.zeros(6), close=True, T_ee_goal=T_ee_goal)
         standoff = grasp @ make_pose((0, 0, -c.standoff_m))
-        on_final_line = lateral < c.align_tolerance_m and rot < c.align_tolerance_rad and -c.standoff_m - 0.03 < along < 0.01
+        # hysteresis: once on the approach line, small tracking errors do not send it back
+        slack = c.final_line_slack if self._on_final_line else 1.0
+        on_final_line = (lateral < c.align_tolerance_m * slack and rot < c.align_tolerance_rad * slack
+                         and -c.standoff_m - 0.03 < along < 0.01)
+        self._on_final_line = on_final_line
         to_standoff = np.linalg.norm(invert(T_world_ee)[:3, :3] @ (standoff[:3, 3] - T_world_ee[:3, 3]))
         steps_via_standoff = np.ceil(to_standoff / c.max_translation_m) + np.ceil(c.standoff_m / c.final_approach_m)
         if on_final_line or remaining_steps < steps_via_standoff:

@@ -17,6 +17,7 @@ import sys
 
 import numpy as np
 import pybullet as pb
+from scipy.spatial.transform import Rotation
 import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
@@ -45,6 +46,7 @@ ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
 Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 # Release region in each finger's frame (HandoverSim): x +-11 mm, y +-9 mm, z 0..55 mm
+IK_DAMPING = 0.02  # damped least squares: keeps steps sane near singularities
 RELEASE_REGION_MIN = np.array([-0.011, -0.009, 0.0])
 RELEASE_REGION_MAX = np.array([0.011, 0.009, 0.055])
 
@@ -55,6 +57,7 @@ class WorldConfig:
     gui: bool = False
     # hand 0.5 m above the table pointing forward-down at the person, fingers opening sideways
     home_joints: tuple[float, ...] = (0.0, -0.4, 0.0, -2.6, 0.0, 3.1, 0.785)
+    arm_position_gain: float = 0.6  # PyBullet's default 0.1 lags a centimetre behind each step
     gripper_force_n: float = 60.0  # per finger; the Panda gripper holds 70 N continuously
     finger_friction: float = 1.5
     grip_force_n: float = 40.0  # the person's hold on the object
@@ -265,12 +268,14 @@ class HandoverWorld:
         self._arm_from = np.asarray(q, dtype=float).copy()
         self._arm_to = self._arm_from.copy()
 
-    def solve_ik(self, T_world_ee: np.ndarray, refinements: int = 3) -> tuple[np.ndarray, float, float]:
+    def solve_ik(self, T_world_ee: np.ndarray, iterations: int = 8) -> tuple[np.ndarray, float, float]:
         """Joint positions reaching the hand pose, with the residual position (m) and
         orientation (rad) errors measured by forward kinematics.
 
-        PyBullet's solver seeds from the current joint state; when it stops short, it is
-        re-run from its own answer. The simulation state is restored afterwards.
+        PyBullet's solver (seeded from the current state, pulled toward the home posture)
+        gives a first guess; damped least-squares steps on the full 6-D error then refine
+        it, as PyBullet alone often stops millimetres short. The simulation state is
+        restored afterwards.
         """
         p = self.p
         saved = p.getJointStates(self.robot, ARM_JOINTS)
@@ -279,18 +284,23 @@ class HandoverWorld:
         lower = list(Q_MIN) + [0.0, 0.0]
         upper = list(Q_MAX) + [FINGER_OPEN_M, FINGER_OPEN_M]
         ranges = [u - l for u, l in zip(upper, lower)]
-        for _ in range(refinements):
-            q = np.array(p.calculateInverseKinematics(
-                self.robot, HAND_LINK, pos, orn, lowerLimits=lower, upperLimits=upper, jointRanges=ranges,
-                restPoses=rest, maxNumIterations=60, residualThreshold=1e-4)[:7])
-            q = np.clip(q, Q_MIN, Q_MAX)
+        q = np.clip(np.array(p.calculateInverseKinematics(
+            self.robot, HAND_LINK, pos, orn, lowerLimits=lower, upperLimits=upper, jointRanges=ranges,
+            restPoses=rest, maxNumIterations=60, residualThreshold=1e-4)[:7]), Q_MIN, Q_MAX)
+        fingers = [s[0] for s in p.getJointStates(self.robot, FINGER_JOINTS)]
+        for it in range(iterations + 1):
             for j, qj in zip(ARM_JOINTS, q):
                 p.resetJointState(self.robot, j, float(qj))
             reached = self.T_world_ee()
-            position_error = float(np.linalg.norm(reached[:3, 3] - T_world_ee[:3, 3]))
-            rotation_error = rotation_angle(reached[:3, :3].T @ T_world_ee[:3, :3])
-            if position_error < 1e-3 and rotation_error < 0.02:
+            error = np.concatenate([T_world_ee[:3, 3] - reached[:3, 3],
+                                    Rotation.from_matrix(T_world_ee[:3, :3] @ reached[:3, :3].T).as_rotvec()])
+            position_error, rotation_error = float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:]))
+            if (position_error < 2e-4 and rotation_error < 2e-3) or it == iterations:
                 break
+            linear, angular = p.calculateJacobian(self.robot, HAND_LINK, [0, 0, 0], list(q) + fingers,
+                                                  [0.0] * 9, [0.0] * 9)
+            J = np.vstack([np.asarray(linear)[:, :7], np.asarray(angular)[:, :7]])
+            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + IK_DAMPING**2 * np.eye(6), error), Q_MIN, Q_MAX)
         for j, s in zip(ARM_JOINTS, saved):
             p.resetJointState(self.robot, j, s[0], s[1])
         return q, position_error, rotation_error
@@ -339,7 +349,7 @@ class HandoverWorld:
             s = np.clip((t_next - self._arm_t0) / (self._arm_t1 - self._arm_t0), 0.0, 1.0)
             q = self._arm_from + s * (self._arm_to - self._arm_from)
             p.setJointMotorControlArray(self.robot, ARM_JOINTS, pb.POSITION_CONTROL, targetPositions=list(q),
-                                        forces=ARM_FORCES)
+                                        forces=ARM_FORCES, positionGains=[self.config.arm_position_gain] * 7)
         p.stepSimulation()
         self.time = t_next
         contacts = self.contact_state()

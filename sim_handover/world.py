@@ -274,19 +274,35 @@ class HandoverWorld:
 
         PyBullet's solver (seeded from the current state, pulled toward the home posture)
         gives a first guess; damped least-squares steps on the full 6-D error then refine
-        it, as PyBullet alone often stops millimetres short. The simulation state is
-        restored afterwards.
+        it, as PyBullet alone often stops millimetres short or sticks at a joint limit. If
+        that still misses, the refinement is retried from the current and home postures.
+        The simulation state is restored afterwards.
         """
         p = self.p
         saved = p.getJointStates(self.robot, ARM_JOINTS)
+        q_now = np.array([s[0] for s in saved])
         pos, orn = _pb_from_pose(T_world_ee)
         rest = list(self.config.home_joints) + [FINGER_OPEN_M, FINGER_OPEN_M]
         lower = list(Q_MIN) + [0.0, 0.0]
         upper = list(Q_MAX) + [FINGER_OPEN_M, FINGER_OPEN_M]
         ranges = [u - l for u, l in zip(upper, lower)]
-        q = np.clip(np.array(p.calculateInverseKinematics(
+        guess = np.clip(np.array(p.calculateInverseKinematics(
             self.robot, HAND_LINK, pos, orn, lowerLimits=lower, upperLimits=upper, jointRanges=ranges,
             restPoses=rest, maxNumIterations=60, residualThreshold=1e-4)[:7]), Q_MIN, Q_MAX)
+        best = None
+        for seed in (guess, q_now, np.asarray(self.config.home_joints)):
+            solution = self._refine_ik(T_world_ee, seed, iterations)
+            if best is None or solution[1] + 0.1 * solution[2] < best[1] + 0.1 * best[2]:
+                best = solution
+            if best[1] < 1e-3 and best[2] < 1e-2:
+                break
+        for j, s in zip(ARM_JOINTS, saved):
+            p.resetJointState(self.robot, j, s[0], s[1])
+        return best
+
+    def _refine_ik(self, T_world_ee: np.ndarray, q: np.ndarray, iterations: int) -> tuple[np.ndarray, float, float]:
+        """Damped least-squares steps from q; leaves the arm at the result (caller restores)."""
+        p = self.p
         fingers = [s[0] for s in p.getJointStates(self.robot, FINGER_JOINTS)]
         for it in range(iterations + 1):
             for j, qj in zip(ARM_JOINTS, q):
@@ -301,8 +317,6 @@ class HandoverWorld:
                                                   [0.0] * 9, [0.0] * 9)
             J = np.vstack([np.asarray(linear)[:, :7], np.asarray(angular)[:, :7]])
             q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + IK_DAMPING**2 * np.eye(6), error), Q_MIN, Q_MAX)
-        for j, s in zip(ARM_JOINTS, saved):
-            p.resetJointState(self.robot, j, s[0], s[1])
         return q, position_error, rotation_error
 
     def command_joints(self, q_target: np.ndarray, duration_s: float) -> None:

@@ -267,10 +267,24 @@ def test_scene_robot_driven_into_the_hand_is_hand_contact(scene):
     assert np.isclose(judge.failure_times["hand_contact"], touching[0].time)
 
 
-def test_scene_object_pushed_out_of_the_hand_is_drop(scene):
+# a seed whose held pose leaves the straight push below within the arm's reach
+PUSH_SCENE_KEY = TrialKey("medicine_box", "middle", 0, 2)
+
+
+@pytest.fixture
+def push_scene():
+    config = TrialConfig()
+    world, _ = build_world(PUSH_SCENE_KEY, config)
+    try:
+        yield world, config
+    finally:
+        world.close()
+
+
+def test_scene_object_pushed_out_of_the_hand_is_drop(push_scene):
     """Pushing the object with the palm (a non-finger link) makes the person let go (the
     world's release rule), the robot backs off and the object falls onto the table."""
-    world, config = scene
+    world, config = push_scene
     judge = OutcomeJudge(config.judge, world.dt)
     T_obj, ext, grip = world.T_world_obj(), world.obj.extents, world.grip
     # approach the free end of the object along its held axis, open fingers straddling it
@@ -282,6 +296,8 @@ def test_scene_object_pushed_out_of_the_hand_is_drop(scene):
     palm_front = 0.066  # the palm's front face along the approach axis
     standoff = make_pose(near_end - z * (palm_front + 0.12), R)
     push = make_pose(near_end - z * (palm_front - 0.025), R)  # 25 mm into the object
+    # the held pose is seeded and some poses put this straight push beyond the arm's joint limits
+    assert world.solve_ik(standoff)[1] < 0.003 and world.solve_ik(push)[1] < 0.003
     world.command_ee_pose(standoff, 0.8)
     run_until(world, judge, 1.0)
     assert not world.released and judge.failures == []

@@ -22,8 +22,8 @@ LABEL_COLOURS = {
 }
 SKY = np.array((245, 245, 245), dtype=np.uint8)
 
-VIEW_CAMERA = CameraConfig(width=240, height=180, fx=200.0, fy=200.0, cx=119.5, cy=89.5,
-                           position=(0.15, 1.05, 0.85), look_at=(0.5, 0.0, 0.3),
+VIEW_CAMERA = CameraConfig(width=320, height=240, fx=260.0, fy=260.0, cx=159.5, cy=119.5,
+                           position=(0.2, 0.9, 0.7), look_at=(0.5, 0.0, 0.33),
                            noise_std_base_m=0.0, noise_std_quadratic=0.0, dropout_prob=0.0)
 
 

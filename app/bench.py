@@ -29,9 +29,6 @@ def _one_core() -> None:
     """Pin to one core, as the throughput target is stated per core."""
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    import torch  # noqa: F401  (imported by later policies; keep its threads off the other core too)
-
-    torch.set_num_threads(1)
 
 
 def bench_camera(config: TrialConfig, frames: int, seed: int) -> dict:

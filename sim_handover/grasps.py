@@ -13,7 +13,7 @@ import numpy as np
 import open3d as o3d
 
 from sim_handover.shapes import TriMesh
-from sim_handover.transforms import make_pose, rotation_about_axis, transform_points
+from sim_handover.transforms import make_pose, rotation_about_axis
 
 # Gripper volumes in the hand frame (from the pybullet_data Panda collision meshes).
 PALM_BOX = (np.array([-0.032, -0.104, -0.03]), np.array([0.032, 0.104, 0.066]))
@@ -145,8 +145,3 @@ def with_finger_swaps(grasps: np.ndarray) -> np.ndarray:
     for a symmetric gripper, but a different keypoint assignment."""
     flip = make_pose(rotation=rotation_about_axis([0, 0, 1], np.pi))
     return np.concatenate([grasps, grasps @ flip])
-
-
-def grasp_centre(T_grasp: np.ndarray, config: GraspConfig = GraspConfig()) -> np.ndarray:
-    return transform_points(T_grasp, np.array([[0, 0, config.grasp_depth_m]]))[0]
-

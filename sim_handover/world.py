@@ -32,7 +32,6 @@ from sim_handover.transforms import (
     quat_from_rotation,
     quat_wxyz_from_xyzw,
     quat_xyzw_from_wxyz,
-    rotation_angle,
     transform_points,
 )
 
@@ -253,10 +252,6 @@ class HandoverWorld:
 
     def finger_speed(self) -> float:
         return float(sum(abs(s[1]) for s in self.p.getJointStates(self.robot, FINGER_JOINTS)))
-
-    def ee_speed(self) -> float:
-        state = self.p.getLinkState(self.robot, HAND_LINK, computeLinkVelocity=True)
-        return float(np.linalg.norm(state[6]))
 
     # --- robot control --------------------------------------------------------------------
 

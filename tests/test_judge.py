@@ -223,14 +223,18 @@ SCENE_KEY = TrialKey("medicine_box", "middle", 0, 0)
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # Panda hand pointing straight down
 
 
-@pytest.fixture
-def scene():
+def _scene(key: TrialKey):
     config = TrialConfig()
-    world, _ = build_world(SCENE_KEY, config)
+    world, _ = build_world(key, config)
     try:
         yield world, config
     finally:
         world.close()
+
+
+@pytest.fixture
+def scene():
+    yield from _scene(SCENE_KEY)
 
 
 def run_until(world, judge, seconds, on_step=None):
@@ -273,12 +277,7 @@ PUSH_SCENE_KEY = TrialKey("medicine_box", "middle", 0, 2)
 
 @pytest.fixture
 def push_scene():
-    config = TrialConfig()
-    world, _ = build_world(PUSH_SCENE_KEY, config)
-    try:
-        yield world, config
-    finally:
-        world.close()
+    yield from _scene(PUSH_SCENE_KEY)
 
 
 def test_scene_object_pushed_out_of_the_hand_is_drop(push_scene):

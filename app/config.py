@@ -62,7 +62,10 @@ def override(base, table: dict, path: Path, prefix: str = ""):
             changes[key] = override(current, value, path, prefix + key + ".")
         else:
             changes[key] = _coerce(path, prefix + key, hints[key], value)
-    return dataclasses.replace(base, **changes)
+    try:
+        return dataclasses.replace(base, **changes)
+    except ValueError as e:  # a dataclass's own consistency check
+        raise SpecError(path, prefix.rstrip(".") or "<file>", str(e)) from None
 
 
 def load_config(cls, path: Path | str | None):

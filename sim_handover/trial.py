@@ -54,6 +54,11 @@ class TrialConfig:
     metrics_every: int = 4  # physics steps between hand-distance and speed samples
     min_free_grasps: int = 20  # a grip must leave at least this many grasps to the robot
 
+    def __post_init__(self):
+        steps = self.policy_dt_s * self.world.physics_hz
+        if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
+            raise ValueError(f"policy_dt_s x world.physics_hz to be a whole number of physics steps, got {steps:g}")
+
 
 @dataclasses.dataclass(frozen=True)
 class TrialKey:

@@ -65,6 +65,10 @@ class WorldConfig:
     release_hold_s: float = 0.1
     hand_retract_speed_mps: float = 0.25
 
+    def __post_init__(self):
+        if self.physics_hz < 240:
+            raise ValueError(f"physics_hz of at least 240 (contacts need it), got {self.physics_hz}")
+
 
 @dataclasses.dataclass
 class ContactState:

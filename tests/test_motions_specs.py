@@ -296,3 +296,19 @@ def test_malformed_config_names_dotted_field(tmp_path, case):
     assert path.name in msg, msg
     assert f"'{field}'" in msg, msg
     assert "expected" in msg and expectation in msg, msg
+
+
+def test_config_consistency_checks_name_the_file(tmp_path):
+    from app.config import load_config
+    from sim_handover.trial import TrialConfig
+
+    slow = tmp_path / "slow.toml"
+    slow.write_text("[world]\nphysics_hz = 100\n")
+    with pytest.raises(SpecError) as info:
+        load_config(TrialConfig, slow)
+    assert "slow.toml" in str(info.value) and "physics_hz" in str(info.value) and "240" in str(info.value)
+    odd = tmp_path / "odd.toml"
+    odd.write_text("policy_dt_s = 0.1234\n")
+    with pytest.raises(SpecError) as info:
+        load_config(TrialConfig, odd)
+    assert "odd.toml" in str(info.value) and "whole number" in str(info.value)

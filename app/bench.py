@@ -12,7 +12,7 @@ import numpy as np
 from app.version import software_version
 from sim_handover.camera import RaycastCamera, frame_to_points
 from sim_handover.expert import ExpertPlanner
-from sim_handover.motions import SETTINGS
+from sim_handover.motions import MOVING_SETTINGS, SETTINGS
 from sim_handover.objects import HOUSEHOLD_OBJECTS
 from sim_handover.trial import TrialConfig, TrialKey, TrialRunner, build_world
 
@@ -76,13 +76,82 @@ def bench_throughput(config: TrialConfig, trials: int, seed: int) -> dict:
     }
 
 
-def run_benchmarks(which: str, trials: int, frames: int, seed: int) -> dict:
+class _GroundTruthCamera:
+    """Stands in for a trial's camera: returns the noisy frame and records, for the same
+    instant, the centroid of the object's visible surface in a noise-free render and the
+    true object centre."""
+
+    def __init__(self, camera: RaycastCamera, world):
+        self.camera, self.world = camera, world
+        self.ideal = RaycastCamera(dataclasses.replace(camera.config, noise_std_base_m=0.0,
+                                                       noise_std_quadratic=0.0, dropout_prob=0.0))
+        self.truth: dict[float, tuple[np.ndarray, np.ndarray, bool]] = {}
+
+    def render(self, meshes, rng, capture_time=0.0, noise=True):
+        ideal_points, ideal_labels = frame_to_points(self.ideal.render(meshes, rng, capture_time, noise=False))
+        visible = ideal_points[ideal_labels == 1]
+        if len(visible):
+            self.truth[capture_time] = (visible.mean(axis=0), self.world.T_world_obj()[:3, 3], self.world.released)
+        return self.camera.render(meshes, rng, capture_time, noise)
+
+
+def bench_perception(config: TrialConfig, repeats: int, seed: int) -> dict:
+    """Tracking error against ground truth while the person holds the object, per setting
+    kind, for the Kalman track and for the raw centroid of each frame."""
+    from perception.pipeline import Perception
+
+    config = dataclasses.replace(config, camera_on=True)
+    errors = {kind: {"track": [], "raw": [], "track_vs_centre": []} for kind in ("static", "moving")}
+    step_ms = []
+    objects = HOUSEHOLD_OBJECTS[:repeats] if repeats < len(HOUSEHOLD_OBJECTS) else HOUSEHOLD_OBJECTS
+    for obj in objects:
+        for setting in SETTINGS:
+            kind = "moving" if setting in MOVING_SETTINGS else "static"
+            runner = TrialRunner(TrialKey(obj, setting, 0, seed), ExpertPlanner(), config)
+            truth_camera = _GroundTruthCamera(runner.camera, runner.world)
+            runner.camera = truth_camera
+            perception = Perception()
+            try:
+                while runner.step():
+                    for frame in runner.frames:
+                        points, labels = frame_to_points(frame)
+                        t0 = time.perf_counter()
+                        track = perception.step(points, labels, frame.capture_time)
+                        step_ms.append((time.perf_counter() - t0) * 1e3)
+                        truth = truth_camera.truth.get(frame.capture_time)
+                        if truth is None or truth[2] or track.status != "tracking":
+                            continue  # released, or no view: nothing to compare
+                        visible, centre, _ = truth
+                        errors[kind]["track"].append(np.linalg.norm(track.position - visible))
+                        errors[kind]["raw"].append(np.linalg.norm(track.measured_centroid - visible))
+                        errors[kind]["track_vs_centre"].append(np.linalg.norm(track.position - centre))
+                    runner.frames.clear()
+            finally:
+                runner.world.close()
+
+    def rmse(values, what):
+        v = np.asarray(values)
+        return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "p99": float(np.percentile(v, 99)),
+                "rmse": float(np.sqrt(np.mean(v**2))), "n": int(len(v)), "unit": "m", "note": what}
+
+    results = {"perception_step_ms": stats(step_ms, "ms", note="crop, clean, split, resample, Kalman update")}
+    for kind, e in errors.items():
+        results[f"tracking_error_{kind}_m"] = rmse(e["track"], "Kalman track vs centroid of the visible surface (noise-free render)")
+        results[f"raw_centroid_error_{kind}_m"] = rmse(e["raw"], "raw centroid of the noisy frame vs the same ground truth")
+        results[f"track_vs_object_centre_{kind}_m"] = rmse(e["track_vs_centre"], "Kalman track vs the object's true centre (one-view bias included)")
+    return results
+
+
+def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int = 10) -> dict:
     _one_core()
     config = TrialConfig()
     results = {}
     if which in ("sim", "all"):
         results.update(bench_camera(config, frames, seed))
         results.update(bench_throughput(config, trials, seed))
+    if which in ("perception", "all"):
+        results.update(bench_perception(config, repeats=objects, seed=seed))
     for name, r in results.items():
-        print(f"{name:24s} median {r['median']:9.3f} {r['unit']:7s} p95 {r['p95']:9.3f}  p99 {r['p99']:9.3f}  (n={r['n']})")
+        rmse = f"  rmse {r['rmse']:.4f}" if "rmse" in r else ""
+        print(f"{name:32s} median {r['median']:9.4f} {r['unit']:6s} p95 {r['p95']:9.4f}  p99 {r['p99']:9.4f}{rmse}  (n={r['n']})")
     return {"schema": BENCH_SCHEMA, "version": software_version(), "results": results}

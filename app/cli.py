@@ -97,20 +97,23 @@ def trials(
         print(f"wrote {out}")
 
 
-def bench(which: tyro.conf.Positional[Literal["sim", "all"]] = "all", out: Path | None = None, trials: int = 6, frames: int = 200,
-          seed: int = 0) -> None:
+def bench(which: tyro.conf.Positional[Literal["sim", "perception", "all"]] = "all", out: Path | None = None,
+          trials: int = 6, frames: int = 200, objects: int = 10, seed: int = 0) -> None:
     """Benchmarks; prints a table and writes the Bench JSON.
 
     Args:
-        which: sim (trial throughput and camera frame cost); pipeline and policy arrive with their issues.
+        which: sim (trial throughput, camera frame cost), perception (tracking error against
+            ground truth on the five settings, perception step time); pipeline and policy
+            arrive with their issues.
         out: write the Bench JSON here.
         trials: headless expert trials timed for throughput.
         frames: camera frames timed for frame cost.
+        objects: library objects (first N) tracked through all five settings.
         seed: seed of the benchmark trials.
     """
     from app.bench import run_benchmarks
 
-    doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed)
+    doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed, objects=objects)
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(doc, indent=1))

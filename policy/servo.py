@@ -1,0 +1,111 @@
+"""``servo``: the non-learned baseline on perception output.
+
+It never reads the simulator's truth. Each step it runs perception on the new camera
+frames, picks a grasp point on the part of the object farthest from the person's hand,
+orients the gripper to approach it from the robot's side with the fingers closing across
+the object's thinnest direction there, moves through a standoff, and closes when the cage
+test holds (enough object points between the fingers, as in the original system).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from perception.pipeline import Perception, PerceptionConfig, Track
+from sim_handover.camera import frame_to_points
+from sim_handover.expert import limit_delta
+from sim_handover.interface import Action, Observation
+from sim_handover.transforms import delta_from_pose, invert, make_pose, rotation_angle, transform_points
+
+# Cage region between the fingers in the hand frame (REFERENCE.md section 1)
+CAGE_MIN = np.array([-0.02, -0.05, 0.06])
+CAGE_MAX = np.array([0.02, 0.05, 0.11])
+
+
+@dataclasses.dataclass(frozen=True)
+class ServoConfig:
+    perception: PerceptionConfig = PerceptionConfig()
+    grasp_depth_m: float = 0.094  # hand origin to the grasp point along the approach
+    standoff_m: float = 0.10
+    free_end_fraction: float = 0.35  # grasp among the object points this far from the hand
+    approach_tilt_rad: float = 0.6  # approach from the robot's side, tilted down
+    max_translation_m: float = 0.05
+    final_approach_m: float = 0.025
+    max_rotation_rad: float = np.deg2rad(30.0)
+    align_tolerance_m: float = 0.015
+    cage_points: int = 40  # of 1024: close when this many object points are between the fingers
+    latency_s: float = 0.1  # aim ahead by the time from capture to motion
+
+
+def cage_count(object_points_world: np.ndarray, T_world_ee: np.ndarray) -> int:
+    local = transform_points(invert(T_world_ee), object_points_world)
+    return int(np.all((local > CAGE_MIN) & (local < CAGE_MAX), axis=1).sum())
+
+
+def grasp_pose(track: Track, T_world_ee: np.ndarray, config: ServoConfig, aim: np.ndarray) -> np.ndarray | None:
+    """A heuristic grasp on the free end of the tracked object, in the world frame."""
+    points = track.object_points
+    if len(points) == 0:
+        return None
+    centroid = points.mean(axis=0)
+    if len(track.hand_points):
+        away = centroid - track.hand_points.mean(axis=0)
+        away /= max(np.linalg.norm(away), 1e-9)
+        along = (points - centroid) @ away
+        free = points[along >= np.quantile(along, 1.0 - config.free_end_fraction)]
+    else:
+        free = points
+    target = free.mean(axis=0) + (aim - centroid)  # shift with the object's predicted motion
+    # approach from the robot base toward the target, tilted down
+    horizontal = np.array([target[0], target[1], 0.0])
+    horizontal /= max(np.linalg.norm(horizontal), 1e-9)
+    z = np.cos(config.approach_tilt_rad) * horizontal - np.sin(config.approach_tilt_rad) * np.array([0, 0, 1.0])
+    # fingers close across the thinnest direction of the free end, perpendicular to the approach
+    centred = free - free.mean(axis=0)
+    projector = np.eye(3) - np.outer(z, z)
+    _, _, vt = np.linalg.svd(centred @ projector, full_matrices=False)
+    y = vt[-2] if len(vt) > 2 else vt[-1]  # the smallest in-plane spread (vt[-1] ~ z itself)
+    y = projector @ y
+    y /= max(np.linalg.norm(y), 1e-9)
+    if y @ T_world_ee[:3, 1] < 0:  # the gripper is symmetric: take the nearer of y, -y
+        y = -y
+    R = np.stack([np.cross(y, z), y, z], axis=1)
+    return make_pose(target - z * config.grasp_depth_m, R)
+
+
+class ServoPolicy:
+    name = "servo"
+    needs_camera = True
+
+    def __init__(self, config: ServoConfig = ServoConfig()):
+        self.config = config
+        self.perception = Perception(config.perception)
+        self.track: Track | None = None
+
+    def reset(self, seed: int) -> None:
+        self.perception = Perception(dataclasses.replace(self.config.perception, seed=seed))
+        self.track = None
+
+    def act(self, obs: Observation) -> Action:
+        c = self.config
+        for frame in obs.frames:
+            points, labels = frame_to_points(frame)
+            self.track = self.perception.step(points, labels, frame.capture_time)
+        track = self.track
+        if track is None or track.status in ("init", "lost") or len(track.object_points) == 0:
+            return Action(np.zeros(6))
+        T_ee = obs.T_world_ee
+        if cage_count(track.object_points, T_ee) >= c.cage_points:
+            return Action(np.zeros(6), close=True)
+        aim = track.predicted_position(obs.time_s + c.latency_s)
+        grasp = grasp_pose(track, T_ee, c, aim)
+        if grasp is None:
+            return Action(np.zeros(6))
+        e = invert(grasp) @ T_ee
+        aligned = np.linalg.norm(e[:2, 3]) < c.align_tolerance_m and e[2, 3] < 0.01 and rotation_angle(e[:3, :3]) < 0.3
+        target = grasp if aligned else grasp @ make_pose((0, 0, -c.standoff_m))
+        step = c.final_approach_m if aligned else c.max_translation_m
+        delta = limit_delta(invert(T_ee) @ target, step, c.max_rotation_rad)
+        return Action(delta_from_pose(delta), close=False, T_ee_goal=invert(T_ee) @ grasp)

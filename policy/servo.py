@@ -22,6 +22,7 @@ from sim_handover.transforms import delta_from_pose, invert, make_pose, rotation
 # Cage region between the fingers in the hand frame (REFERENCE.md section 1)
 CAGE_MIN = np.array([-0.02, -0.05, 0.06])
 CAGE_MAX = np.array([0.02, 0.05, 0.11])
+PALM_FRONT_M = 0.066  # the palm's front face along the approach axis of the hand frame
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,10 +33,11 @@ class ServoConfig:
     free_end_fraction: float = 0.35  # grasp among the object points this far from the hand
     approach_tilt_rad: float = 0.6  # approach from the robot's side, tilted down
     max_translation_m: float = 0.05
-    final_approach_m: float = 0.025
+    final_approach_m: float = 0.015
+    palm_clearance_m: float = 0.015
     max_rotation_rad: float = np.deg2rad(30.0)
     align_tolerance_m: float = 0.015
-    cage_points: int = 40  # of 1024: close when this many object points are between the fingers
+    cage_points: int = 25  # of 1024: close when this many object points are between the fingers
     latency_s: float = 0.1  # aim ahead by the time from capture to motion
 
 
@@ -72,7 +74,13 @@ def grasp_pose(track: Track, T_world_ee: np.ndarray, config: ServoConfig, aim: n
     if y @ T_world_ee[:3, 1] < 0:  # the gripper is symmetric: take the nearer of y, -y
         y = -y
     R = np.stack([np.cross(y, z), y, z], axis=1)
-    return make_pose(target - z * config.grasp_depth_m, R)
+    origin = target - z * config.grasp_depth_m
+    # never so deep that the palm meets the object's nearest point (objects seen end-on)
+    nearest = float((points @ z).min())
+    overshoot = origin @ z + PALM_FRONT_M + config.palm_clearance_m - nearest
+    if overshoot > 0:
+        origin -= z * overshoot
+    return make_pose(origin, R)
 
 
 class ServoPolicy:

@@ -62,17 +62,20 @@ def bench_camera(config: TrialConfig, frames: int, seed: int) -> dict:
 
 def bench_throughput(config: TrialConfig, trials: int, seed: int) -> dict:
     config = dataclasses.replace(config, camera_on=True)
-    factors = []
+    # one untimed trial first: imports, mesh files and grasp sets load once per process
+    TrialRunner(TrialKey(HOUSEHOLD_OBJECTS[0], SETTINGS[0], trials, seed), ExpertPlanner(), config).run()
+    factors, sim_total, wall_total = [], 0.0, 0.0
     keys = itertools.islice(itertools.cycle(itertools.product(HOUSEHOLD_OBJECTS, SETTINGS)), trials)
     for i, (obj, setting) in enumerate(keys):
-        runner = TrialRunner(TrialKey(obj, setting, i, seed), ExpertPlanner(), config)
         t0 = time.perf_counter()
-        result = runner.run()
-        wall = time.perf_counter() - t0
+        result = TrialRunner(TrialKey(obj, setting, i, seed), ExpertPlanner(), config).run()
+        wall = time.perf_counter() - t0  # scene set-up included: it is part of every trial
         factors.append(result.sim_time_s / wall)
+        sim_total, wall_total = sim_total + result.sim_time_s, wall_total + wall
     return {
-        "sim_realtime_factor": stats(factors, "x", camera_fps=config.camera.fps,
-                                     note="simulated seconds per wall second, one core, camera on, expert policy"),
+        "sim_realtime_factor": stats(factors, "x", camera_fps=config.camera.fps, overall=sim_total / wall_total,
+                                     note="simulated seconds per wall second per trial, one core, camera on, "
+                                          "expert policy; 'overall' = total simulated / total wall time"),
     }
 
 

@@ -67,6 +67,8 @@ def trials(
     """
     from sim_handover.batch import BatchJob, expand_trials, format_table, run_batch, trials_document
 
+    if seed < 0 or repeats < 1 or workers < 1:
+        raise SystemExit(f"--seed must be >= 0, --repeats and --workers >= 1 (got {seed}, {repeats}, {workers})")
     if policy not in POLICY_NAMES:
         raise SystemExit(f"unknown policy {policy!r}; available now: {', '.join(POLICY_NAMES)}")
     if mode == "realtime":

@@ -51,7 +51,7 @@ class TrialConfig:
     empty_grasp_width_m: float = 0.002  # fingers closer than this hold nothing
     back_off_m: float = 0.05
     retreat_speed_mps: float = 0.3
-    metrics_every: int = 4  # physics steps between hand-distance and speed samples
+    metrics_every: int = 8  # physics steps between hand-distance and speed samples (30 Hz)
     min_free_grasps: int = 20  # a grip must leave at least this many grasps to the robot
 
     def __post_init__(self):
@@ -66,6 +66,10 @@ class TrialKey:
     setting: str
     repeat: int
     seed: int  # the batch seed; the trial's own seed is derived from it and the key
+
+    def __post_init__(self):
+        if self.seed < 0 or self.repeat < 0:
+            raise ValueError(f"seed and repeat must be >= 0, got seed={self.seed}, repeat={self.repeat}")
 
     @property
     def trial_seed(self) -> int:

@@ -127,6 +127,8 @@ class HandoverWorld:
         self.time = 0.0
         with _quiet_stdout():
             self.p = BulletClient(pb.GUI if config.gui else pb.DIRECT)
+        self._client_id = self.p._client
+        self._arm_gains = [config.arm_position_gain] * len(ARM_JOINTS)
         p = self.p
         p.setAdditionalSearchPath(pybullet_data.getDataPath())
         p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=50, deterministicOverlappingPairs=1)
@@ -345,25 +347,27 @@ class HandoverWorld:
     def step(self) -> ContactState:
         """One physics step: move the person's hand, the arm's interpolated target, then
         simulate and read contacts. Applies the release rule."""
-        p = self.p
+        cid = self._client_id
         t_next = self.time + self.dt
         if not self.released:
             # the held orientation is fixed, so per step only the two positions change
             position = self.motion.position(t_next)
-            p.changeConstraint(self.hold_constraint, jointChildPivot=position,
-                               jointChildFrameOrientation=self._held_orn_xyzw, maxForce=self.config.grip_force_n)
-            p.resetBasePositionAndOrientation(self.hand, position + self._hand_offset_world, self._hand_orn_xyzw)
+            pb.changeConstraint(self.hold_constraint, jointChildPivot=position,
+                                jointChildFrameOrientation=self._held_orn_xyzw, maxForce=self.config.grip_force_n,
+                                physicsClientId=cid)
+            pb.resetBasePositionAndOrientation(self.hand, position + self._hand_offset_world, self._hand_orn_xyzw,
+                                               physicsClientId=cid)
         else:
             retract = self.T_world_hand_at_release.copy()
             back = self.config.hand_retract_speed_mps * min(t_next - self.release_time, 1.0)
             retract[:3, 3] += retract[:3, 0] * back
             self._place_hand(retract)
         if self._arm_t1 > self._arm_t0:
-            s = np.clip((t_next - self._arm_t0) / (self._arm_t1 - self._arm_t0), 0.0, 1.0)
+            s = min(max((t_next - self._arm_t0) / (self._arm_t1 - self._arm_t0), 0.0), 1.0)
             q = self._arm_from + s * (self._arm_to - self._arm_from)
-            p.setJointMotorControlArray(self.robot, ARM_JOINTS, pb.POSITION_CONTROL, targetPositions=list(q),
-                                        forces=ARM_FORCES, positionGains=[self.config.arm_position_gain] * 7)
-        p.stepSimulation()
+            pb.setJointMotorControlArray(self.robot, ARM_JOINTS, pb.POSITION_CONTROL, targetPositions=q.tolist(),
+                                         forces=ARM_FORCES, positionGains=self._arm_gains, physicsClientId=cid)
+        pb.stepSimulation(physicsClientId=cid)
         self.time = t_next
         contacts = self.contact_state()
         self._apply_release_rule(contacts)
@@ -389,31 +393,28 @@ class HandoverWorld:
         self.T_world_hand_at_release = self.T_world_hand()
 
     def contact_state(self) -> ContactState:
-        p = self.p
-        finger_any, finger_region = [], []
-        for link in FINGER_LINKS:
-            pts = p.getContactPoints(self.robot, self.object, link, -1)
-            finger_any.append(len(pts) > 0)
-            if pts:
-                state = p.getLinkState(self.robot, link, computeForwardKinematics=True)
-                T_finger = _pose_from_pb(state[4], state[5])
-                local = transform_points(invert(T_finger), np.array([c[5] for c in pts]))
-                inside = np.all((local >= RELEASE_REGION_MIN) & (local <= RELEASE_REGION_MAX), axis=1)
-                finger_region.append(bool(inside.any()))
-            else:
-                finger_region.append(False)
-        robot_obj = p.getContactPoints(self.robot, self.object)
-        pushes = any(c[3] not in FINGER_LINKS for c in robot_obj)
+        # called every physics step: the raw module with the client id, no wrapper lookups
+        cid = self._client_id
+        robot_obj = pb.getContactPoints(self.robot, self.object, physicsClientId=cid)
+        finger_any, finger_region = [False, False], [False, False]
+        for i, link in enumerate(FINGER_LINKS):
+            on_finger = [c[5] for c in robot_obj if c[3] == link]
+            if on_finger:
+                finger_any[i] = True
+                state = pb.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=cid)
+                local = transform_points(invert(_pose_from_pb(state[4], state[5])), np.array(on_finger))
+                finger_region[i] = bool(np.all((local >= RELEASE_REGION_MIN) & (local <= RELEASE_REGION_MAX), axis=1).any())
         return ContactState(
             time=self.time,
             released=self.released,
             finger_contacts=(finger_any[0], finger_any[1]),
             finger_region_contacts=(finger_region[0], finger_region[1]),
-            robot_pushes_object=pushes,
-            robot_hand_contact=len(p.getContactPoints(self.robot, self.hand)) > 0,
-            object_table_contact=len(p.getContactPoints(self.object, self.table)) > 0,
-            object_position=np.array(p.getBasePositionAndOrientation(self.object)[0]),
-            ee_position=np.array(p.getLinkState(self.robot, HAND_LINK, computeForwardKinematics=True)[4]),
+            robot_pushes_object=any(c[3] not in FINGER_LINKS for c in robot_obj),
+            robot_hand_contact=len(pb.getContactPoints(self.robot, self.hand, physicsClientId=cid)) > 0,
+            object_table_contact=len(pb.getContactPoints(self.object, self.table, physicsClientId=cid)) > 0,
+            object_position=np.array(pb.getBasePositionAndOrientation(self.object, physicsClientId=cid)[0]),
+            ee_position=np.array(pb.getLinkState(self.robot, HAND_LINK, computeForwardKinematics=True,
+                                                 physicsClientId=cid)[4]),
         )
 
     # --- rendering ------------------------------------------------------------------------

@@ -1,0 +1,1 @@
+"""Zenoh nodes: thin shells around the pure step functions (DESIGN.md data flow)."""

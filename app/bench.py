@@ -145,16 +145,23 @@ def bench_perception(config: TrialConfig, repeats: int, seed: int) -> dict:
     return results
 
 
-def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int = 10) -> dict:
-    _one_core()
+def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int = 10,
+                   pipeline_frames: int = 1000, soak_s: float = 0.0) -> dict:
     config = TrialConfig()
     results = {}
+    if which in ("pipeline", "all"):  # two processes: before pinning this one to a core
+        from app.bench_pipeline import bench_transport_perception
+
+        results.update(bench_transport_perception(frames=pipeline_frames, fps=30.0, soak_s=soak_s))
+    _one_core()
     if which in ("sim", "all"):
         results.update(bench_camera(config, frames, seed))
         results.update(bench_throughput(config, trials, seed))
     if which in ("perception", "all"):
         results.update(bench_perception(config, repeats=objects, seed=seed))
     for name, r in results.items():
+        if not isinstance(r, dict) or "median" not in r:
+            continue
         rmse = f"  rmse {r['rmse']:.4f}" if "rmse" in r else ""
         print(f"{name:32s} median {r['median']:9.4f} {r['unit']:6s} p95 {r['p95']:9.4f}  p99 {r['p99']:9.4f}{rmse}  (n={r['n']})")
     return {"schema": BENCH_SCHEMA, "version": software_version(), "results": results}

@@ -99,23 +99,28 @@ def trials(
         print(f"wrote {out}")
 
 
-def bench(which: tyro.conf.Positional[Literal["sim", "perception", "all"]] = "all", out: Path | None = None,
-          trials: int = 6, frames: int = 200, objects: int = 10, seed: int = 0) -> None:
+def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "all"]] = "all",
+          out: Path | None = None, trials: int = 6, frames: int = 200, objects: int = 10,
+          pipeline_frames: int = 1000, soak_s: float = 0.0, seed: int = 0) -> None:
     """Benchmarks; prints a table and writes the Bench JSON.
 
     Args:
         which: sim (trial throughput, camera frame cost), perception (tracking error against
-            ground truth on the five settings, perception step time); pipeline and policy
-            arrive with their issues.
+            ground truth on the five settings, perception step time), pipeline (camera capture
+            to perception track over Zenoh on loopback, the perception node in its own
+            process; policy, safety and robot stages arrive with their issues).
         out: write the Bench JSON here.
         trials: headless expert trials timed for throughput.
         frames: camera frames timed for frame cost.
         objects: library objects (first N) tracked through all five settings.
+        pipeline_frames: clouds sent at 30 fps through the pipeline bench.
+        soak_s: stretch the pipeline bench to at least this long (300 for the 5-minute soak).
         seed: seed of the benchmark trials.
     """
     from app.bench import run_benchmarks
 
-    doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed, objects=objects)
+    doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed, objects=objects,
+                         pipeline_frames=pipeline_frames, soak_s=soak_s)
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(doc, indent=1))

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
-import queue
 import socket
 import threading
 import time
@@ -29,7 +28,7 @@ import time
 import numpy as np
 
 from app.messages import Array, CameraCloud, Codec, Decoder, Header, PerceptionTrack, topics
-from app.nodes.perception_node import NODE_NAME, run_perception_node
+from app.nodes.perception_node import run_perception_node
 from app.transport import TransportConfig, open_session
 from perception.cloud import HAND_LABEL, OBJECT_LABEL
 from perception.pipeline import PerceptionConfig

@@ -8,7 +8,6 @@ import queue
 import time
 
 import numpy as np
-import pytest
 
 from app.bench_pipeline import bench_transport_perception, free_loopback_port, synthetic_cloud
 from app.messages import Codec, Decoder, PerceptionTrack, RobotState, Array, Header, topics

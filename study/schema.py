@@ -134,7 +134,7 @@ _ANSWERS_V1_DDL = SCHEMA_V1[SCHEMA_V1.index("CREATE TABLE questionnaire_answers"
 
 
 def _migrate_0_to_1(conn: sqlite3.Connection) -> None:
-    bad = conn.execute(f"SELECT DISTINCT outcome FROM trials WHERE outcome NOT IN ({_OUTCOME_SQL})").fetchall()
+    bad = _rows(conn, f"SELECT DISTINCT outcome FROM trials WHERE outcome NOT IN ({_OUTCOME_SQL})")
     if bad:
         raise MigrationError(f"version 0 -> 1: trials hold unknown outcomes {[b[0] for b in bad]}; "
                              f"expected one of {list(OUTCOMES)}")
@@ -167,12 +167,19 @@ class MigrationError(RuntimeError):
     """The database cannot be brought to the current schema version."""
 
 
+def _rows(conn: sqlite3.Connection, sql: str) -> list[tuple]:
+    """Plain tuples whatever the connection's row factory."""
+    cur = conn.cursor()
+    cur.row_factory = None
+    return cur.execute(sql).fetchall()
+
+
 def user_version(conn: sqlite3.Connection) -> int:
-    return int(conn.execute("PRAGMA user_version").fetchone()[0])
+    return int(_rows(conn, "PRAGMA user_version")[0][0])
 
 
 def _has_tables(conn: sqlite3.Connection) -> bool:
-    return conn.execute("SELECT count(*) FROM sqlite_master WHERE type = 'table'").fetchone()[0] > 0
+    return _rows(conn, "SELECT count(*) FROM sqlite_master WHERE type = 'table'")[0][0] > 0
 
 
 def migrate(conn: sqlite3.Connection) -> int:
@@ -202,7 +209,7 @@ def migrate(conn: sqlite3.Connection) -> int:
             raise
         return SCHEMA_VERSION
     if version == 0:
-        names = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        names = {r[0] for r in _rows(conn, "SELECT name FROM sqlite_master WHERE type = 'table'")}
         if "trials" not in names:
             raise MigrationError(f"database has tables {sorted(names)} but no schema version and no "
                                  "'trials' table: not a study database")
@@ -210,12 +217,12 @@ def migrate(conn: sqlite3.Connection) -> int:
         step = MIGRATIONS[version]
         # table rebuilds need foreign keys off (SQLite's documented ALTER procedure); the pragma
         # is a no-op inside a transaction, so set it before BEGIN
-        fk = conn.execute("PRAGMA foreign_keys").fetchone()[0]
+        fk = _rows(conn, "PRAGMA foreign_keys")[0][0]
         conn.execute("PRAGMA foreign_keys = OFF")
         conn.execute("BEGIN IMMEDIATE")
         try:
             step(conn)
-            problems = conn.execute("PRAGMA foreign_key_check").fetchall()
+            problems = _rows(conn, "PRAGMA foreign_key_check")
             if problems:
                 raise MigrationError(f"version {version} -> {version + 1}: foreign key violations {problems[:5]}")
             conn.execute(f"PRAGMA user_version = {version + 1}")

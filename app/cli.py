@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import sys
@@ -31,6 +32,11 @@ def _choose(value: str, vocabulary: tuple[str, ...], what: str) -> list[str]:
     return chosen
 
 
+def _participant_id(store, code: str) -> int:
+    existing = [p["id"] for p in store.participants() if p["code"] == code]
+    return existing[0] if existing else store.add_participant(code)
+
+
 def trials(
     policy: str,
     objects: str = "all",
@@ -42,6 +48,7 @@ def trials(
     mode: Literal["lockstep", "realtime"] = "lockstep",
     workers: int = 1,
     db: Path | None = None,
+    participant: str | None = None,
     video: Path | None = None,
     out: Path | None = None,
     config: Path | None = None,
@@ -59,13 +66,14 @@ def trials(
         trial_spec: TOML file of a user motion (timed waypoints); replaces --settings.
         mode: lockstep (in-process, simulated time). realtime needs the Zenoh pipeline (issue 3).
         workers: parallel trial processes.
-        db: study database to record into (arrives with the study issue).
+        db: study database (SQLite) to record every trial into as it finishes, with its events.
+        participant: pseudonymous participant code the trials belong to (created if new).
         video: folder for one GIF clip per trial.
         out: write the Trials JSON here.
         config: TOML overriding the trial configuration ([world], [camera], [judge], ...).
         progress: show the progress bar.
     """
-    from sim_handover.batch import BatchJob, expand_trials, format_table, run_batch, trials_document
+    from sim_handover.batch import BatchJob, expand_trials, format_table, run_batch, trial_record, trials_document
 
     if seed < 0 or repeats < 1 or workers < 1:
         raise SystemExit(f"--seed must be >= 0, --repeats and --workers >= 1 (got {seed}, {repeats}, {workers})")
@@ -73,8 +81,8 @@ def trials(
         raise SystemExit(f"unknown policy {policy!r}; available now: {', '.join(POLICY_NAMES)}")
     if mode == "realtime":
         raise SystemExit("--mode realtime runs trials through the Zenoh pipeline, which is not built yet; use lockstep")
-    if db is not None:
-        raise SystemExit("--db needs the study store, which is not built yet")
+    if participant is not None and db is None:
+        raise SystemExit("--participant needs --db")
     try:
         trial_config = load_config(TrialConfig, config)
         spec = load_trial_spec(trial_spec, trial_config.motion) if trial_spec else None
@@ -86,7 +94,21 @@ def trials(
     setting_names = [spec.name] if spec else _choose(settings, SETTINGS, "setting")
     keys = expand_trials(object_names, setting_names, repeats, seed)
     jobs = [BatchJob(k, functools.partial(make_policy, policy), trial_config, spec, video) for k in keys]
-    results = run_batch(jobs, workers=workers, progress=progress)
+    with contextlib.ExitStack() as stack:
+        on_result = None
+        if db is not None:
+            from study.store import StudyStore
+
+            store = stack.enter_context(StudyStore(db))
+            participant_id = _participant_id(store, participant) if participant else None
+            session_id = store.start_session(policy, software_version(), seed=seed, mode=mode,
+                                             config=as_dict(trial_config), participant_id=participant_id)
+            stack.callback(store.end_session, session_id)
+
+            def on_result(result):
+                store.record_trial(session_id, trial_record(result), getattr(result, "events", ()))
+
+        results = run_batch(jobs, workers=workers, progress=progress, on_result=on_result)
     doc = trials_document(results, policy=policy, checkpoint=None, version=software_version(), seed=seed,
                           mode=mode, config=as_dict(trial_config))
     print(format_table(doc))

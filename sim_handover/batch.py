@@ -3,6 +3,7 @@ the paper's object x setting success table and the Trials JSON (DESIGN.md)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing as mp
 import traceback
@@ -54,18 +55,23 @@ def run_job(job: BatchJob) -> TrialResult | dict:
         return {"key": job.key, "error": traceback.format_exc()}
 
 
-def run_batch(jobs: list[BatchJob], workers: int = 1, progress: bool = True) -> list[TrialResult | dict]:
+def run_batch(jobs: list[BatchJob], workers: int = 1, progress: bool = True,
+              on_result: Callable[[TrialResult | dict], None] | None = None) -> list[TrialResult | dict]:
+    """Run the jobs; ``on_result`` sees each result as soon as it is in (the study recorder
+    stores it then, so a crash loses no finished trial)."""
     bar = tqdm(total=len(jobs), desc="trials", unit="trial", disable=not progress, dynamic_ncols=True)
     results = []
-    if workers <= 1:
-        for job in jobs:
-            results.append(run_job(job))
+    with contextlib.ExitStack() as stack:
+        if workers <= 1:
+            stream = map(run_job, jobs)
+        else:
+            pool = stack.enter_context(mp.get_context("fork").Pool(workers, maxtasksperchild=20))
+            stream = pool.imap(run_job, jobs)
+        for result in stream:
+            results.append(result)
+            if on_result is not None:
+                on_result(result)
             bar.update()
-    else:
-        with mp.get_context("fork").Pool(workers, maxtasksperchild=20) as pool:
-            for result in pool.imap(run_job, jobs):
-                results.append(result)
-                bar.update()
     bar.close()
     return results
 
@@ -100,9 +106,14 @@ def error_trial(key: TrialKey, message: str) -> dict:
             "min_hand_distance_m": None, "max_ee_speed_mps": None, "protective_stops": 0, "error": message}
 
 
+def trial_record(result: TrialResult | dict) -> dict:
+    """The Trials JSON record of a result (an error result has no events)."""
+    return result.to_json() if isinstance(result, TrialResult) else error_trial(result["key"], result["error"])
+
+
 def trials_document(results: list[TrialResult | dict], policy: str, checkpoint: str | None, version: str,
                     seed: int, mode: str, config: dict) -> dict:
-    trials = [r.to_json() if isinstance(r, TrialResult) else error_trial(r["key"], r["error"]) for r in results]
+    trials = [trial_record(r) for r in results]
     return {"schema": TRIALS_SCHEMA, "policy": policy, "checkpoint": checkpoint, "version": version, "seed": seed,
             "mode": mode, "config": config, "trials": trials, "summary": summarize(trials)}
 

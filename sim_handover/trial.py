@@ -138,6 +138,8 @@ class TrialResult:
     protective_stops: int
     sim_time_s: float
     grip: str
+    # timeline for study fluency metrics: {"t_s", "kind", "detail"}; not part of the Trials JSON
+    events: list[dict] = dataclasses.field(default_factory=list)
 
     def to_json(self) -> dict:
         return {
@@ -195,6 +197,10 @@ class TrialRunner:
         self.max_ee_speed = 0.0
         self._last_ee = w.T_world_ee()[:3, 3]
         self._last_ee_time = 0.0
+        # the robot starts at once (HandoverSim's simultaneous protocol); the person moves on script
+        self.events: list[dict] = [{"t_s": 0.0, "kind": "trial_start"}, {"t_s": 0.0, "kind": "robot_motion_start"}]
+        if w.motion.moving:
+            self.events.append({"t_s": float(w.motion.times[0]), "kind": "human_motion_start"})
 
     def _reachable(self, T_world_ee: np.ndarray) -> bool:
         _, position_error, rotation_error = self.world.solve_ik(T_world_ee)
@@ -210,6 +216,9 @@ class TrialRunner:
             gripper_closed=self.phase in ("closing", "retreat"), frames=frames,
             privileged=PrivilegedState(w.T_world_obj(), velocity, self.grasps_obj, self._reachable),
         )
+
+    def _event(self, kind: str, **detail) -> None:
+        self.events.append({"t_s": float(self.world.time), "kind": kind, **({"detail": detail} if detail else {})})
 
     def _set_phase(self, phase: str) -> None:
         self.phase, self.phase_started = phase, self.world.time
@@ -231,6 +240,7 @@ class TrialRunner:
             w.set_gripper(closed=False)
             w.command_ee_pose(T_ee @ make_pose((0, 0, -c.back_off_m)), c.policy_dt_s * 2)
             self._set_phase("reopening")
+            self._event("grasp_open", attempt=self.attempts)
             return
         if self.phase == "reopening":
             if in_phase >= 2 * c.policy_dt_s - 1e-9:
@@ -243,6 +253,7 @@ class TrialRunner:
                 w.set_gripper(closed=True)
                 self.attempts += 1
                 self._set_phase("closing")
+                self._event("grasp_close", attempt=self.attempts)
             if np.any(action.delta):
                 delta = pose_from_delta(action.delta)
                 if self.phase == "closing":  # follow the object gently while the fingers close
@@ -285,6 +296,20 @@ class TrialRunner:
         self.step_index += 1
         return not self.judge.done
 
+    def timeline(self) -> list[dict]:
+        """The trial's events in time order, closed by the outcome."""
+        w, j = self.world, self.judge
+        events = list(self.events)
+        if w.motion.moving and w.motion.times[-1] <= w.time:
+            events.append({"t_s": float(w.motion.times[-1]), "kind": "human_motion_stop"})
+        if w.release_time is not None:
+            events.append({"t_s": float(w.release_time), "kind": "release"})
+        end = j.success_time if j.outcome == "success" else j.failure_times.get(j.outcome, w.time)
+        events.append({"t_s": float(end), "kind": "success" if j.outcome == "success" else "failure",
+                       "detail": {"outcome": j.outcome}})
+        events += [{"t_s": float(w.time), "kind": "robot_motion_stop"}, {"t_s": float(w.time), "kind": "trial_end"}]
+        return sorted(events, key=lambda e: e["t_s"])
+
     def result(self) -> TrialResult:
         j = self.judge
         return TrialResult(
@@ -294,6 +319,7 @@ class TrialRunner:
             min_hand_distance_m=float(max(self.min_hand_distance, 0.0)) if np.isfinite(self.min_hand_distance) else 1.0,
             max_ee_speed_mps=self.max_ee_speed, protective_stops=0, sim_time_s=self.world.time,
             grip=f"axis{self.world.grip.held_axis}{'+' if self.world.grip.held_sign > 0 else '-'}",
+            events=self.timeline(),
         )
 
     def run(self, before_step: Callable[[HandoverWorld], None] | None = None) -> TrialResult:

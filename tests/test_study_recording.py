@@ -1,0 +1,41 @@
+"""``handover trials --db``: every trial lands in the study store, matching the Trials JSON."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from study.store import StudyStore
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_trials_cli_records_into_the_study_store(tmp_path):
+    db, out = tmp_path / "study.db", tmp_path / "trials.json"
+    cmd = [sys.executable, "-m", "app.cli", "trials", "--policy", "expert", "--objects", "pen,remote",
+           "--settings", "middle,left_to_right", "--db", str(db), "--participant", "P07", "--out", str(out),
+           "--no-progress"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(out.read_text())
+    with StudyStore(db) as store:
+        (session,) = store.sessions()
+        assert session["policy"] == "expert" and session["seed"] == 0 and session["ended_at"] is not None
+        assert session["software_version"] == doc["version"]
+        trials = store.trials()
+        assert len(trials) == len(doc["trials"]) == 4
+        by_key = {(t["object"], t["setting"], t["repeat"]): t for t in trials}
+        for expected in doc["trials"]:
+            stored = by_key[(expected["object"], expected["setting"], expected["repeat"])]
+            for field in ("seed", "outcome", "failures", "time_to_handover_s", "grasp_attempts", "protective_stops"):
+                assert stored[field] == expected[field], field
+            events = store.events(stored["id"])
+            kinds = [e["kind"] for e in events]
+            assert kinds[0] == "trial_start" and kinds[-1] == "trial_end"
+            assert ("success" in kinds) == (expected["outcome"] == "success")
+            assert kinds.count("grasp_close") == expected["grasp_attempts"]
+            assert ("human_motion_start" in kinds) == (expected["setting"] == "left_to_right")
+        assert store.participants()[0]["code"] == "P07"
+        assert {t["participant_id"] for t in trials} == {store.participants()[0]["id"]}

@@ -32,6 +32,12 @@ def _choose(value: str, vocabulary: tuple[str, ...], what: str) -> list[str]:
     return chosen
 
 
+def _record_trial(store, session_id: int, result) -> None:
+    from sim_handover.batch import trial_record
+
+    store.record_trial(session_id, trial_record(result), getattr(result, "events", ()))
+
+
 def _participant_id(store, code: str) -> int:
     existing = [p["id"] for p in store.participants() if p["code"] == code]
     return existing[0] if existing else store.add_participant(code)
@@ -73,7 +79,7 @@ def trials(
         config: TOML overriding the trial configuration ([world], [camera], [judge], ...).
         progress: show the progress bar.
     """
-    from sim_handover.batch import BatchJob, expand_trials, format_table, run_batch, trial_record, trials_document
+    from sim_handover.batch import BatchJob, expand_trials, format_table, run_batch, trials_document
 
     if seed < 0 or repeats < 1 or workers < 1:
         raise SystemExit(f"--seed must be >= 0, --repeats and --workers >= 1 (got {seed}, {repeats}, {workers})")
@@ -95,7 +101,7 @@ def trials(
     keys = expand_trials(object_names, setting_names, repeats, seed)
     jobs = [BatchJob(k, functools.partial(make_policy, policy), trial_config, spec, video) for k in keys]
     with contextlib.ExitStack() as stack:
-        on_result = None
+        record = None
         if db is not None:
             from study.store import StudyStore
 
@@ -104,11 +110,8 @@ def trials(
             session_id = store.start_session(policy, software_version(), seed=seed, mode=mode,
                                              config=as_dict(trial_config), participant_id=participant_id)
             stack.callback(store.end_session, session_id)
-
-            def on_result(result):
-                store.record_trial(session_id, trial_record(result), getattr(result, "events", ()))
-
-        results = run_batch(jobs, workers=workers, progress=progress, on_result=on_result)
+            record = functools.partial(_record_trial, store, session_id)
+        results = run_batch(jobs, workers=workers, progress=progress, on_result=record)
     doc = trials_document(results, policy=policy, checkpoint=None, version=software_version(), seed=seed,
                           mode=mode, config=as_dict(trial_config))
     print(format_table(doc))

@@ -170,9 +170,36 @@ def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed:
                       config=load_config(TrialConfig, config))
 
 
+def node(name: tyro.conf.Positional[Literal["perception"]], listen: tuple[str, ...] = ("tcp/127.0.0.1:0",),
+         connect: tuple[str, ...] = (), router: bool = False, namespace: str = "default",
+         duration_s: float | None = None) -> None:
+    """Run one node alone (e.g. on another machine), until Ctrl-C.
+
+    Args:
+        name: the node: perception (the other nodes arrive with the pipeline issue).
+        listen: Zenoh endpoints to listen on (loopback by default; name another address to serve a network).
+        connect: Zenoh endpoints of peers or a router to connect to.
+        router: run as a client of the router given in --connect instead of as a peer.
+        namespace: key space handover/<namespace>/...
+        duration_s: stop after this long (default: run until Ctrl-C).
+    """
+    from app.nodes.perception_node import run_perception_node
+    from app.transport import TransportConfig
+
+    try:
+        transport = TransportConfig(mode="client" if router else "peer", listen=() if router else listen,
+                                    connect=connect, namespace=namespace)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    print(f"node {name}: namespace {namespace!r}, listen {list(transport.listen)}, connect {list(transport.connect)}",
+          flush=True)
+    stats = run_perception_node(transport, duration_s=duration_s)
+    print(f"node {name}: published {stats.get('published', 0)} tracks, dropped {stats.get('decoder', {})}", flush=True)
+
+
 def main() -> None:
     tyro.extras.subcommand_cli_from_dict(
-        {"trials": trials, "bench": bench, "run": run},
+        {"trials": trials, "bench": bench, "run": run, "node": node},
         description="Human-to-robot handover: simulation, evaluation and live sessions.",
     )
 

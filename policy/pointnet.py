@@ -205,11 +205,19 @@ class TrunkConfig:
 
     @classmethod
     def cpu_small(cls, norm: str = "batch") -> "TrunkConfig":
-        """Same widths and radii, fewer neighbours per group (nsample 32 / 64)."""
+        """Same widths and radii, fewer neighbours per group: nsample 32 / 32.
+
+        SA2 groups the 32 SA1 centres, so no ball can hold more than 32 distinct points: the
+        paper's nsample 128 there is >= 96 padded repeats of the first neighbour. With
+        nsample 32 the SA2 neighbourhoods are identical and, since max-pooling ignores
+        repeats, the trunk output is identical in ``eval()`` mode (BatchNorm batch statistics
+        in ``train()`` mode weight the repeats differently, so training is not bit-identical).
+        SA1 (1024 points, nsample 64 -> 32) does drop neighbours in dense regions.
+        """
         d = cls()
         return cls(
             sa1=dataclasses.replace(d.sa1, nsample=32),
-            sa2=dataclasses.replace(d.sa2, nsample=64),
+            sa2=dataclasses.replace(d.sa2, nsample=32),
             sa3=d.sa3,
             fc=d.fc,
             norm=norm,

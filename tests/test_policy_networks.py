@@ -1,0 +1,218 @@
+"""policy.pointnet and policy.networks: sampling ops, shapes, bounds, twins, a tiny overfit."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from policy import losses
+from policy.networks import ActionBounds, Actor, Critic
+from policy.pointnet import (
+    PointNet2Trunk,
+    TrunkConfig,
+    ball_query,
+    farthest_point_sample,
+    gather_points,
+)
+
+B, N = 2, 1024
+
+
+def _cloud(batch=B, n=N, seed=0, channels=1):
+    g = torch.Generator().manual_seed(seed)
+    pts = (torch.rand(batch, n, 3, generator=g) - 0.5) * 0.1 + torch.tensor([0.0, 0.0, 0.1])
+    feats = torch.zeros(batch, n, channels)
+    return pts, feats
+
+
+# ----------------------------------------------------------------------------- sampling ops
+
+
+def test_fps_on_a_line_picks_far_apart_points_in_order():
+    x = torch.arange(17, dtype=torch.float32)
+    xyz = torch.stack([x, torch.zeros_like(x), torch.zeros_like(x)], -1).unsqueeze(0).repeat(2, 1, 1)
+    xyz[1] = xyz[1].flip(0)  # second cloud: same points, reversed index order
+    idx = farthest_point_sample(xyz, 5)
+    assert idx.shape == (2, 5)
+    assert idx[0].tolist() == [0, 16, 8, 4, 12]
+    picked = gather_points(xyz, idx)[..., 0]
+    assert sorted(picked[1].tolist()) == [0.0, 4.0, 8.0, 12.0, 16.0]
+    for b in range(2):
+        assert len(set(idx[b].tolist())) == 5
+
+
+def test_fps_distinct_on_random_cloud():
+    pts, _ = _cloud()
+    idx = farthest_point_sample(pts, 32)
+    for b in range(B):
+        assert len(set(idx[b].tolist())) == 32
+    with pytest.raises(ValueError):
+        farthest_point_sample(pts[:, :10], 11)
+
+
+def test_ball_query_neighbours_within_radius_padded_with_first():
+    g = torch.Generator().manual_seed(1)
+    xyz = torch.rand(2, 300, 3, generator=g) * 0.1
+    centres = gather_points(xyz, farthest_point_sample(xyz, 8))
+    radius, nsample = 0.03, 16
+    idx = ball_query(radius, nsample, xyz, centres)
+    assert idx.shape == (2, 8, nsample) and idx.dtype == torch.long
+    xyz_np, c_np, idx_np = xyz.numpy(), centres.numpy(), idx.numpy()
+    for b in range(2):
+        for s in range(8):
+            d2 = ((xyz_np[b] - c_np[b, s]) ** 2).sum(-1)
+            inside = np.flatnonzero(d2 < radius**2)  # index order, as PointNet++
+            expect = list(inside[:nsample]) + [inside[0]] * max(0, nsample - len(inside))
+            assert idx_np[b, s].tolist() == expect
+            assert (d2[idx_np[b, s]] < radius**2).all()
+
+
+def test_ball_query_sparse_pads_by_repeating_first():
+    xyz = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0], [0.01, 0, 0], [2.0, 0, 0]]])
+    idx = ball_query(0.05, 5, xyz, xyz[:, [0, 1]])
+    assert idx[0, 0].tolist() == [0, 2, 0, 0, 0]
+    assert idx[0, 1].tolist() == [1, 1, 1, 1, 1]
+
+
+# ----------------------------------------------------------------------------- shapes
+
+
+def test_config_defaults_are_the_paper_sizes():
+    c = TrunkConfig()
+    assert (c.sa1.npoint, c.sa1.radius, c.sa1.nsample, c.sa1.mlp) == (32, 0.02, 64, (64, 64, 128))
+    assert (c.sa2.npoint, c.sa2.radius, c.sa2.nsample, c.sa2.mlp) == (32, 0.04, 128, (128, 128, 256))
+    assert c.sa3.npoint is None and c.sa3.mlp == (256, 256, 512)
+    assert c.fc == (1024, 512) and c.out_dim == 512
+    s = TrunkConfig.cpu_small()
+    assert (s.sa1.nsample, s.sa2.nsample) == (32, 32) and s.fc == c.fc
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.norm = "layer"  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("norm", ["batch", "layer", "none"])
+def test_trunk_output_shape(norm):
+    torch.manual_seed(0)
+    trunk = PointNet2Trunk(1, dataclasses.replace(TrunkConfig(), norm=norm))
+    pts, feats = _cloud()
+    out = trunk(pts, feats)
+    assert out.shape == (B, 512) and torch.isfinite(out).all()
+    with pytest.raises(ValueError):
+        trunk(pts, feats[..., :0])
+
+
+def test_sa2_nsample_beyond_its_32_inputs_is_padding_only():
+    # SA2 sees only SA1's 32 centres: nsample 128 (paper) and 32 give the same eval output.
+    torch.manual_seed(0)
+    paper = PointNet2Trunk(1, TrunkConfig()).eval()
+    capped = PointNet2Trunk(1, dataclasses.replace(TrunkConfig(), sa2=dataclasses.replace(TrunkConfig().sa2, nsample=32)))
+    capped.load_state_dict(paper.state_dict())
+    capped.eval()
+    pts, feats = _cloud()
+    with torch.no_grad():
+        torch.testing.assert_close(paper(pts, feats), capped(pts, feats))
+
+
+def test_actor_and_critic_shapes_paper_config():
+    torch.manual_seed(0)
+    actor, critic = Actor(), Critic()
+    pts, feats = _cloud()
+    remaining = torch.tensor([20.0, 3.0])
+    action, goal = actor(pts, feats, remaining)
+    assert action.shape == (B, 6) and goal.shape == (B, 7)
+    out = critic(pts, feats, action, remaining)
+    assert out.q1.shape == (B, 1) and out.q2.shape == (B, 1)
+    assert out.goal1.shape == (B, 7) and out.goal2.shape == (B, 7)
+    assert critic.q1(pts, feats, action, remaining).shape == (B, 1)
+    assert critic.twin1.trunk.in_channels == 1 + 6
+
+
+def test_actor_action_within_bounds_and_unit_goal_quaternion():
+    torch.manual_seed(0)
+    actor = Actor(trunk=TrunkConfig.cpu_small()).eval()
+    scale = ActionBounds().scale()
+    assert scale.tolist() == pytest.approx([0.06] * 3 + [math.radians(30)] * 3)
+    with torch.no_grad():
+        for seed, spread in [(0, 0.1), (1, 10.0), (2, 1000.0)]:  # big inputs saturate tanh
+            g = torch.Generator().manual_seed(seed)
+            pts = torch.randn(3, 256, 3, generator=g) * spread
+            feats = torch.randn(3, 256, 1, generator=g) * spread
+            action, goal = actor(pts, feats, torch.randn(3, generator=g) * spread)
+            assert (action.abs() <= scale + 1e-6).all()
+            torch.testing.assert_close(goal[:, :4].norm(dim=-1), torch.ones(3))
+
+
+def test_critic_twins_differ_and_have_independent_trunks():
+    torch.manual_seed(0)
+    critic = Critic(trunk=TrunkConfig.cpu_small()).eval()
+    ids1 = {id(p) for p in critic.twin1.parameters()}
+    ids2 = {id(p) for p in critic.twin2.parameters()}
+    assert not ids1 & ids2
+    pts, feats = _cloud(batch=3, n=256)
+    with torch.no_grad():
+        out = critic(pts, feats, torch.zeros(3, 6), torch.ones(3))
+    assert not torch.allclose(out.q1, out.q2)
+    assert not torch.allclose(out.goal1, out.goal2)
+
+
+def test_critic_depends_on_action():
+    torch.manual_seed(0)
+    critic = Critic(trunk=TrunkConfig.cpu_small()).eval()
+    pts, feats = _cloud(batch=2, n=256)
+    with torch.no_grad():
+        q_a = critic.q1(pts, feats, torch.zeros(2, 6), torch.ones(2))
+        q_b = critic.q1(pts, feats, ActionBounds().scale().expand(2, 6), torch.ones(2))
+    assert not torch.allclose(q_a, q_b)
+
+
+def test_same_seed_gives_identical_output():
+    pts, feats = _cloud(batch=2, n=512)
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        actor = Actor(trunk=TrunkConfig.cpu_small()).eval()
+        with torch.no_grad():
+            outs.append(actor(pts, feats, torch.ones(2)))
+    torch.testing.assert_close(outs[0][0], outs[1][0], rtol=0, atol=0)
+    torch.testing.assert_close(outs[0][1], outs[1][1], rtol=0, atol=0)
+
+
+def test_gradients_reach_trunk_through_critic_action():
+    torch.manual_seed(0)
+    actor, critic = Actor(trunk=TrunkConfig.cpu_small()), Critic(trunk=TrunkConfig.cpu_small())
+    pts, feats = _cloud(batch=4, n=256)
+    action, goal = actor(pts, feats, torch.ones(4))
+    q = critic.q1(pts, feats, action, torch.ones(4))
+    loss = losses.actor_loss(action, q_of_pred=q, action_expert=torch.zeros(4, 6), goal_pred=goal,
+                             goal_target=torch.tensor([[1.0, 0, 0, 0, 0, 0, 0.1]] * 4))
+    loss.backward()
+    g = actor.trunk.sa1.mlp[0].weight.grad
+    assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+# ----------------------------------------------------------------------------- overfit
+
+
+def test_actor_bc_overfits_fixed_batch():
+    torch.manual_seed(0)
+    actor = Actor(trunk=TrunkConfig.cpu_small())
+    pts, feats = _cloud(batch=8, n=1024, seed=3)
+    remaining = torch.arange(8, dtype=torch.float32)
+    g = torch.Generator().manual_seed(4)
+    a_star = (torch.rand(8, 6, generator=g) * 2 - 1) * ActionBounds().scale() * 0.8
+    goal_star = losses.pose_from_action(a_star * 2.0)
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    history, bc_history = [], []
+    for _ in range(30):
+        action, goal = actor(pts, feats, remaining)
+        loss = losses.actor_loss(action, action_expert=a_star, goal_pred=goal, goal_target=goal_star)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(loss.item())
+        bc_history.append(losses.bc_loss(action.detach(), a_star).item())
+    assert history[-1] < 0.5 * history[0], history
+    assert bc_history[-1] < 0.5 * bc_history[0], bc_history

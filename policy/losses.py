@@ -13,7 +13,7 @@ All functions are batched over any leading dims and work in the input's dtype/de
 
 from __future__ import annotations
 
-from typing import Optional, Union
+from typing import Optional
 
 import torch
 from torch import Tensor

@@ -117,6 +117,24 @@ def euler_xyz_from_rotation(R) -> np.ndarray:
     return np.array([rx, ry, rz])
 
 
+def rotvec_from_rotation(R) -> np.ndarray:
+    """Axis-angle vector (the rotation's log map) of a rotation matrix."""
+    R = np.asarray(R, dtype=float)
+    angle = rotation_angle(R)
+    axis_sin = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(angle) axis
+    if angle < 1e-6:
+        return axis_sin / 2.0
+    if np.pi - angle > 1e-4:
+        return axis_sin * (angle / (2.0 * np.sin(angle)))
+    # near pi: the axis from the diagonal of R = 2 a a^T - I, sign from the largest component
+    axis = np.sqrt(np.clip((np.diag(R) + 1.0) / 2.0, 0.0, None))
+    k = int(np.argmax(axis))
+    for j in range(3):
+        if j != k:
+            axis[j] = np.copysign(axis[j], R[k, j] + R[j, k])
+    return axis / np.linalg.norm(axis) * angle
+
+
 def pose_from_delta(delta) -> np.ndarray:
     """``[dx, dy, dz, rx, ry, rz]`` (Euler xyz) -> 4x4, applied as ``T_new = T_cur @ delta``."""
     delta = np.asarray(delta, dtype=float)

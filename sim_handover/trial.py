@@ -203,7 +203,8 @@ class TrialRunner:
             self.events.append({"t_s": float(w.motion.times[0]), "kind": "human_motion_start"})
 
     def _reachable(self, T_world_ee: np.ndarray) -> bool:
-        _, position_error, rotation_error = self.world.solve_ik(T_world_ee)
+        # from here, as the arm would move: no retries from far-away postures
+        _, position_error, rotation_error = self.world.solve_ik(T_world_ee, other_seeds=False)
         return position_error < 0.003 and rotation_error < 0.05  # tighter than the close tolerance
 
     def observation(self) -> Observation:

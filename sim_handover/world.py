@@ -17,7 +17,6 @@ import sys
 
 import numpy as np
 import pybullet as pb
-from scipy.spatial.transform import Rotation
 import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
@@ -32,6 +31,7 @@ from sim_handover.transforms import (
     quat_from_rotation,
     quat_wxyz_from_xyzw,
     quat_xyzw_from_wxyz,
+    rotvec_from_rotation,
     transform_points,
 )
 
@@ -269,14 +269,15 @@ class HandoverWorld:
         self._arm_from = np.asarray(q, dtype=float).copy()
         self._arm_to = self._arm_from.copy()
 
-    def solve_ik(self, T_world_ee: np.ndarray, iterations: int = 8) -> tuple[np.ndarray, float, float]:
+    def solve_ik(self, T_world_ee: np.ndarray, iterations: int = 8, other_seeds: bool = True) -> tuple[np.ndarray, float, float]:
         """Joint positions reaching the hand pose, with the residual position (m) and
         orientation (rad) errors measured by forward kinematics.
 
         PyBullet's solver (seeded from the current state, pulled toward the home posture)
         gives a first guess; damped least-squares steps on the full 6-D error then refine
         it, as PyBullet alone often stops millimetres short or sticks at a joint limit. If
-        that still misses, the refinement is retried from the current and home postures.
+        that still misses (and ``other_seeds``), the refinement is retried from the current
+        and home postures.
         The simulation state is restored afterwards.
         """
         p = self.p
@@ -291,7 +292,8 @@ class HandoverWorld:
             self.robot, HAND_LINK, pos, orn, lowerLimits=lower, upperLimits=upper, jointRanges=ranges,
             restPoses=rest, maxNumIterations=60, residualThreshold=1e-4)[:7]), Q_MIN, Q_MAX)
         best = None
-        for seed in (guess, q_now, np.asarray(self.config.home_joints)):
+        seeds = (guess, q_now, np.asarray(self.config.home_joints)) if other_seeds else (guess,)
+        for seed in seeds:
             solution = self._refine_ik(T_world_ee, seed, iterations)
             if best is None or solution[1] + 0.1 * solution[2] < best[1] + 0.1 * best[2]:
                 best = solution
@@ -310,7 +312,7 @@ class HandoverWorld:
                 p.resetJointState(self.robot, j, float(qj))
             reached = self.T_world_ee()
             error = np.concatenate([T_world_ee[:3, 3] - reached[:3, 3],
-                                    Rotation.from_matrix(T_world_ee[:3, :3] @ reached[:3, :3].T).as_rotvec()])
+                                    rotvec_from_rotation(T_world_ee[:3, :3] @ reached[:3, :3].T)])
             position_error, rotation_error = float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:]))
             if (position_error < 2e-4 and rotation_error < 2e-3) or it == iterations:
                 break

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from sim_handover.transforms import (
@@ -208,3 +208,18 @@ def test_rotation_angle_of_axis_rotation(axis, a):
     if np.linalg.norm(axis) < 1e-3:
         axis = np.array([0.0, 0.0, 1.0])
     assert np.isclose(rotation_angle(rotation_about_axis(axis, a)), abs(a), atol=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1, 1), min_size=3, max_size=3), st.floats(0.0, np.pi))
+def test_rotvec_from_rotation_inverts_rodrigues(axis, angle):
+    from sim_handover.transforms import rotvec_from_rotation
+
+    axis = np.asarray(axis)
+    assume(np.linalg.norm(axis) > 1e-3)
+    axis = axis / np.linalg.norm(axis)
+    rotvec = rotvec_from_rotation(rotation_about_axis(axis, angle))
+    # at exactly pi, +axis and -axis are the same rotation
+    np.testing.assert_allclose(rotation_about_axis(rotvec, np.linalg.norm(rotvec)) if np.linalg.norm(rotvec) > 0 else np.eye(3),
+                               rotation_about_axis(axis, angle), atol=1e-6)
+    assert abs(np.linalg.norm(rotvec) - angle) < 1e-6

@@ -197,9 +197,36 @@ def node(name: tyro.conf.Positional[Literal["perception"]], listen: tuple[str, .
     print(f"node {name}: published {stats.get('published', 0)} tracks, dropped {stats.get('decoder', {})}", flush=True)
 
 
+def export(db: Path, out: Path, questionnaire: Path | None = None) -> None:
+    """Export a study database: tidy CSV and Parquet tables, summary JSON, figures, HTML report.
+
+    Args:
+        db: study database (SQLite); an older schema version is migrated first.
+        out: folder to write into (created if missing).
+        questionnaire: TOML file of the questionnaire statements and scale (default: the shipped set).
+    """
+    from study.export import export_study
+    from study.questionnaire import QuestionnaireError
+    from study.schema import MigrationError
+
+    if not db.is_file():
+        raise SystemExit(f"error: {db}: no such study database (record one with `handover trials --db {db}`)")
+    try:
+        result = export_study(db, out, questionnaire)
+    except (QuestionnaireError, MigrationError) as e:
+        raise SystemExit(f"error: {e}") from None
+    s = result["summary"]
+    for f in result["files"]:
+        print(f"wrote {f}")
+    mean_t = s["mean_time_to_handover_s"]
+    print(f"{s['n']} trials, success {s['success_rate']:.1%}, mean time to handover "
+          + (f"{mean_t:.2f} s" if mean_t is not None else "n/a")
+          + f", {s['questionnaire']['n_answers']} questionnaire answers; report: {Path(out) / 'report.html'}")
+
+
 def main() -> None:
     tyro.extras.subcommand_cli_from_dict(
-        {"trials": trials, "bench": bench, "run": run, "node": node},
+        {"trials": trials, "bench": bench, "run": run, "node": node, "export": export},
         description="Human-to-robot handover: simulation, evaluation and live sessions.",
     )
 

@@ -37,7 +37,10 @@ class ServoConfig:
     palm_clearance_m: float = 0.015
     max_rotation_rad: float = np.deg2rad(30.0)
     align_tolerance_m: float = 0.015
+    final_line_slack: float = 2.5  # leave the approach line only past this many tolerances
     cage_points: int = 25  # of 1024: close when this many object points are between the fingers
+    cage_points_at_grasp: int = 6  # ... or this many once the hand is at the grasp pose
+    at_grasp_m: float = 0.012
     latency_s: float = 0.1  # aim ahead by the time from capture to motion
 
 
@@ -91,10 +94,12 @@ class ServoPolicy:
         self.config = config
         self.perception = Perception(config.perception)
         self.track: Track | None = None
+        self._on_final_line = False
 
     def reset(self, seed: int) -> None:
         self.perception = Perception(dataclasses.replace(self.config.perception, seed=seed))
         self.track = None
+        self._on_final_line = False
 
     def act(self, obs: Observation) -> Action:
         c = self.config
@@ -105,14 +110,22 @@ class ServoPolicy:
         if track is None or track.status in ("init", "lost") or len(track.object_points) == 0:
             return Action(np.zeros(6))
         T_ee = obs.T_world_ee
-        if cage_count(track.object_points, T_ee) >= c.cage_points:
+        caged = cage_count(track.object_points, T_ee)
+        if caged >= c.cage_points:
             return Action(np.zeros(6), close=True)
         aim = track.predicted_position(obs.time_s + c.latency_s)
         grasp = grasp_pose(track, T_ee, c, aim)
         if grasp is None:
             return Action(np.zeros(6))
         e = invert(grasp) @ T_ee
-        aligned = np.linalg.norm(e[:2, 3]) < c.align_tolerance_m and e[2, 3] < 0.01 and rotation_angle(e[:3, :3]) < 0.3
+        if np.linalg.norm(e[:3, 3]) < c.at_grasp_m and caged >= c.cage_points_at_grasp:
+            # at the grasp: a large object spreads its 1024 points thin, so fewer suffice
+            return Action(np.zeros(6), close=True)
+        # hysteresis: once on the approach line, noise in the grasp estimate does not send it back
+        slack = c.final_line_slack if self._on_final_line else 1.0
+        aligned = (np.linalg.norm(e[:2, 3]) < c.align_tolerance_m * slack and e[2, 3] < 0.01
+                   and rotation_angle(e[:3, :3]) < 0.3 * slack)
+        self._on_final_line = aligned
         target = grasp if aligned else grasp @ make_pose((0, 0, -c.standoff_m))
         step = c.final_approach_m if aligned else c.max_translation_m
         delta = limit_delta(invert(T_ee) @ target, step, c.max_rotation_rad)

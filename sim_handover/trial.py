@@ -193,6 +193,7 @@ class TrialRunner:
         self.attempts = 0
         self.frames = []
         self.next_frame_time = 0.0
+        self.first_contact_time: float | None = None  # robot first touches the object
         self.min_hand_distance = np.inf
         self.max_ee_speed = 0.0
         self._last_ee = w.T_world_ee()[:3, 3]
@@ -274,6 +275,8 @@ class TrialRunner:
         for k in range(self.substeps):
             contacts = w.step()
             self.judge.update(contacts)
+            if self.first_contact_time is None and (any(contacts.finger_contacts) or contacts.robot_pushes_object):
+                self.first_contact_time = w.time
             if self.camera is not None and w.time >= self.next_frame_time - 1e-9:
                 self.frames.append(self.camera.render(w.scene_meshes(), self.camera_rng, capture_time=w.time))
                 self.next_frame_time += 1.0 / c.camera.fps
@@ -303,6 +306,8 @@ class TrialRunner:
         events = list(self.events)
         if w.motion.moving and w.motion.times[-1] <= w.time:
             events.append({"t_s": float(w.motion.times[-1]), "kind": "human_motion_stop"})
+        if self.first_contact_time is not None:
+            events.append({"t_s": float(self.first_contact_time), "kind": "first_contact"})
         if w.release_time is not None:
             events.append({"t_s": float(w.release_time), "kind": "release"})
         end = j.success_time if j.outcome == "success" else j.failure_times.get(j.outcome, w.time)

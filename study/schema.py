@@ -35,7 +35,7 @@ EVENT_KINDS = (
     "trial_start", "trial_end",
     "robot_motion_start", "robot_motion_stop",
     "human_motion_start", "human_motion_stop",
-    "grasp_close", "grasp_open", "release",
+    "first_contact", "grasp_close", "grasp_open", "release",
     "success", "failure",
     "protective_stop", "estop", "note",
 )

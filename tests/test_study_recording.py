@@ -37,5 +37,29 @@ def test_trials_cli_records_into_the_study_store(tmp_path):
             assert ("success" in kinds) == (expected["outcome"] == "success")
             assert kinds.count("grasp_close") == expected["grasp_attempts"]
             assert ("human_motion_start" in kinds) == (expected["setting"] == "left_to_right")
+            if expected["outcome"] == "success":  # touched before released, released before success
+                t = {e["kind"]: e["t_s"] for e in events}
+                assert t["first_contact"] <= t["release"] <= t["success"]
         assert store.participants()[0]["code"] == "P07"
         assert {t["participant_id"] for t in trials} == {store.participants()[0]["id"]}
+
+
+def _count_in_another_process(db: Path) -> int:
+    code = "import sys; from study.store import StudyStore; print(len(StudyStore(sys.argv[1]).trials()))"
+    done = subprocess.run([sys.executable, "-c", code, str(db)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    return int(done.stdout.strip())
+
+
+def test_a_reader_sees_committed_trials_while_the_recorder_writes(tmp_path):
+    """WAL: another process reads the committed trials while the recorder keeps the database open."""
+    db = tmp_path / "study.db"
+    trial = {"object": "pen", "setting": "middle", "repeat": 0, "seed": 1, "outcome": "success", "failures": [],
+             "time_to_handover_s": 2.0, "grasp_attempts": 1, "min_hand_distance_m": 0.1,
+             "max_ee_speed_mps": 0.4, "protective_stops": 0}
+    with StudyStore(db) as writer:
+        session = writer.start_session("expert", "test")
+        writer.record_trial(session, trial)
+        assert _count_in_another_process(db) == 1
+        writer.record_trial(session, {**trial, "repeat": 1})
+        assert _count_in_another_process(db) == 2

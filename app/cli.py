@@ -153,7 +153,7 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
 
 
 def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed: int = 0,
-        headless: bool = True, config: Path | None = None) -> None:
+        headless: bool = True, config: Path | None = None, db: Path | None = Path("runs/study.db")) -> None:
     """Live session: trials run continuously in real time, shown in the browser on host:port.
 
     Args:
@@ -163,11 +163,12 @@ def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed:
         seed: seed of the first trial; each next trial takes the next repeat.
         headless: no PyBullet window (pass --no-headless for the PyBullet GUI as well).
         config: TOML overriding the trial configuration.
+        db: study store that records every trial (pass --db None to record nothing).
     """
     from app.live_view import serve_live_trials
 
     serve_live_trials(host=host, port=port, policy=policy, seed=seed, gui=not headless,
-                      config=load_config(TrialConfig, config))
+                      config=load_config(TrialConfig, config), db=db)
 
 
 def node(name: tyro.conf.Positional[Literal["perception"]], listen: tuple[str, ...] = ("tcp/127.0.0.1:0",),

@@ -9,6 +9,7 @@ the step, peeked at in ``runner.frames`` without taking it from the policy.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import math
@@ -17,10 +18,12 @@ import time
 import traceback
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 import numpy as np
 
 from app.policies import make_policy
+from app.version import software_version
 from sim_handover.camera import Frame, Label, frame_to_points
 from sim_handover.judge import OUTCOMES
 from sim_handover.motions import SETTINGS
@@ -229,19 +232,42 @@ def _url(host: str, port: int) -> str:
     return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
 
 
+def _study_recorder(stack: contextlib.ExitStack, db: Path, policy: str, seed: int,
+                    config: TrialConfig) -> Callable[[TrialResult], None]:
+    """Open a live session in the study store (closed with ``stack``); returns the recorder."""
+    from study.store import StudyStore
+
+    db.parent.mkdir(parents=True, exist_ok=True)
+    store = stack.enter_context(StudyStore(db))
+    session_id = store.start_session(policy, software_version(), seed=seed, mode="live",
+                                     config=dataclasses.asdict(config))
+    stack.callback(store.end_session, session_id)
+    print(f"recording trials into {db} (session {session_id})", flush=True)
+
+    def record(result: TrialResult) -> None:
+        trial = result.to_json()
+        if result.outcome == "error":  # the message travels in 'error', as in batch runs
+            trial.update(failures=[], error="; ".join(result.failures))
+        store.record_trial(session_id, trial, result.events)
+
+    return record
+
+
 def serve_live_trials(host: str, port: int, policy: str, seed: int, gui: bool, config: TrialConfig,
                       max_trials: int | None = None, realtime: bool = True,
                       objects: Sequence[str] = HOUSEHOLD_OBJECTS, settings: Sequence[str] = SETTINGS,
                       pause_between_trials_s: float = 1.0,
-                      on_start: Callable[[str], None] | None = None) -> list[TrialResult]:
+                      on_start: Callable[[str], None] | None = None,
+                      db: Path | None = None) -> list[TrialResult]:
     """Serve the live view on host:port and run trials until ``max_trials`` (None: until Ctrl-C).
 
     Trials cycle through ``objects`` x ``settings``; the repeat goes up after each full cycle
     and every trial uses the batch ``seed`` (its own seed derives from it and the key). Each
     policy step is paced to ``config.policy_dt_s`` of wall-clock time when ``realtime``;
     otherwise trials run as fast as they step. ``on_start`` gets the URL once the server
-    listens, before the first trial. Returns the results of the finished trials (also
-    after Ctrl-C, which stops the server cleanly).
+    listens, before the first trial. With ``db``, every finished trial and its events go into
+    that study store, in a session of its own. Returns the results of the finished trials
+    (also after Ctrl-C, which stops the server cleanly).
     """
     import viser
 
@@ -267,6 +293,8 @@ def serve_live_trials(host: str, port: int, policy: str, seed: int, gui: bool, c
     last: TrialResult | None = None
     runner: TrialRunner | None = None
     scene: _TrialScene | None = None
+    recorder = contextlib.ExitStack()
+    record = _study_recorder(recorder, db, policy, seed, trial_config) if db is not None else None
     try:
         if on_start is not None:
             on_start(_url(host, bound))
@@ -307,6 +335,8 @@ def serve_live_trials(host: str, port: int, policy: str, seed: int, gui: bool, c
                     runner.world.close()
                     runner = None
             results.append(result)
+            if record is not None:
+                record(result)
             tally.add(result.outcome)
             last = result
             print(f"trial {number}: {describe_result(result).replace('**', '')}", flush=True)
@@ -322,4 +352,5 @@ def serve_live_trials(host: str, port: int, policy: str, seed: int, gui: bool, c
         if runner is not None:
             runner.world.close()
         server.stop()
+        recorder.close()
     return results

@@ -35,6 +35,7 @@ from sim_handover.camera import Label
 from sim_handover.judge import OUTCOMES
 from sim_handover.transforms import make_pose, rotation_from_quat
 from sim_handover.trial import TrialConfig, TrialKey
+from study.store import StudyStore
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -159,7 +160,7 @@ def _viser_messages(port: int, sink: list[dict], stop: threading.Event) -> None:
                     stack.extend(item)
 
 
-def test_serves_one_real_trial_on_loopback():
+def test_serves_one_real_trial_on_loopback(tmp_path):
     port = free_port()
     seen: dict = {}
     messages: list[dict] = []
@@ -180,7 +181,8 @@ def test_serves_one_real_trial_on_loopback():
     out: dict = {}
     runner = threading.Thread(target=lambda: out.setdefault("results", serve_live_trials(
         host="127.0.0.1", port=port, policy="expert", seed=0, gui=False, config=TrialConfig(), max_trials=1,
-        realtime=False, objects=["medicine_box"], settings=["middle"], on_start=on_start)), daemon=True)
+        realtime=False, objects=["medicine_box"], settings=["middle"], on_start=on_start,
+        db=tmp_path / "live.db")), daemon=True)
     runner.start()
     # While it runs, the page is also served from outside the trial loop.
     page = None
@@ -207,6 +209,12 @@ def test_serves_one_real_trial_on_loopback():
     assert result.key == TrialKey("medicine_box", "middle", 0, 0)
     assert result.outcome in OUTCOMES and result.outcome != "error", result.failures
     assert result.sim_time_s > 0
+    with StudyStore(tmp_path / "live.db") as store:  # the live session was recorded
+        (session,) = store.sessions()
+        assert session["mode"] == "live" and session["ended_at"] is not None
+        (stored,) = store.trials()
+        assert stored["outcome"] == result.outcome and stored["seed"] == result.trial_seed
+        assert [e["kind"] for e in store.events(stored["id"])][0] == "trial_start"
 
     seen["reader"].join(timeout=5)
     names = {m.get("name") for m in messages}
@@ -233,11 +241,11 @@ def test_ctrl_c_before_the_first_trial_stops_cleanly():
     assert _listen_addresses(port) == set()
 
 
-def test_handover_run_serves_and_stops_on_sigint():
+def test_handover_run_serves_and_stops_on_sigint(tmp_path):
     port = free_port()
     exe = Path(sys.executable).with_name("handover")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "app.cli"]
-    proc = subprocess.Popen([*cmd, "run", "--port", str(port)], cwd=ROOT, stdout=subprocess.PIPE,
+    proc = subprocess.Popen([*cmd, "run", "--port", str(port), "--db", str(tmp_path / "run.db")], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         lines = []

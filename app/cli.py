@@ -198,13 +198,14 @@ def node(name: tyro.conf.Positional[Literal["perception"]], listen: tuple[str, .
     print(f"node {name}: published {stats.get('published', 0)} tracks, dropped {stats.get('decoder', {})}", flush=True)
 
 
-def export(db: Path, out: Path, questionnaire: Path | None = None) -> None:
+def export(db: Path, out: Path, questionnaire: Path | None = None, drop_free_text: bool = False) -> None:
     """Export a study database: tidy CSV and Parquet tables, summary JSON, figures, HTML report.
 
     Args:
         db: study database (SQLite); an older schema version is migrated first.
         out: folder to write into (created if missing).
         questionnaire: TOML file of the questionnaire statements and scale (default: the shipped set).
+        drop_free_text: leave text out of the exported event details (researcher notes, messages).
     """
     from study.export import export_study
     from study.questionnaire import QuestionnaireError
@@ -213,7 +214,7 @@ def export(db: Path, out: Path, questionnaire: Path | None = None) -> None:
     if not db.is_file():
         raise SystemExit(f"error: {db}: no such study database (record one with `handover trials --db {db}`)")
     try:
-        result = export_study(db, out, questionnaire)
+        result = export_study(db, out, questionnaire, drop_free_text=drop_free_text)
     except (QuestionnaireError, MigrationError) as e:
         raise SystemExit(f"error: {e}") from None
     s = result["summary"]

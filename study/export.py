@@ -77,7 +77,13 @@ def trial_fluency(events: list[Mapping]) -> dict | None:
         return None
 
 
-def trial_rows(store: StudyStore) -> tuple[list[dict], list[dict], dict]:
+def without_free_text(detail: Mapping) -> dict:
+    """An event's detail with its text values removed (researcher notes, messages): only
+    numbers and flags remain, which identify no one."""
+    return {k: v for k, v in detail.items() if isinstance(v, (bool, int, float))}
+
+
+def trial_rows(store: StudyStore, drop_free_text: bool = False) -> tuple[list[dict], list[dict], dict]:
     """(trial rows, event rows, per-trial fluency dicts by trial id)."""
     codes = {p["id"]: p["code"] for p in store.participants()}
     events_by_trial: dict[int, list] = defaultdict(list)
@@ -107,7 +113,9 @@ def trial_rows(store: StudyStore) -> tuple[list[dict], list[dict], dict]:
             event_rows.append({"event_id": e["id"], "trial_id": t["id"], "session_id": t["session_id"],
                                "participant": row["participant"], "policy": t["policy"], "object": t["object"],
                                "setting": t["setting"], "repeat": t["repeat"], "t_s": float(e["t_s"]),
-                               "kind": e["kind"], "detail": json.dumps(e["detail"], sort_keys=True)})
+                               "kind": e["kind"],
+                               "detail": json.dumps(without_free_text(e["detail"]) if drop_free_text else e["detail"],
+                                                    sort_keys=True)})
     return rows, event_rows, flu
 
 
@@ -216,7 +224,7 @@ def _json_default(o):
 
 
 def export_study(db_path: str | Path, out_dir: str | Path, questionnaire: str | Path | Questionnaire | None = None,
-                 *, figures: bool = True, report: bool = True) -> dict:
+                 *, figures: bool = True, report: bool = True, drop_free_text: bool = False) -> dict:
     """Export the study in ``db_path`` to ``out_dir``; returns ``{"out_dir", "files", "summary"}``.
 
     Raises FileNotFoundError for a missing database (opening would create an empty one),
@@ -229,7 +237,7 @@ def export_study(db_path: str | Path, out_dir: str | Path, questionnaire: str | 
     out_dir.mkdir(parents=True, exist_ok=True)
     with StudyStore(db_path) as store:      # opening migrates an older schema
         sessions = store.sessions()
-        trials, events, flu = trial_rows(store)
+        trials, events, flu = trial_rows(store, drop_free_text)
         answers = answer_rows(store, q)
         stored = store.trials()
     files: list[Path] = []

@@ -185,3 +185,25 @@ def test_cli_bad_questionnaire_and_missing_db(tmp_path):
     p = subprocess.run([sys.executable, "-m", "app.cli", "export", "--db", str(tmp_path / "none.db"),
                         "--out", str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode != 0 and "no such study database" in p.stderr
+
+
+def test_drop_free_text_leaves_notes_out_of_the_export(tmp_path):
+    db = tmp_path / "notes.db"
+    trial = {"object": "pen", "setting": "middle", "repeat": 0, "seed": 1, "outcome": "success", "failures": [],
+             "time_to_handover_s": 2.0, "grasp_attempts": 1, "min_hand_distance_m": 0.1,
+             "max_ee_speed_mps": 0.4, "protective_stops": 0}
+    secret = "participant Alice said her wrist hurts"
+    with StudyStore(db) as store:
+        session = store.start_session("expert", "test")
+        store.record_trial(session, trial, [{"t_s": 0.0, "kind": "trial_start"},
+                                            {"t_s": 1.0, "kind": "note", "detail": {"text": secret, "attempt": 1}},
+                                            {"t_s": 2.0, "kind": "trial_end"}])
+    kept = export_study(db, tmp_path / "kept", figures=False, report=False)
+    assert secret in (Path(kept["out_dir"]) / "events.csv").read_text()
+    dropped = export_study(db, tmp_path / "dropped", drop_free_text=True)
+    for f in dropped["files"]:
+        if f.suffix in (".csv", ".json", ".html"):
+            assert secret not in f.read_text(encoding="utf-8"), f
+    with open(Path(dropped["out_dir"]) / "events.csv", newline="") as f:
+        note = [r for r in csv.DictReader(f) if r["kind"] == "note"][0]
+    assert json.loads(note["detail"]) == {"attempt": 1}  # numbers stay

@@ -25,7 +25,7 @@ import numpy as np
 from app.policies import make_policy
 from app.version import software_version
 from sim_handover.camera import Frame, Label, frame_to_points
-from sim_handover.judge import OUTCOMES
+from sim_handover.outcomes import OUTCOMES
 from sim_handover.motions import SETTINGS
 from sim_handover.objects import HOUSEHOLD_OBJECTS
 from sim_handover.transforms import quat_from_rotation

@@ -11,12 +11,11 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 from tqdm import tqdm
 
 from sim_handover.interface import Policy
-from sim_handover.judge import FAILURES
 from sim_handover.motions import TrialSpec
+from sim_handover.outcomes import summarize
 from sim_handover.objects import resolve_object
 from sim_handover.trial import TrialConfig, TrialKey, TrialResult, TrialRunner
 from sim_handover.video import ClipRecorder
@@ -76,30 +75,6 @@ def run_batch(jobs: list[BatchJob], workers: int = 1, progress: bool = True,
     return results
 
 
-def _rate(rows: list[dict]) -> dict:
-    n = len(rows)
-    return {"n": n, "success_rate": (sum(r["outcome"] == "success" for r in rows) / n) if n else 0.0}
-
-
-def summarize(trials: list[dict]) -> dict:
-    by_setting, by_object = defaultdict(list), defaultdict(list)
-    for t in trials:
-        by_setting[t["setting"]].append(t)
-        by_object[t["object"]].append(t)
-    n = len(trials)
-    times = [t["time_to_handover_s"] for t in trials if t["time_to_handover_s"] is not None]
-    return {
-        "n": n,
-        "success_rate": _rate(trials)["success_rate"],
-        "by_setting": {k: _rate(v) for k, v in by_setting.items()},
-        "by_object": {k: _rate(v) for k, v in by_object.items()},
-        "failure_rates": {f: (sum(f in t["failures"] for t in trials) / n if n else 0.0) for f in FAILURES},
-        "error_rate": (sum(t["outcome"] == "error" for t in trials) / n) if n else 0.0,
-        "mean_time_to_handover_s": float(np.mean(times)) if times else None,
-        "mean_grasp_attempts": float(np.mean([t["grasp_attempts"] for t in trials])) if n else 0.0,
-    }
-
-
 def error_trial(key: TrialKey, message: str) -> dict:
     return {"object": key.object, "setting": key.setting, "repeat": key.repeat, "seed": key.trial_seed,
             "outcome": "error", "failures": [], "time_to_handover_s": None, "grasp_attempts": 0,
@@ -132,12 +107,11 @@ def format_table(doc: dict) -> str:
     col = max([len(s) for s in settings] + [7])
     lines = [" " * width + " | " + " | ".join(s.rjust(col) for s in settings) + " | success"]
     lines.append("-" * len(lines[0]))
+    summary = doc["summary"]
     for o in objects:
         cells = [f"{cell[(o, s)][0]}/{cell[(o, s)][1]}".rjust(col) for s in settings]
-        row = [t for t in trials if t["object"] == o]
-        lines.append(o.ljust(width) + " | " + " | ".join(cells) + f" | {_rate(row)['success_rate']:6.1%}")
+        lines.append(o.ljust(width) + " | " + " | ".join(cells) + f" | {summary['by_object'][o]['success_rate']:6.1%}")
     lines.append("-" * len(lines[0]))
-    summary = doc["summary"]
     totals = [f"{summary['by_setting'][s]['success_rate']:.0%}".rjust(col) for s in settings]
     lines.append("success".ljust(width) + " | " + " | ".join(totals) + f" | {summary['success_rate']:6.1%}")
     fr = summary["failure_rates"]

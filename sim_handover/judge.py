@@ -9,8 +9,6 @@ import numpy as np
 
 from sim_handover.world import ContactState
 
-OUTCOMES = ("success", "hand_contact", "drop", "timeout", "aborted", "error")
-FAILURES = ("hand_contact", "drop", "timeout")
 
 
 @dataclasses.dataclass(frozen=True)

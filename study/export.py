@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim_handover.outcomes import summarize
 from study import metrics
 from study.questionnaire import Questionnaire, load_questionnaire
 from study.schema import FAILURES, SCHEMA_VERSION
@@ -37,34 +38,6 @@ from study.store import StudyStore
 
 FLUENCY_COLUMNS = ("duration_s", "robot_idle", "human_idle", "concurrent_activity", "functional_delay",
                    "functional_delay_s")
-
-
-# --- the Trials JSON summary, same definitions as sim_handover.batch.summarize ---------------
-
-def _rate(rows: list) -> dict:
-    n = len(rows)
-    return {"n": n, "success_rate": (sum(r["outcome"] == "success" for r in rows) / n) if n else 0.0}
-
-
-def trials_summary(trials: list[Mapping]) -> dict:
-    """``sim_handover.batch.summarize`` over stored trials (kept here so the study package does
-    not import the simulator); every trial counts, error ones included."""
-    by_setting, by_object = defaultdict(list), defaultdict(list)
-    for t in trials:
-        by_setting[t["setting"]].append(t)
-        by_object[t["object"]].append(t)
-    n = len(trials)
-    times = [t["time_to_handover_s"] for t in trials if t["time_to_handover_s"] is not None]
-    return {
-        "n": n,
-        "success_rate": _rate(trials)["success_rate"],
-        "by_setting": {k: _rate(v) for k, v in by_setting.items()},
-        "by_object": {k: _rate(v) for k, v in by_object.items()},
-        "failure_rates": {f: (sum(f in t["failures"] for t in trials) / n if n else 0.0) for f in FAILURES},
-        "error_rate": (sum(t["outcome"] == "error" for t in trials) / n) if n else 0.0,
-        "mean_time_to_handover_s": float(np.mean(times)) if times else None,
-        "mean_grasp_attempts": float(np.mean([t["grasp_attempts"] for t in trials])) if n else 0.0,
-    }
 
 
 # --- rows ------------------------------------------------------------------------------
@@ -263,7 +236,7 @@ def export_study(db_path: str | Path, out_dir: str | Path, questionnaire: str | 
                                                      "neutral_share", "disagree_share"])
     flu_all = metrics.fluency_summary([f for f in flu.values() if f])
     summary = {
-        **trials_summary(stored),
+        **summarize(stored),
         "schema": "handover.study_export/1",
         "db_schema_version": SCHEMA_VERSION,
         "successes": sum(t["success"] for t in trials),

@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import sqlite3
 
+# the simulator's outcome vocabulary: a pure module, no simulator comes with it
+from sim_handover.outcomes import FAILURES, OUTCOMES  # noqa: F401  (study.store imports them from here)
+
 SCHEMA_VERSION = 1
 
-# Kept here (not imported) so the study store depends on nothing else in the project; they
-# match sim_handover.judge.OUTCOMES / FAILURES (a test checks that).
-OUTCOMES = ("success", "hand_contact", "drop", "timeout", "aborted", "error")
-FAILURES = ("hand_contact", "drop", "timeout")
 
 EVENT_KINDS = (
     "trial_start", "trial_end",

@@ -14,7 +14,8 @@ import pytest
 import sim_handover.judge as judge_module
 from sim_handover.expert import ExpertPlanner
 from sim_handover.interface import Action
-from sim_handover.judge import FAILURES, OUTCOMES, JudgeConfig, OutcomeJudge
+from sim_handover.judge import JudgeConfig, OutcomeJudge
+from sim_handover.outcomes import FAILURES, OUTCOMES
 from sim_handover.trial import TrialConfig, TrialKey, TrialRunner, build_world
 from sim_handover.transforms import make_pose
 from sim_handover.world import FINGER_LINKS, ContactState

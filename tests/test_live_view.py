@@ -32,7 +32,7 @@ from app.live_view import (
     view_points,
 )
 from sim_handover.camera import Label
-from sim_handover.judge import OUTCOMES
+from sim_handover.outcomes import OUTCOMES
 from sim_handover.transforms import make_pose, rotation_from_quat
 from sim_handover.trial import TrialConfig, TrialKey
 from study.store import StudyStore

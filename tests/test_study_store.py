@@ -175,9 +175,10 @@ def test_trial_with_bad_event_is_not_half_written(store, bad):
     assert len(store.events()) == 2 * len(EVENTS)
 
 
-def test_outcomes_match_the_judge():
-    judge = pytest.importorskip("sim_handover.judge")
-    assert schema.OUTCOMES == judge.OUTCOMES and schema.FAILURES == judge.FAILURES
+def test_outcomes_are_the_simulators():
+    from sim_handover import outcomes
+
+    assert schema.OUTCOMES is outcomes.OUTCOMES and schema.FAILURES is outcomes.FAILURES
 
 
 # --- migration --------------------------------------------------------------------------

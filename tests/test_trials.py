@@ -24,7 +24,7 @@ from sim_handover.batch import (
     trials_document,
 )
 from sim_handover.expert import ExpertPlanner
-from sim_handover.judge import FAILURES, OUTCOMES
+from sim_handover.outcomes import FAILURES, OUTCOMES
 from sim_handover.hand import candidate_grips
 from sim_handover.objects import HOUSEHOLD_OBJECTS, household_object
 from sim_handover.trial import TrialConfig, TrialKey, TrialResult, TrialRunner, build_world, grasp_set

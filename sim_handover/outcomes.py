@@ -1,0 +1,36 @@
+"""Outcome vocabulary and the Trials JSON summary: pure, shared by the simulator's batch
+runner and the study export so both count the same way."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+
+OUTCOMES = ("success", "hand_contact", "drop", "timeout", "aborted", "error")
+FAILURES = ("hand_contact", "drop", "timeout")
+
+
+def _rate(rows: list[dict]) -> dict:
+    n = len(rows)
+    return {"n": n, "success_rate": (sum(r["outcome"] == "success" for r in rows) / n) if n else 0.0}
+
+
+def summarize(trials: list[dict]) -> dict:
+    """The Trials JSON ``summary``: every trial counts, error ones included."""
+    by_setting, by_object = defaultdict(list), defaultdict(list)
+    for t in trials:
+        by_setting[t["setting"]].append(t)
+        by_object[t["object"]].append(t)
+    n = len(trials)
+    times = [t["time_to_handover_s"] for t in trials if t["time_to_handover_s"] is not None]
+    return {
+        "n": n,
+        "success_rate": _rate(trials)["success_rate"],
+        "by_setting": {k: _rate(v) for k, v in by_setting.items()},
+        "by_object": {k: _rate(v) for k, v in by_object.items()},
+        "failure_rates": {f: (sum(f in t["failures"] for t in trials) / n if n else 0.0) for f in FAILURES},
+        "error_rate": (sum(t["outcome"] == "error" for t in trials) / n) if n else 0.0,
+        "mean_time_to_handover_s": float(np.mean(times)) if times else None,
+        "mean_grasp_attempts": float(np.mean([t["grasp_attempts"] for t in trials])) if n else 0.0,
+    }

@@ -2,7 +2,7 @@
 VENV    := .venv
 PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
-APT_PKGS := libusb-1.0-0 libgomp1
+APT_PKGS := libusb-1.0-0 libgomp1 chromium chromium-driver
 
 .PHONY: run test install apt
 
@@ -14,7 +14,7 @@ test: $(STAMP)
 
 install: $(STAMP)
 
-# open3d's wheel links libusb and libgomp; install them only when missing.
+# open3d's wheel links libusb and libgomp; the dashboard test drives chromium; install them only when missing.
 apt:
 	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \

@@ -151,8 +151,10 @@ def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int
     results = {}
     if which in ("pipeline", "all"):  # two processes: before pinning this one to a core
         from app.bench_pipeline import bench_transport_perception
+        from app.bench_stages import bench_pipeline_stages
 
         results.update(bench_transport_perception(frames=pipeline_frames, fps=30.0, soak_s=soak_s))
+        results.update(bench_pipeline_stages(frames=pipeline_frames, fps=30.0))
     _one_core()
     if which in ("sim", "all"):
         results.update(bench_camera(config, frames, seed))

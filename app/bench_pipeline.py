@@ -57,7 +57,7 @@ def _box_surface(rng: np.random.Generator, size, n: int) -> np.ndarray:
 
 def synthetic_cloud(t: float, rng: np.random.Generator, *, seq: int = 0, capture_time_s: float | None = None,
                     n_object: int = 1024, n_hand: int = 300, n_background: int = 500,
-                    noise_m: float = 0.001) -> CameraCloud:
+                    noise_m: float = 0.001, trial_uid: str = "") -> CameraCloud:
     """A labelled cloud like one focus-rectangle frame: a remote-sized box held in the
     workspace and moving slowly (~5 cm sway, ~0.05 m/s), a hand blob gripping one end, and
     table / far background points (label 0, outside the workspace crop). World frame."""
@@ -78,6 +78,7 @@ def synthetic_cloud(t: float, rng: np.random.Generator, *, seq: int = 0, capture
     return CameraCloud(
         header=Header(source="camera", seq=seq, capture_time_s=time.time() if capture_time_s is None else capture_time_s),
         points_m=Array.from_numpy(points), labels=Array.from_numpy(labels), T_world_camera=Array.from_numpy(T),
+        trial_uid=trial_uid,
     )
 
 

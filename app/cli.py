@@ -12,7 +12,7 @@ from typing import Literal
 import tyro
 
 from app.config import as_dict, load_config
-from app.policies import POLICY_NAMES, make_policy
+from app.policies import POLICY_NAMES, checkpoint_of, is_policy, make_policy
 from app.version import software_version
 from sim_handover.motions import SETTINGS, load_trial_spec
 from sim_handover.objects import HOUSEHOLD_OBJECTS, load_object_spec, pool_split
@@ -63,14 +63,15 @@ def trials(
     """Batch evaluation: every object x setting x repeat; prints the object x setting table.
 
     Args:
-        policy: expert, or (once they land) servo, gaddpg or a checkpoint path.
+        policy: expert, servo, gaddpg (the shipped checkpoint) or a gaddpg checkpoint path (*.pt).
         objects: 'all', or comma-separated library names / pool_NNN (random_urdfs pool).
         settings: 'all', or comma-separated: left, middle, right, left_to_right, right_to_left.
         repeats: trials per object and setting.
         seed: batch seed; each trial's seed derives from it, the object, setting and repeat.
         object_spec: TOML file of a user object (mesh or URDF); replaces --objects.
         trial_spec: TOML file of a user motion (timed waypoints); replaces --settings.
-        mode: lockstep (in-process, simulated time). realtime needs the Zenoh pipeline (issue 3).
+        mode: lockstep (in-process, simulated time), or realtime: through the live pipeline
+            (perception, policy and safety nodes over Zenoh), in wall-clock time.
         workers: parallel trial processes.
         db: study database (SQLite) to record every trial into as it finishes, with its events.
         participant: pseudonymous participant code the trials belong to (created if new).
@@ -83,10 +84,11 @@ def trials(
 
     if seed < 0 or repeats < 1 or workers < 1:
         raise SystemExit(f"--seed must be >= 0, --repeats and --workers >= 1 (got {seed}, {repeats}, {workers})")
-    if policy not in POLICY_NAMES:
-        raise SystemExit(f"unknown policy {policy!r}; available now: {', '.join(POLICY_NAMES)}")
-    if mode == "realtime":
-        raise SystemExit("--mode realtime runs trials through the Zenoh pipeline, which is not built yet; use lockstep")
+    _check_policy(policy)
+    make_policy(policy)  # fail early on a missing or unreadable checkpoint
+    if mode == "realtime" and (workers > 1 or trial_spec or video):
+        raise SystemExit("--mode realtime runs one trial at a time through the live pipeline: "
+                         "it takes no --workers, --trial-spec or --video")
     if participant is not None and db is None:
         raise SystemExit("--participant needs --db")
     try:
@@ -99,7 +101,9 @@ def trials(
     object_names = [str(object_spec)] if object_spec else _choose(objects, HOUSEHOLD_OBJECTS, "object")
     setting_names = [spec.name] if spec else _choose(settings, SETTINGS, "setting")
     keys = expand_trials(object_names, setting_names, repeats, seed)
-    jobs = [BatchJob(k, functools.partial(make_policy, policy), trial_config, spec, video) for k in keys]
+    from app.lockstep import LockstepSafety
+
+    jobs = [BatchJob(k, functools.partial(make_policy, policy), trial_config, spec, video, LockstepSafety) for k in keys]
     with contextlib.ExitStack() as stack:
         record = None
         if db is not None:
@@ -111,8 +115,11 @@ def trials(
                                              config=as_dict(trial_config), participant_id=participant_id)
             stack.callback(store.end_session, session_id)
             record = functools.partial(_record_trial, store, session_id)
-        results = run_batch(jobs, workers=workers, progress=progress, on_result=record)
-    doc = trials_document(results, policy=policy, checkpoint=None, version=software_version(), seed=seed,
+        if mode == "realtime":
+            results = _realtime_trials(keys, policy, trial_config, config, progress, record)
+        else:
+            results = run_batch(jobs, workers=workers, progress=progress, on_result=record)
+    doc = trials_document(results, policy=policy, checkpoint=checkpoint_of(policy), version=software_version(), seed=seed,
                           mode=mode, config=as_dict(trial_config))
     print(format_table(doc))
     errors = [t for t in doc["trials"] if t["outcome"] == "error"]
@@ -124,6 +131,30 @@ def trials(
         print(f"wrote {out}")
 
 
+def _realtime_trials(keys, policy: str, trial_config: TrialConfig, config: Path | None, progress: bool, record):
+    from tqdm import tqdm
+
+    from app.realtime import run_realtime_trials
+
+    bar = tqdm(total=len(keys), desc="trials (realtime)", unit="trial", disable=not progress, dynamic_ncols=True)
+
+    def on_result(result) -> None:
+        bar.update()
+        if record is not None:
+            record(result)
+
+    try:
+        results, stats = run_realtime_trials(keys, policy, functools.partial(make_policy, policy), trial_config,
+                                             config_file=config, on_result=on_result)
+    except RuntimeError as e:
+        raise SystemExit(f"error: {e}") from None
+    finally:
+        bar.close()
+    if stats["overruns"]:
+        print(f"warning: the simulator fell behind wall-clock time {stats['overruns']} times", file=sys.stderr)
+    return results
+
+
 def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "all"]] = "all",
           out: Path | None = None, trials: int = 6, frames: int = 200, objects: int = 10,
           pipeline_frames: int = 1000, soak_s: float = 0.0, seed: int = 0) -> None:
@@ -133,7 +164,8 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
         which: sim (trial throughput, camera frame cost), perception (tracking error against
             ground truth on the five settings, perception step time), pipeline (camera capture
             to perception track over Zenoh on loopback, the perception node in its own
-            process; policy, safety and robot stages arrive with their issues).
+            process; then capture to a command at the robot per stage, through perception,
+            policy and safety node processes).
         out: write the Bench JSON here.
         trials: headless expert trials timed for throughput.
         frames: camera frames timed for frame cost.
@@ -154,10 +186,11 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
 
 def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed: int = 0,
         headless: bool = True, config: Path | None = None, db: Path | None = Path("runs/study.db")) -> None:
-    """Live session: trials run continuously in real time, shown in the browser on host:port.
+    """Live session: every node a supervised process over Zenoh on loopback; trials run
+    continuously in real time, shown and steered in the browser on host:port.
 
     Args:
-        host: address the dashboard binds (loopback by default).
+        host: address the dashboard binds (loopback by default: its buttons can stop the robot).
         port: dashboard port.
         policy: policy controlling the robot.
         seed: seed of the first trial; each next trial takes the next repeat.
@@ -165,37 +198,122 @@ def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed:
         config: TOML overriding the trial configuration.
         db: study store that records every trial (pass --db None to record nothing).
     """
-    from app.live_view import serve_live_trials
+    from app.live_session import run_live_session
 
-    serve_live_trials(host=host, port=port, policy=policy, seed=seed, gui=not headless,
-                      config=load_config(TrialConfig, config), db=db)
+    _check_policy(policy)
+    try:
+        load_config(TrialConfig, config)  # fail here, not in every node
+    except SpecError as e:
+        raise SystemExit(f"error: {e}") from None
+    if db is not None:
+        db.parent.mkdir(parents=True, exist_ok=True)
+    sys.exit(run_live_session(host=host, port=port, policy=policy, seed=seed, db=db, config_file=config,
+                              gui=not headless))
 
 
-def node(name: tyro.conf.Positional[Literal["perception"]], listen: tuple[str, ...] = ("tcp/127.0.0.1:0",),
-         connect: tuple[str, ...] = (), router: bool = False, namespace: str = "default",
-         duration_s: float | None = None) -> None:
+def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "sim", "recorder", "dashboard"]],
+         listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[str, ...] = (), router: bool = False,
+         namespace: str = "default", duration_s: float | None = None, db: Path | None = None,
+         policy: str = "servo", config: Path | None = None, seed: int = 0, objects: str = "all",
+         settings: str = "all", host: str = "127.0.0.1", port: int = 8080, gui: bool = False,
+         wait_for: tuple[str, ...] = ()) -> None:
     """Run one node alone (e.g. on another machine), until Ctrl-C.
 
     Args:
-        name: the node: perception (the other nodes arrive with the pipeline issue).
+        name: perception, policy, safety, sim (the simulated camera and robot, trials on end),
+            or recorder (trial events into the study store; needs --db), or dashboard (the
+            browser view and session controls, served on host:port).
         listen: Zenoh endpoints to listen on (loopback by default; name another address to serve a network).
         connect: Zenoh endpoints of peers or a router to connect to.
         router: run as a client of the router given in --connect instead of as a peer.
         namespace: key space handover/<namespace>/...
         duration_s: stop after this long (default: run until Ctrl-C).
+        db: study database the recorder writes (created if missing).
+        policy: the policy node's (or, for a privileged policy, the sim node's) policy.
+        config: TOML overriding the trial configuration (policy and sim nodes).
+        seed: the sim node's batch seed.
+        objects: the sim node's objects ('all' or comma-separated), cycled through.
+        settings: the sim node's settings ('all' or comma-separated), cycled through.
+        host: address the dashboard binds (loopback by default: its buttons can stop the robot).
+        port: dashboard port.
+        gui: the sim node opens the PyBullet window.
+        wait_for: nodes the sim node waits for (alive) before each trial.
     """
-    from app.nodes.perception_node import run_perception_node
+    import dataclasses
+
     from app.transport import TransportConfig
 
+    if (name == "recorder") != (db is not None):
+        raise SystemExit("error: --db PATH goes with `node recorder`, and only with it")
     try:
         transport = TransportConfig(mode="client" if router else "peer", listen=() if router else listen,
                                     connect=connect, namespace=namespace)
-    except ValueError as e:
+        trial_config = load_config(TrialConfig, config)
+        if gui:
+            trial_config = dataclasses.replace(trial_config, world=dataclasses.replace(trial_config.world, gui=True))
+    except (ValueError, SpecError) as e:
         raise SystemExit(f"error: {e}") from None
     print(f"node {name}: namespace {namespace!r}, listen {list(transport.listen)}, connect {list(transport.connect)}",
           flush=True)
-    stats = run_perception_node(transport, duration_s=duration_s)
-    print(f"node {name}: published {stats.get('published', 0)} tracks, dropped {stats.get('decoder', {})}", flush=True)
+    if name == "recorder":
+        _run_recorder(db, transport, duration_s)
+        return
+    if name == "perception":
+        from app.nodes.perception_node import run_perception_node
+
+        stats = run_perception_node(transport, duration_s=duration_s)
+    elif name == "policy":
+        from app.nodes.policy_node import run_policy_node
+
+        _check_policy(policy)
+        stats = run_policy_node(functools.partial(make_policy, policy), transport, trial_config, duration_s=duration_s)
+    elif name == "safety":
+        from app.nodes.safety_node import run_safety_node
+
+        stats = run_safety_node(transport, duration_s=duration_s)
+    elif name == "dashboard":
+        from app.nodes.dashboard_node import DashboardNodeConfig, run_dashboard_node
+
+        try:
+            dashboard_config = DashboardNodeConfig(host=host, port=port)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
+        stats = run_dashboard_node(transport, dashboard_config, duration_s=duration_s,
+                                   on_start=lambda url: print(f"dashboard: {url}  (Ctrl-C to stop)", flush=True))
+    else:
+        from app.nodes.sim_node import run_sim_node
+        from sim_handover.motions import SETTINGS
+        from sim_handover.objects import HOUSEHOLD_OBJECTS
+
+        _check_policy(policy)
+        stats = run_sim_node(transport, trial_config, policy=policy, make_policy=functools.partial(make_policy, policy),
+                             objects=_choose(objects, HOUSEHOLD_OBJECTS, "object"),
+                             settings=_choose(settings, SETTINGS, "setting"), seed=seed, wait_for=wait_for,
+                             duration_s=duration_s)
+    print(f"node {name}: {_summary(stats)}", flush=True)
+
+
+def _check_policy(policy: str) -> None:
+    if not is_policy(policy):
+        raise SystemExit(f"unknown policy {policy!r}; available now: {', '.join(POLICY_NAMES)} or a checkpoint path (*.pt)")
+
+
+def _summary(stats: dict) -> str:
+    """The node's counters in one line (long lists such as latencies left out)."""
+    return ", ".join(f"{k} {v}" for k, v in stats.items() if not isinstance(v, (list, dict)) or k == "decoder")
+
+
+def _run_recorder(db: Path, transport, duration_s: float | None) -> None:
+    from app.nodes.recorder_node import run_recorder_node
+    from study.schema import MigrationError
+
+    db.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        stats = run_recorder_node(db, transport, duration_s=duration_s)
+    except MigrationError as e:
+        raise SystemExit(f"error: {e}") from None
+    print(f"node recorder: recorded {stats['recorded']}, dropped {stats['dropped']} (payloads {stats['decoder']}), "
+          f"store errors {stats['errors']}, marked incomplete at start {stats['recovered']}", flush=True)
 
 
 def export(db: Path, out: Path, questionnaire: Path | None = None, drop_free_text: bool = False) -> None:
@@ -226,9 +344,50 @@ def export(db: Path, out: Path, questionnaire: Path | None = None, drop_free_tex
           + f", {s['questionnaire']['n_answers']} questionnaire answers; report: {Path(out) / 'report.html'}")
 
 
+def train(config: Path, resume: bool = False, out: Path | None = None, progress: bool = True) -> None:
+    """Train the GA-DDPG policy (BC on DART demonstrations, DAgger, TD3 with goal auxiliary losses).
+
+    Args:
+        config: TrainConfig TOML (configs/train/); every default lives in policy/training/config.py.
+        resume: continue the run in --out from its last checkpoint.
+        out: run directory (default runs/train/<config name>): policy.pt, metrics.jsonl, training.png, state.
+        progress: show the progress bar.
+    """
+    from policy.training.config import TrainConfig
+    from policy.training.loop import train as train_policy
+
+    try:
+        train_config = load_config(TrainConfig, config)
+    except SpecError as e:
+        raise SystemExit(f"error: {e}") from None
+    out = out or Path("runs/train") / config.stem
+    try:
+        rows = train_policy(train_config, out, resume=resume, progress=progress)
+    except (FileExistsError, FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
+    last = rows[-1] if rows else {}
+    print(f"trained to iteration {last.get('iteration', '-')}; policy {out / 'policy.pt'}, "
+          f"curves {out / 'training.png'}, metrics {out / 'metrics.jsonl'}")
+
+
+def train_plot(run: Path, out: Path | None = None) -> None:
+    """Plot a training run's curves (losses, rollout success, goal error) from its metrics.jsonl.
+
+    Args:
+        run: run directory of `handover train`.
+        out: PNG to write (default: RUN/training.png).
+    """
+    from policy.training.plot import plot_training
+
+    if not (run / "metrics.jsonl").is_file():
+        raise SystemExit(f"error: {run / 'metrics.jsonl'}: no such file (is {run} a `handover train` run?)")
+    print(f"wrote {plot_training(run / 'metrics.jsonl', out or run / 'training.png')}")
+
+
 def main() -> None:
     tyro.extras.subcommand_cli_from_dict(
-        {"trials": trials, "bench": bench, "run": run, "node": node, "export": export},
+        {"trials": trials, "bench": bench, "run": run, "node": node, "export": export, "train": train,
+         "train-plot": train_plot},
         description="Human-to-robot handover: simulation, evaluation and live sessions.",
     )
 

@@ -120,6 +120,7 @@ class CameraCloud(Message):
     points_m: Array  # (N, 3) float32
     labels: Array  # (N,) uint8, the segmentation label of each point
     T_world_camera: Array  # (4, 4) float64
+    trial_uid: str = ""  # the trial the frame belongs to, in simulation ("" live)
 
     def __post_init__(self):
         _require("points_m", self.points_m, "float32", (None, 3))
@@ -137,6 +138,7 @@ class PerceptionTrack(Message):
     velocity_mps: Vec3
     covariance: Array  # (6, 6) or (3, 3) float64, m^2, m^2/s, m^2/s^2
     status: Literal["tracking", "predicting", "lost"]
+    trial_uid: str = ""
 
     def __post_init__(self):
         _require("object_points_m", self.object_points_m, "float32", (None, 3))
@@ -145,30 +147,50 @@ class PerceptionTrack(Message):
 
 
 class RobotState(Message):
+    """The robot at ``header.capture_time_s`` (its own clock: simulated time in simulation)."""
+
     joint_positions_rad: Joints7
     finger_width_m: float
     T_world_ee: Array  # (4, 4) float64
+    finger_speed_mps: float = 0.0
+    gripper_closed: bool = False
+    trial_uid: str = ""  # the trial the robot is in ("" between trials)
+    trial_time_s: float = 0.0  # since the trial's start, on the clock the trial is judged by
 
     def __post_init__(self):
         _require("T_world_ee", self.T_world_ee, "float64", (4, 4))
 
 
 class PolicyAction(Message):
-    """``delta_pose``: (dx, dy, dz) in metres then a rotation vector (rx, ry, rz) in radians,
-    in the current end-effector frame; ``T_ee_goal``: the predicted grasp pose, if any."""
+    """``delta_pose``: (dx, dy, dz) in metres then Euler angles (rx, ry, rz) in radians (xyz,
+    R = Rx Ry Rz, REFERENCE.md), applied as ``T_new = T_ee @ delta`` in the end-effector frame of the robot state it answers (``state_seq``), to be reached in
+    ``duration_s``; all zeros with ``move=False``: no new target. ``close``: the gripper
+    closed (True) or open. ``T_ee_goal``: the predicted grasp pose, if any; ``phase``: the
+    grasp executive's phase (approach, closing, retreat, reopening)."""
 
     delta_pose: tuple[float, float, float, float, float, float]
     close: bool
     T_ee_goal: Array | None = None  # (4, 4) float64
+    duration_s: float = 0.15
+    move: bool = True
+    phase: str = "approach"
+    state_seq: int = -1
+    trial_uid: str = ""
+    grasp_score: float | None = None
 
     def __post_init__(self):
         _require("T_ee_goal", self.T_ee_goal, "float64", (4, 4))
 
 
 class SafetyCommand(Message):
+    """Reach ``joint_targets_rad`` in ``duration_s`` (``move=False``: keep the current motion)."""
+
     joint_targets_rad: Joints7
     gripper_closed: bool
     protective_stop: bool
+    duration_s: float = 0.15
+    move: bool = True
+    trial_uid: str = ""
 
 
 class SafetyStatus(Message):
@@ -194,6 +216,18 @@ class EStop(Message):
 class SessionControl(Message):
     command: str
     params: dict[str, Scalar] = {}
+
+
+class Heartbeat(Message):
+    """A node's sign of life, sent every ``period_s`` on ``heartbeat/<node>``; ``header.seq``
+    counts beats and ``header.capture_time_s`` is the send time. ``host`` and ``pid`` tell
+    one incarnation of a node from the next (a supervisor matches them to its child)."""
+
+    node: str
+    host: str
+    pid: Annotated[int, msgspec.Meta(ge=0)]
+    uptime_s: float
+    period_s: Annotated[float, msgspec.Meta(gt=0)]
 
 
 class Codec:
@@ -301,6 +335,7 @@ class topics:  # noqa: N801 - a namespace, read as topics.CAMERA_CLOUD / topics.
     CONTROL_ESTOP = "control/estop"
     CONTROL_SESSION = "control/session"
     NODE = "node"
+    HEARTBEAT = "heartbeat"  # a prefix, like NODE: Heartbeat messages on heartbeat/<node>
 
     TYPES: dict[str, type[Message]] = {
         CAMERA_CLOUD: CameraCloud,
@@ -328,3 +363,8 @@ class topics:  # noqa: N801 - a namespace, read as topics.CAMERA_CLOUD / topics.
     def node_key(namespace: str, node: str) -> str:
         _check_chunk("node name", node)
         return topics.key(namespace, f"{topics.NODE}/{node}")
+
+    @staticmethod
+    def heartbeat_key(namespace: str, node: str) -> str:
+        _check_chunk("node name", node)
+        return topics.key(namespace, f"{topics.HEARTBEAT}/{node}")

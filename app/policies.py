@@ -1,13 +1,30 @@
-"""Policy names usable on the command line (DESIGN.md): ``expert`` and ``servo`` now;
-``gaddpg`` arrives with the policy issue."""
+"""Policy names usable on the command line (DESIGN.md): ``expert``, ``servo``, ``gaddpg`` (the
+shipped checkpoint), or the path of any gaddpg checkpoint (``*.pt``)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 from policy.servo import ServoPolicy
 from sim_handover.expert import ExpertPlanner
 from sim_handover.interface import Policy
 
-POLICY_NAMES = ("expert", "servo")
+POLICY_NAMES = ("expert", "servo", "gaddpg")
+#: Policies that read the simulator's truth, which no wire carries: live, they run inside the simulator node.
+PRIVILEGED_POLICIES = ("expert",)
+# what `handover train --out checkpoints/gaddpg` writes and `--policy gaddpg` loads
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "gaddpg" / "policy.pt"
+
+
+def is_policy(name: str) -> bool:
+    return name in POLICY_NAMES or name.endswith(".pt")
+
+
+def checkpoint_of(name: str) -> str | None:
+    """The checkpoint file a policy name stands for (None for the non-learned policies)."""
+    if name == "gaddpg":
+        return str(DEFAULT_CHECKPOINT)
+    return name if name.endswith(".pt") else None
 
 
 def make_policy(name: str) -> Policy:
@@ -15,4 +32,14 @@ def make_policy(name: str) -> Policy:
         return ExpertPlanner()
     if name == "servo":
         return ServoPolicy()
-    raise SystemExit(f"unknown policy {name!r}; available: {', '.join(POLICY_NAMES)}")
+    checkpoint = checkpoint_of(name)
+    if checkpoint is not None:
+        import torch
+
+        from policy.gaddpg import GADDPGPolicy
+
+        try:  # batch-1 inference: the CPU, also in forked trial workers
+            return GADDPGPolicy.from_checkpoint(checkpoint, device=torch.device("cpu"))
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"policy {name!r}: {e}") from None
+    raise SystemExit(f"unknown policy {name!r}; available: {', '.join(POLICY_NAMES)} or a checkpoint path (*.pt)")

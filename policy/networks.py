@@ -11,6 +11,11 @@ Inputs shared by both networks (B = batch, N = points, 1024 in the paper):
 Action ``(B, 6)`` = ``[dx, dy, dz, rx, ry, rz]`` in metres / radians (Euler xyz, R = Rx Ry Rz,
 applied ``T_new = T_cur @ delta``); goal ``(B, 7)`` = ``[qw, qx, qy, qz, tx, ty, tz]`` with a
 unit quaternion. See ``policy.losses`` for the pose conversions.
+
+Every forward takes an optional ``groups``: the sampling and grouping indices of the points,
+``sample_groups(points, trunk_config)``. They depend on the points only, so compute them
+once per batch (or once per stored state) and pass them to the actor, the critic and the
+target networks; when omitted each call computes them (a critic call once for both twins).
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ from typing import NamedTuple, Optional, Sequence, Tuple
 import torch
 from torch import Tensor, nn
 
-from policy.pointnet import PointNet2Trunk, TrunkConfig
+from policy.pointnet import BallGroups, PointNet2Trunk, TrunkConfig, sample_groups
+
+Groups = Tuple[BallGroups, BallGroups]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,8 +87,10 @@ class Actor(nn.Module):
         self.goal_head = nn.Linear(hidden[-1], 7)
         self.register_buffer("action_scale", bounds.scale(), persistent=False)
 
-    def forward(self, points: Tensor, features: Optional[Tensor], remaining: Tensor) -> Tuple[Tensor, Tensor]:
-        f = self.trunk(points, features)
+    def forward(
+        self, points: Tensor, features: Optional[Tensor], remaining: Tensor, groups: Optional[Groups] = None
+    ) -> Tuple[Tensor, Tensor]:
+        f = self.trunk(points, features, groups)
         h = self.body(torch.cat([f, _remaining(remaining, f)], dim=-1))
         action = torch.tanh(self.action_head(h)) * self.action_scale.to(h.dtype)
         return action, normalise_goal(self.goal_head(h))
@@ -95,15 +104,17 @@ class CriticOutput(NamedTuple):
 
 
 class _QBranch(nn.Module):
-    def __init__(self, in_channels: int, trunk: TrunkConfig, hidden: Tuple[int, ...]):
+    def __init__(self, point_channels: int, trunk: TrunkConfig, hidden: Tuple[int, ...]):
         super().__init__()
-        self.trunk = PointNet2Trunk(in_channels, trunk)
+        self.trunk = PointNet2Trunk(point_channels, trunk, global_channels=6)
         self.body = mlp((self.trunk.out_dim + 1, *hidden))
         self.q_head = nn.Linear(hidden[-1], 1)
         self.goal_head = nn.Linear(hidden[-1], 7)
 
-    def forward(self, points: Tensor, features: Tensor, remaining: Tensor) -> Tuple[Tensor, Tensor]:
-        f = self.trunk(points, features)
+    def forward(
+        self, points: Tensor, features: Optional[Tensor], action: Tensor, remaining: Tensor, groups: Groups
+    ) -> Tuple[Tensor, Tensor]:
+        f = self.trunk(points, features, groups, global_features=action)
         h = self.body(torch.cat([f, _remaining(remaining, f)], dim=-1))
         return self.q_head(h), normalise_goal(self.goal_head(h))
 
@@ -112,8 +123,9 @@ class Critic(nn.Module):
     """Twin Q_phi(s, a), each twin with its own trunk (independent weights).
 
     Early fusion: the action, divided by the bounds (so each channel is in [-1, 1]), is tiled
-    onto every point as 6 extra channels before the trunk: trunk input channels are
-    ``point_channels + 6``. Each twin: ``[512, remaining] -> 256 -> 256 -> 1`` plus a 7-d goal
+    onto every point as 6 extra channels before the trunk: SA1's input is
+    ``[xyz, point_channels, 6 action channels]`` (the trunk adds the action's contribution
+    once per cloud instead of tiling it, ``PointNet2Trunk(global_channels=6)``). Each twin: ``[512, remaining] -> 256 -> 256 -> 1`` plus a 7-d goal
     head on the last hidden layer.
 
     forward(points (B,N,3), features (B,N,C), action (B,6), remaining (B,)) -> CriticOutput
@@ -131,22 +143,36 @@ class Critic(nn.Module):
         self.bounds = bounds
         self.point_channels = point_channels
         self.normalise_action = normalise_action
-        self.twin1 = _QBranch(point_channels + 6, trunk, hidden)
-        self.twin2 = _QBranch(point_channels + 6, trunk, hidden)
+        self.trunk_config = trunk
+        self.twin1 = _QBranch(point_channels, trunk, hidden)
+        self.twin2 = _QBranch(point_channels, trunk, hidden)
         self.register_buffer("action_scale", bounds.scale(), persistent=False)
 
-    def fuse(self, points: Tensor, features: Optional[Tensor], action: Tensor) -> Tensor:
-        """Per-point critic input channels ``(B, N, C + 6)``."""
-        a = action / self.action_scale.to(action.dtype) if self.normalise_action else action
-        tiled = a.unsqueeze(1).expand(-1, points.shape[1], -1)
-        return tiled if features is None or self.point_channels == 0 else torch.cat([features, tiled], dim=-1)
+    def _action_channels(self, action: Tensor) -> Tensor:
+        return action / self.action_scale.to(action.dtype) if self.normalise_action else action
 
-    def forward(self, points: Tensor, features: Optional[Tensor], action: Tensor, remaining: Tensor) -> CriticOutput:
-        x = self.fuse(points, features, action)
-        q1, g1 = self.twin1(points, x, remaining)
-        q2, g2 = self.twin2(points, x, remaining)
+    def forward(
+        self,
+        points: Tensor,
+        features: Optional[Tensor],
+        action: Tensor,
+        remaining: Tensor,
+        groups: Optional[Groups] = None,
+    ) -> CriticOutput:
+        groups = sample_groups(points, self.trunk_config) if groups is None else groups
+        a = self._action_channels(action)
+        q1, g1 = self.twin1(points, features, a, remaining, groups)
+        q2, g2 = self.twin2(points, features, a, remaining, groups)
         return CriticOutput(q1, q2, g1, g2)
 
-    def q1(self, points: Tensor, features: Optional[Tensor], action: Tensor, remaining: Tensor) -> Tensor:
+    def q1(
+        self,
+        points: Tensor,
+        features: Optional[Tensor],
+        action: Tensor,
+        remaining: Tensor,
+        groups: Optional[Groups] = None,
+    ) -> Tensor:
         """Only twin 1 (the TD3 actor loss uses Q1): ``(B, 1)``; half the cost of forward."""
-        return self.twin1(points, self.fuse(points, features, action), remaining)[0]
+        groups = sample_groups(points, self.trunk_config) if groups is None else groups
+        return self.twin1(points, features, self._action_channels(action), remaining, groups)[0]

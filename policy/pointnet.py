@@ -4,12 +4,15 @@ Shapes use channels-last throughout: points ``(B, N, 3)``, per-point features ``
 grouped tensors ``(B, npoint, nsample, C)``. The shared per-point MLPs are ``nn.Linear``
 layers applied on the last axis (measured faster than ``Conv2d`` with 1x1 kernels on CPU).
 
-Structure (GA-DDPG, REFERENCE.md section 1; ``TrunkConfig()`` defaults are these sizes):
+Structure (GA-DDPG, REFERENCE.md section 1; ``TrunkConfig.paper()`` has these sizes):
 
     SA1  npoint 32, radius 0.02, nsample 64,  MLP [C+3, 64, 64, 128]
     SA2  npoint 32, radius 0.04, nsample 128, MLP [128+3, 128, 128, 256]
     SA3  group-all,                           MLP [256+3, 256, 256, 512]
     FC   512 -> 1024 -> 512 (norm, ReLU after each)
+
+``TrunkConfig()`` (the default, "cpu") keeps every layer and width and takes fewer
+neighbours per ball; see its docstring and the README section "Policy network on CPU".
 
 Conventions copied from the reference PointNet++ CUDA ops (``pointnet2_ops``):
 
@@ -21,12 +24,26 @@ Conventions copied from the reference PointNet++ CUDA ops (``pointnet2_ops``):
 * grouped xyz are relative to the centre and not divided by the radius; the group-all
   layer concatenates the absolute xyz (``use_xyz=True``).
 
+Where the time goes, and what is done about it (all exact, not approximations):
+
+* Sampling and grouping indices depend on the points only, never on features or weights,
+  so ``sample_groups`` computes them once (under no_grad) and every trunk that sees the same
+  points (actor, both critic twins, their targets) reuses them; they can also be computed
+  once when a state is stored and kept in the replay buffer.
+* SA2's input is SA1's 32 centres and it picks 32 of them: FPS would return all of them in
+  another order, and the layers after it (ball query with nsample >= 32, group-all max
+  pooling) do not depend on that order, so SA2 uses them in index order without FPS.
+* The first linear layer of a ball layer acts on ``[p_j - c_i, f_j, g]`` (``g``: channels
+  tiled onto every point, e.g. the critic's action), so it splits into a per-point term
+  ``W_p p_j + W_f f_j`` computed once per point and gathered, minus a per-centre term
+  ``W_p c_i``, plus a per-cloud term ``W_g g``: the widest input never gets grouped and
+  the tiled channels are never materialised.
+
 Normalisation choice (``TrunkConfig.norm``):
 
-* ``"batch"`` (default, as the paper's PointNet++): ``BatchNorm1d`` over all
-  ``B * npoint * nsample`` rows of a channel. In ``train()`` mode the FC layers need a
-  batch of at least 2; run rollouts (batch 1) in ``eval()`` mode, which uses the running
-  statistics.
+* ``"batch"`` (as the paper's PointNet++): ``BatchNorm1d`` over all grouped rows of a
+  channel. In ``train()`` mode the FC layers need a batch of at least 2; run rollouts
+  (batch 1) in ``eval()`` mode, which uses the running statistics.
 * ``"layer"``: ``LayerNorm`` over the channels of each row; batch-size independent, the
   same in train and eval mode (useful for small or highly correlated RL batches).
 * ``"none"``: no normalisation (Linear bias + ReLU only).
@@ -35,7 +52,7 @@ Normalisation choice (``TrunkConfig.norm``):
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional, Sequence, Tuple
+from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -55,18 +72,17 @@ def farthest_point_sample(xyz: Tensor, npoint: int) -> Tensor:
     B, N, _ = xyz.shape
     if npoint > N:
         raise ValueError(f"npoint {npoint} > number of points {N}")
-    device = xyz.device
-    idx = torch.zeros(B, npoint, dtype=torch.long, device=device)
-    dist = torch.full((B, N), float("inf"), dtype=xyz.dtype, device=device)
-    farthest = torch.zeros(B, dtype=torch.long, device=device)
-    batch = torch.arange(B, device=device)
-    for i in range(npoint):
-        idx[:, i] = farthest
-        centre = xyz[batch, farthest].unsqueeze(1)  # (B, 1, 3)
-        d = ((xyz - centre) ** 2).sum(-1)
-        dist = torch.minimum(dist, d)
-        farthest = dist.argmax(-1)
-    return idx
+    # few, large ops per iteration: the loop is sequential, so per-op overhead sets the
+    # batch-1 cost and memory passes the batch-128 cost
+    dist = torch.full((B, N), float("inf"), dtype=xyz.dtype, device=xyz.device)
+    farthest = torch.zeros(B, 1, dtype=torch.long, device=xyz.device)
+    picks = []
+    for _ in range(npoint):
+        picks.append(farthest)
+        centre = torch.gather(xyz, 1, farthest.unsqueeze(-1).expand(B, 1, 3))
+        torch.minimum(dist, (xyz - centre).square_().sum(-1), out=dist)
+        farthest = dist.argmax(-1, keepdim=True)
+    return torch.cat(picks, dim=1)
 
 
 def ball_query(radius: float, nsample: int, xyz: Tensor, new_xyz: Tensor) -> Tensor:
@@ -77,29 +93,34 @@ def ball_query(radius: float, nsample: int, xyz: Tensor, new_xyz: Tensor) -> Ten
     neighbour found (PointNet++ convention); index 0 if a centre has no neighbour.
     """
     B, N, _ = xyz.shape
-    d2 = _sq_dist(new_xyz, xyz)  # (B, S, N)
-    ar = torch.arange(N, device=xyz.device).expand_as(d2)
-    cand = torch.where(d2 < radius * radius, ar, torch.full_like(ar, N))
-    k = min(nsample, N)
-    cand = cand.topk(k, dim=-1, largest=False, sorted=True).values  # (B, S, k) ascending
-    first = cand[..., :1]
+    S = new_xyz.shape[1]
+    inside = _sq_dist(new_xyz, xyz) < radius * radius  # (B, S, N)
+    # the r-th point inside (in index order) goes to slot r-1; the rest to a dropped slot
+    rank = inside.cumsum(-1, dtype=torch.int32)
+    slot = torch.where(inside & (rank <= nsample), rank - 1, nsample).long()
+    idx = torch.full((B, S, nsample + 1), N, dtype=torch.long, device=xyz.device)
+    idx.scatter_(2, slot, torch.arange(N, device=xyz.device).expand(B, S, N))
+    idx = idx[..., :nsample]
+    first = idx[..., :1]
     first = torch.where(first == N, torch.zeros_like(first), first)
-    cand = torch.where(cand == N, first.expand_as(cand), cand)
-    if k < nsample:  # fewer points than nsample: pad with the first neighbour
-        cand = torch.cat([cand, first.expand(B, cand.shape[1], nsample - k)], dim=-1)
-    return cand
+    return torch.where(idx == N, first.expand_as(idx), idx)
 
 
 def _sq_dist(a: Tensor, b: Tensor) -> Tensor:
-    """Exact squared distances ``(B, S, N)`` (no ``a^2 + b^2 - 2ab`` cancellation)."""
-    return ((a.unsqueeze(2) - b.unsqueeze(1)) ** 2).sum(-1)
+    """Exact squared distances ``(B, S, N)`` (no ``a^2 + b^2 - 2ab`` cancellation), one
+    coordinate at a time (a reduction over a last axis of 3 is slow)."""
+    d = None
+    for k in range(3):
+        e = (a[..., k].unsqueeze(2) - b[..., k].unsqueeze(1)).square_()
+        d = e if d is None else d.add_(e)
+    return d
 
 
 def gather_points(values: Tensor, idx: Tensor) -> Tensor:
     """values ``(B, N, C)``, idx ``(B, ...)`` long -> ``(B, ..., C)``."""
-    B = values.shape[0]
-    batch = torch.arange(B, device=values.device).view(B, *([1] * (idx.dim() - 1)))
-    return values[batch, idx]
+    B, C = values.shape[0], values.shape[-1]
+    flat = idx.reshape(B, -1, 1).expand(-1, -1, C)
+    return torch.gather(values, 1, flat).reshape(*idx.shape, C)
 
 
 def group(
@@ -110,6 +131,13 @@ def group(
     if features is None:
         return grouped_xyz
     return torch.cat([grouped_xyz, gather_points(features, idx)], dim=-1)
+
+
+class BallGroups(NamedTuple):
+    """Sampling and grouping indices of one ball layer for a batch of clouds."""
+
+    centres: Tensor  # (B, npoint) long, into the layer's input points
+    neighbours: Tensor  # (B, npoint, nsample) long, into the layer's input points
 
 
 # ----------------------------------------------------------------------------- layers
@@ -158,39 +186,78 @@ class SAConfig:
     mlp: Tuple[int, ...]
 
 
-class SetAbstraction(nn.Module):
-    """Sample (FPS) -> ball-query group -> shared MLP -> max-pool over the group."""
+def sample_ball_layer(cfg: SAConfig, xyz: Tensor) -> BallGroups:
+    """FPS centres and ball-query neighbours of one layer (no gradient)."""
+    with torch.no_grad():
+        B, N, _ = xyz.shape
+        if cfg.npoint == N:  # FPS would return every point, only in another order (module docstring)
+            centres = torch.arange(N, device=xyz.device).expand(B, N)
+        else:
+            centres = farthest_point_sample(xyz, cfg.npoint)
+        neighbours = ball_query(cfg.radius, cfg.nsample, xyz, gather_points(xyz, centres))
+    return BallGroups(centres, neighbours)
 
-    def __init__(self, in_channels: int, cfg: SAConfig, norm: str):
+
+class SetAbstraction(nn.Module):
+    """Sample (FPS) -> ball-query group -> shared MLP -> max-pool over the group.
+
+    ``global_channels`` extra input channels are the same for every point of a cloud
+    (passed once per cloud as ``global_features``): they are part of the MLP's input width.
+    """
+
+    def __init__(self, in_channels: int, cfg: SAConfig, norm: str, global_channels: int = 0):
         super().__init__()
+        if cfg.npoint is None and global_channels:
+            raise ValueError("global channels are only supported on a ball layer")
         self.cfg = cfg
-        self.mlp = shared_mlp((in_channels + 3, *cfg.mlp), norm)
+        self.in_channels = in_channels
+        self.global_channels = global_channels
+        self.mlp = shared_mlp((in_channels + 3 + global_channels, *cfg.mlp), norm)
         self.out_channels = cfg.mlp[-1]
 
-    def forward(self, xyz: Tensor, features: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
-        """xyz ``(B, N, 3)``, features ``(B, N, C)`` or None -> new_xyz ``(B, S, 3)``
-        (``S = 1`` and the origin for group-all), new features ``(B, S, C_out)``."""
+    def forward(
+        self,
+        xyz: Tensor,
+        features: Optional[Tensor],
+        groups: Optional[BallGroups] = None,
+        global_features: Optional[Tensor] = None,
+    ) -> Tuple[Tensor, Tensor]:
+        """xyz ``(B, N, 3)``, features ``(B, N, C)`` or None, groups from
+        ``sample_ball_layer`` (computed here when None), global_features ``(B, G)`` ->
+        new_xyz ``(B, S, 3)`` (``S = 1`` and the origin for group-all), new features
+        ``(B, S, C_out)``."""
         cfg = self.cfg
         if cfg.npoint is None:
-            new_xyz = xyz.new_zeros(xyz.shape[0], 1, 3)
             grouped = xyz if features is None else torch.cat([xyz, features], dim=-1)
-            grouped = grouped.unsqueeze(1)  # (B, 1, N, 3 + C)
-        else:
-            with torch.no_grad():
-                fps_idx = farthest_point_sample(xyz.detach(), cfg.npoint)
-            new_xyz = gather_points(xyz, fps_idx)
-            with torch.no_grad():
-                idx = ball_query(cfg.radius, cfg.nsample, xyz.detach(), new_xyz.detach())
-            grouped = group(xyz, features, new_xyz, idx)  # (B, S, K, 3 + C)
-        return new_xyz, self.mlp(grouped).amax(dim=2)
+            return xyz.new_zeros(xyz.shape[0], 1, 3), self.mlp(grouped).amax(dim=1, keepdim=True)
+        if groups is None:
+            groups = sample_ball_layer(cfg, xyz.detach())
+        new_xyz = gather_points(xyz, groups.centres)
+        first = self.mlp[0]
+        w_xyz, w_feat, w_global = first.weight.split([3, self.in_channels, self.global_channels], dim=1)
+        per_point = xyz @ w_xyz.T
+        if features is not None and self.in_channels:
+            per_point = per_point + features @ w_feat.T
+        per_centre = new_xyz @ w_xyz.T  # (B, S, C1), subtracted from every member
+        if self.global_channels:
+            if global_features is None or global_features.shape != (xyz.shape[0], self.global_channels):
+                raise ValueError(f"global_features must be (B, {self.global_channels}), got "
+                                 f"{None if global_features is None else tuple(global_features.shape)}")
+            per_centre = per_centre - (global_features @ w_global.T).unsqueeze(1)
+        if first.bias is not None:
+            per_centre = per_centre - first.bias
+        h = gather_points(per_point, groups.neighbours) - per_centre.unsqueeze(2)  # (B, S, K, C1)
+        # max over the group via max(dim): its backward scatters to the argmax only,
+        # about twice as fast as amax's tie-splitting backward on these tensors
+        return new_xyz, self.mlp[1:](h).max(dim=2).values
 
 
 @dataclasses.dataclass(frozen=True)
 class TrunkConfig:
-    """Every size of the trunk. The defaults are the paper's / original code's sizes."""
+    """Every size of the trunk. The defaults are the "cpu" sizes; ``paper()`` the paper's."""
 
-    sa1: SAConfig = SAConfig(32, 0.02, 64, (64, 64, 128))
-    sa2: SAConfig = SAConfig(32, 0.04, 128, (128, 128, 256))
+    sa1: SAConfig = SAConfig(32, 0.02, 32, (64, 64, 128))
+    sa2: SAConfig = SAConfig(32, 0.04, 32, (128, 128, 256))
     sa3: SAConfig = SAConfig(None, 0.0, 0, (256, 256, 512))
     fc: Tuple[int, ...] = (1024, 512)
     norm: str = "batch"
@@ -200,8 +267,11 @@ class TrunkConfig:
         return self.fc[-1] if self.fc else self.sa3.mlp[-1]
 
     @classmethod
-    def paper(cls) -> "TrunkConfig":
-        return cls()
+    def paper(cls, norm: str = "batch") -> "TrunkConfig":
+        """The paper's / original code's sizes: SA1 nsample 64, SA2 nsample 128."""
+        d = cls()
+        return cls(sa1=dataclasses.replace(d.sa1, nsample=64), sa2=dataclasses.replace(d.sa2, nsample=128),
+                   sa3=d.sa3, fc=d.fc, norm=norm)
 
     @classmethod
     def cpu_small(cls, norm: str = "batch") -> "TrunkConfig":
@@ -214,32 +284,57 @@ class TrunkConfig:
         in ``train()`` mode weight the repeats differently, so training is not bit-identical).
         SA1 (1024 points, nsample 64 -> 32) does drop neighbours in dense regions.
         """
-        d = cls()
-        return cls(
-            sa1=dataclasses.replace(d.sa1, nsample=32),
-            sa2=dataclasses.replace(d.sa2, nsample=32),
-            sa3=d.sa3,
-            fc=d.fc,
-            norm=norm,
-        )
+        return dataclasses.replace(cls(), norm=norm)
+
+
+def sample_groups(points: Tensor, config: TrunkConfig) -> Tuple[BallGroups, BallGroups]:
+    """Indices of SA1 and SA2 for clouds ``points (B, N, 3)``; any trunk with the same
+    ``config`` sampling sizes (npoint, radius, nsample) can take them (``groups=``)."""
+    with torch.no_grad():
+        points = points.detach()
+        g1 = sample_ball_layer(config.sa1, points)
+        g2 = sample_ball_layer(config.sa2, gather_points(points, g1.centres))
+    return g1, g2
+
+
+def _check_groups(groups: Tuple[BallGroups, BallGroups], config: TrunkConfig, B: int) -> None:
+    for name, g, cfg in zip(("sa1", "sa2"), groups, (config.sa1, config.sa2)):
+        if g.neighbours.shape != (B, cfg.npoint, cfg.nsample):
+            raise ValueError(f"groups for {name} have shape {tuple(g.neighbours.shape)}, the trunk expects "
+                             f"{(B, cfg.npoint, cfg.nsample)}: compute them with sample_groups(points, config)")
 
 
 class PointNet2Trunk(nn.Module):
-    """PointNet++ encoder: ``(points (B,N,3), features (B,N,C)) -> (B, config.out_dim)``."""
+    """PointNet++ encoder: ``(points (B,N,3), features (B,N,C)) -> (B, config.out_dim)``.
 
-    def __init__(self, in_channels: int, config: TrunkConfig = TrunkConfig()):
+    ``global_channels``: per-cloud channels tiled onto every point of SA1's input (the
+    critic's action); passed to forward as ``global_features (B, G)``.
+    """
+
+    def __init__(self, in_channels: int, config: TrunkConfig = TrunkConfig(), global_channels: int = 0):
         super().__init__()
         self.in_channels = in_channels
+        self.global_channels = global_channels
         self.config = config
-        self.sa1 = SetAbstraction(in_channels, config.sa1, config.norm)
+        self.sa1 = SetAbstraction(in_channels, config.sa1, config.norm, global_channels)
         self.sa2 = SetAbstraction(self.sa1.out_channels, config.sa2, config.norm)
         self.sa3 = SetAbstraction(self.sa2.out_channels, config.sa3, config.norm)
         self.fc = shared_mlp((self.sa3.out_channels, *config.fc), config.norm)
         self.out_dim = config.out_dim
 
-    def forward(self, points: Tensor, features: Optional[Tensor] = None) -> Tensor:
+    def sample(self, points: Tensor) -> Tuple[BallGroups, BallGroups]:
+        return sample_groups(points, self.config)
+
+    def forward(
+        self,
+        points: Tensor,
+        features: Optional[Tensor] = None,
+        groups: Optional[Tuple[BallGroups, BallGroups]] = None,
+        global_features: Optional[Tensor] = None,
+    ) -> Tensor:
         """points ``(B, N, 3)`` (hand frame, metres); features ``(B, N, in_channels)`` or
-        None when ``in_channels == 0``. Returns ``(B, out_dim)``."""
+        None when ``in_channels == 0``; groups from ``sample_groups(points, config)``
+        (computed here when None). Returns ``(B, out_dim)``."""
         if points.dim() != 3 or points.shape[-1] != 3:
             raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
         if self.in_channels == 0:
@@ -248,7 +343,11 @@ class PointNet2Trunk(nn.Module):
             raise ValueError(
                 f"features must be (B, N, {self.in_channels}), got {None if features is None else tuple(features.shape)}"
             )
-        xyz, f = self.sa1(points, features)
-        xyz, f = self.sa2(xyz, f)
+        if groups is None:
+            groups = self.sample(points)
+        else:
+            _check_groups(groups, self.config, points.shape[0])
+        xyz, f = self.sa1(points, features, groups[0], global_features)
+        xyz, f = self.sa2(xyz, f, groups[1])
         _, f = self.sa3(xyz, f)
         return self.fc(f.squeeze(1))

@@ -13,15 +13,13 @@ import dataclasses
 
 import numpy as np
 
-from perception.pipeline import Perception, PerceptionConfig, Track
-from sim_handover.camera import frame_to_points
+from perception.pipeline import PerceptionConfig, Track
+from policy.cage import CAGE_MAX, CAGE_MIN, cage_count  # noqa: F401  (CAGE_*: part of this module's API)
+from policy.perceive import PerceptionFeed
 from sim_handover.expert import limit_delta
 from sim_handover.interface import Action, Observation
-from sim_handover.transforms import delta_from_pose, invert, make_pose, rotation_angle, transform_points
+from sim_handover.transforms import delta_from_pose, invert, make_pose, rotation_angle
 
-# Cage region between the fingers in the hand frame (REFERENCE.md section 1)
-CAGE_MIN = np.array([-0.02, -0.05, 0.06])
-CAGE_MAX = np.array([0.02, 0.05, 0.11])
 PALM_FRONT_M = 0.066  # the palm's front face along the approach axis of the hand frame
 
 
@@ -42,11 +40,6 @@ class ServoConfig:
     cage_points_at_grasp: int = 6  # ... or this many once the hand is at the grasp pose
     at_grasp_m: float = 0.012
     latency_s: float = 0.1  # aim ahead by the time from capture to motion
-
-
-def cage_count(object_points_world: np.ndarray, T_world_ee: np.ndarray) -> int:
-    local = transform_points(invert(T_world_ee), object_points_world)
-    return int(np.all((local > CAGE_MIN) & (local < CAGE_MAX), axis=1).sum())
 
 
 def grasp_pose(track: Track, T_world_ee: np.ndarray, config: ServoConfig, aim: np.ndarray) -> np.ndarray | None:
@@ -92,22 +85,24 @@ class ServoPolicy:
 
     def __init__(self, config: ServoConfig = ServoConfig()):
         self.config = config
-        self.perception = Perception(config.perception)
-        self.track: Track | None = None
+        self.feed = PerceptionFeed(config.perception)
         self._on_final_line = False
 
+    @property
+    def track(self) -> Track | None:
+        return self.feed.track
+
+    def observe_track(self, track: Track) -> None:
+        self.feed.observe(track)
+
     def reset(self, seed: int) -> None:
-        self.perception = Perception(dataclasses.replace(self.config.perception, seed=seed))
-        self.track = None
+        self.feed.reset(seed)
         self._on_final_line = False
 
     def act(self, obs: Observation) -> Action:
         c = self.config
-        for frame in obs.frames:
-            points, labels = frame_to_points(frame)
-            self.track = self.perception.step(points, labels, frame.capture_time)
-        track = self.track
-        if track is None or track.status in ("init", "lost") or len(track.object_points) == 0:
+        track = self.feed.update(obs.frames)
+        if track is None:
             return Action(np.zeros(6))
         T_ee = obs.T_world_ee
         caged = cage_count(track.object_points, T_ee)

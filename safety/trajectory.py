@@ -144,8 +144,10 @@ def _calculate(inp: InputParameter, vmax, amax, jmax, q_target, scale,
 
 def plan_joint_trajectory(q0, dq0, ddq0, q_target, limits: PandaLimits = PANDA_LIMITS,
                           profile: HRISpeedProfile = DEFAULT_PROFILE, scale: float = 1.0,
-                          margins: JointMargins = DEFAULT_MARGINS) -> JointTrajectory:
-    """Time-synchronised jerk-limited trajectory from (q0, dq0, ddq0) to ``q_target`` at rest.
+                          margins: JointMargins = DEFAULT_MARGINS,
+                          minimum_duration_s: float | None = None) -> JointTrajectory:
+    """Time-synchronised jerk-limited trajectory from (q0, dq0, ddq0) to ``q_target`` at rest,
+    taking at least ``minimum_duration_s`` if given (the robot's follower plans the same way).
 
     ``q_target`` must lie inside the joint margins (clamp it first with
     ``safety.limits.clamp_to_limits``); ``scale`` in (0, 1] multiplies the velocity limits.
@@ -167,6 +169,8 @@ def plan_joint_trajectory(q0, dq0, ddq0, q_target, limits: PandaLimits = PANDA_L
     inp.target_velocity = np.zeros(N_JOINTS)
     inp.target_acceleration = np.zeros(N_JOINTS)
     inp.max_velocity, inp.max_acceleration, inp.max_jerk = vmax, amax, jmax
+    if minimum_duration_s is not None:
+        inp.minimum_duration = float(minimum_duration_s)
     return _calculate(inp, vmax, amax, jmax, qt, scale, limits)
 
 
@@ -215,7 +219,8 @@ def plan_with_cartesian_cap(q0, dq0, ddq0, q_target,
                             limits: PandaLimits = PANDA_LIMITS,
                             profile: HRISpeedProfile = DEFAULT_PROFILE, scale: float = 1.0,
                             margins: JointMargins = DEFAULT_MARGINS,
-                            samples: int = 100, iterations: int = 6) -> JointTrajectory:
+                            samples: int = 100, iterations: int = 6,
+                            minimum_duration_s: float | None = None) -> JointTrajectory:
     """Plan, measure the peak TCP speed ``ee_speed(q, dq)`` at ``samples`` points, and lower
     the velocity scale until the peak is under the profile's cap (5 % safety factor per
     retry). Sampling is a check, not a proof; combine with :func:`scale_for_jacobian_norm`
@@ -223,7 +228,7 @@ def plan_with_cartesian_cap(q0, dq0, ddq0, q_target,
     cap = profile.cartesian_speed_cap_mps
     s = scale
     for _ in range(iterations):
-        traj = plan_joint_trajectory(q0, dq0, ddq0, q_target, limits, profile, s, margins)
+        traj = plan_joint_trajectory(q0, dq0, ddq0, q_target, limits, profile, s, margins, minimum_duration_s)
         ts = np.linspace(0.0, traj.duration, samples)
         peak = max(float(ee_speed(*traj.sample(t)[:2])) for t in ts)
         if peak <= cap:

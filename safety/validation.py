@@ -44,7 +44,8 @@ class ActionBounds:
     tolerance: float = 1e-9
     delta_fields: tuple[str, ...] = ("delta_pose", "delta")  # exactly one must be present
     required_fields: tuple[str, ...] = ("close",)
-    optional_fields: tuple[str, ...] = ("T_ee_goal", "header")
+    optional_fields: tuple[str, ...] = ("T_ee_goal", "header", "duration_s", "move", "phase", "state_seq",
+                                        "trial_uid", "grasp_score")
 
 
 DEFAULT_BOUNDS = ActionBounds()

@@ -36,6 +36,7 @@ class BatchJob:
     config: TrialConfig
     trial_spec: TrialSpec | None
     video_dir: Path | None
+    make_to_joints: Callable[[], Callable] | None = None  # the safety stage, fresh for each trial
 
 
 def run_job(job: BatchJob) -> TrialResult | dict:
@@ -43,7 +44,8 @@ def run_job(job: BatchJob) -> TrialResult | dict:
     try:
         clip = ClipRecorder(job.config.policy_dt_s) if job.video_dir else None
         runner = TrialRunner(job.key, job.make_policy(), job.config, job.trial_spec,
-                             model=resolve_object(job.key.object))
+                             model=resolve_object(job.key.object),
+                             to_joints=job.make_to_joints() if job.make_to_joints else None)
         result = runner.run(before_step=clip.capture if clip else None)
         if clip:
             k = job.key

@@ -44,6 +44,37 @@ class Action:
     T_ee_goal: np.ndarray | None = None  # predicted grasp relative to the current hand
 
 
+@dataclasses.dataclass(frozen=True)
+class JointLimits:
+    """The arm's rated joint limits (rad/s, rad/s^2, rad/s^3; 7 each), as its controller knows them."""
+
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class JointCommand:
+    """What the robot executes: move to ``q_target`` (rad, 7) over ``duration_s`` (``None``:
+    keep the current motion), gripper closed or open.
+
+    With ``limits`` the joint controller follows a jerk-limited trajectory (ruckig, re-planned
+    toward the newest target) within ``speed_scale``, ``acceleration_scale`` and
+    ``jerk_scale`` times the rated limits, never faster than ``duration_s``; ``halt`` (or a
+    protective stop) brakes to rest wherever the arm gets to. Without ``limits`` (a bare
+    world, no safety layer) it interpolates linearly over ``duration_s``."""
+
+    q_target: np.ndarray | None
+    duration_s: float
+    gripper_closed: bool
+    protective_stop: bool = False  # the safety layer stops the arm (recorded in the trial)
+    halt: bool = False  # brake smoothly to rest (no target)
+    limits: JointLimits | None = None
+    speed_scale: float = 1.0
+    acceleration_scale: float = 1.0
+    jerk_scale: float = 1.0
+
+
 class Policy(Protocol):
     name: str
     needs_camera: bool

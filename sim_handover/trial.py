@@ -1,9 +1,9 @@
-"""One handover trial in lock-step: world, camera, policy, post-grasp retreat, judge.
+"""One handover trial: world, camera, judge, and in lock-step the policy and its executive.
 
 The policy runs every ``policy_dt_s`` (0.15 s, as in HandoverSim); physics runs in between.
-After the policy closes the gripper, the shared post-grasp behaviour takes over for every
-policy alike: wait for the fingers to close, then carry the object to the goal point; if
-nothing is between the fingers the gripper reopens, backs off and the policy tries again.
+After the policy closes the gripper, the shared grasp executive (sim_handover/executive.py)
+takes over for every policy alike. The live simulator node drives the same runner in
+wall-clock time, with joint commands arriving from the safety node.
 """
 
 from __future__ import annotations
@@ -18,15 +18,15 @@ from typing import Callable
 import numpy as np
 
 from sim_handover.camera import CameraConfig, Label, RaycastCamera
-from sim_handover.expert import limit_delta
+from sim_handover.executive import ArmCommand, ExecutiveConfig, GraspExecutive, RobotSnapshot
 from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps
 from sim_handover.hand import Grip, candidate_grips, hand_parts_for, sample_hold
-from sim_handover.interface import Observation, Policy, PrivilegedState
+from sim_handover.interface import JointCommand, JointLimits, Observation, Policy, PrivilegedState
+from sim_handover.joint_meter import JointMeter
 from sim_handover.judge import JudgeConfig, OutcomeJudge
 from sim_handover.motions import MotionConfig, TrialSpec, setting_motion
 from sim_handover.objects import ObjectModel, resolve_object
 from sim_handover.shapes import body_mesh
-from sim_handover.transforms import make_pose, pose_from_delta
 from sim_handover.world import HandoverWorld, WorldConfig
 
 GRASP_CACHE_DIR = Path.home() / ".cache" / "handover" / "grasps"
@@ -41,16 +41,9 @@ class TrialConfig:
     # the policy and perception read object and hand points: cast only where those can be
     camera: CameraConfig = CameraConfig(focus_labels=(Label.OBJECT, Label.HAND))
     grasps: GraspConfig = GraspConfig()
+    executive: ExecutiveConfig = ExecutiveConfig()
     policy_dt_s: float = 0.15
     camera_on: bool | None = None  # None: only when the policy needs it
-    min_close_s: float = 0.3
-    max_close_s: float = 1.2
-    fingers_still_mps: float = 0.005
-    closing_track_m: float = 0.01  # per-step motion allowed while the fingers close
-    closing_track_rad: float = 0.08
-    empty_grasp_width_m: float = 0.002  # fingers closer than this hold nothing
-    back_off_m: float = 0.05
-    retreat_speed_mps: float = 0.3
     metrics_every: int = 8  # physics steps between hand-distance and speed samples (30 Hz)
     min_free_grasps: int = 20  # a grip must leave at least this many grasps to the robot
 
@@ -138,6 +131,11 @@ class TrialResult:
     protective_stops: int
     sim_time_s: float
     grip: str
+    # measured peak joint velocity / acceleration / jerk as fractions of the arm's rated limits
+    # (None when no command carried the limits: a bare world without a safety layer)
+    max_joint_velocity_ratio: float | None = None
+    max_joint_acceleration_ratio: float | None = None
+    max_joint_jerk_ratio: float | None = None
     # timeline for study fluency metrics: {"t_s", "kind", "detail"}; not part of the Trials JSON
     events: list[dict] = dataclasses.field(default_factory=list)
 
@@ -148,6 +146,9 @@ class TrialResult:
             "time_to_handover_s": self.time_to_handover_s, "grasp_attempts": self.grasp_attempts,
             "min_hand_distance_m": self.min_hand_distance_m, "max_ee_speed_mps": self.max_ee_speed_mps,
             "protective_stops": self.protective_stops, "sim_time_s": self.sim_time_s, "grip": self.grip,
+            "max_joint_velocity_ratio": self.max_joint_velocity_ratio,
+            "max_joint_acceleration_ratio": self.max_joint_acceleration_ratio,
+            "max_joint_jerk_ratio": self.max_joint_jerk_ratio,
         }
 
 
@@ -171,31 +172,55 @@ def build_world(key: TrialKey, config: TrialConfig, trial_spec: TrialSpec | None
     return HandoverWorld(config.world, model, grip, hold, motion), rng
 
 
-class TrialRunner:
-    """Steps one trial; ``run()`` to the end, or ``step()`` one policy step at a time (live views)."""
+def ik_joint_command(command: ArmCommand, runner: "TrialRunner") -> JointCommand:
+    """The arm command through the world's own IK (lock-step trials without a safety stage)."""
+    q = None if command.T_world_ee is None else runner.world.solve_ik(command.T_world_ee)[0]
+    return JointCommand(q, command.duration_s, command.gripper_closed)
 
-    def __init__(self, key: TrialKey, policy: Policy, config: TrialConfig = TrialConfig(),
-                 trial_spec: TrialSpec | None = None, model: ObjectModel | None = None):
+
+class TrialRunner:
+    """One trial: the world, its camera and judge, and the robot side of the loop.
+
+    Lock-step (``policy`` given): ``run()`` to the end, or ``step()`` one policy step at a
+    time (live views); each step runs the grasp executive with the policy, turns its arm
+    command into joint targets (``to_joints``; by default the world's own IK) and steps the
+    physics. Live (``policy=None``): the simulator node calls :meth:`physics_step` in
+    wall-clock time and :meth:`apply` for each joint command that arrives.
+    """
+
+    def __init__(self, key: TrialKey, policy: Policy | None, config: TrialConfig = TrialConfig(),
+                 trial_spec: TrialSpec | None = None, model: ObjectModel | None = None,
+                 to_joints: Callable[[ArmCommand, "TrialRunner"], JointCommand] | None = None,
+                 camera_on: bool | None = None):
         self.key, self.policy, self.config = key, policy, config
         self.world, self.rng = build_world(key, config, trial_spec, model)
         w = self.world
         self.grasps_obj = grasp_set(w.obj, w.grip, config.grasps)
         self.judge = OutcomeJudge(config.judge, w.dt)
-        camera_on = policy.needs_camera if config.camera_on is None else config.camera_on
+        if camera_on is None:
+            camera_on = policy.needs_camera if config.camera_on is None else config.camera_on
         self.camera = RaycastCamera(config.camera) if camera_on else None
         self.camera_rng = np.random.default_rng(self.rng.integers(1 << 63))
         self.substeps = int(round(config.policy_dt_s * config.world.physics_hz))
         self.horizon = int(np.ceil(config.judge.timeout_s / config.policy_dt_s))
-        policy.reset(key.trial_seed)
+        self.executive = GraspExecutive(config.executive, config.policy_dt_s, config.judge.goal_position_m)
+        self.to_joints = to_joints or ik_joint_command
+        if policy is not None:
+            policy.reset(key.trial_seed)
         self.step_index = 0
-        self.phase = "approach"
-        self.phase_started = 0.0
+        self.gripper_closed = False
         self.attempts = 0
+        self.protective_stops = 0
+        self._stopped = False
+        self.joint_meter = JointMeter(w.dt)
+        self.rated_limits: JointLimits | None = None  # from the commands, for the joint figures
         self.frames = []
+        self.step_frames = []  # the camera frames of the current policy step (the safety layer's view)
         self.next_frame_time = 0.0
         self.first_contact_time: float | None = None  # robot first touches the object
         self.min_hand_distance = np.inf
         self.max_ee_speed = 0.0
+        self._physics_steps = 0
         self._last_ee = w.T_world_ee()[:3, 3]
         self._last_ee_time = 0.0
         # the robot starts at once (HandoverSim's simultaneous protocol); the person moves on script
@@ -203,10 +228,18 @@ class TrialRunner:
         if w.motion.moving:
             self.events.append({"t_s": float(w.motion.times[0]), "kind": "human_motion_start"})
 
+    @property
+    def phase(self) -> str:
+        return self.executive.phase
+
     def _reachable(self, T_world_ee: np.ndarray) -> bool:
         # from here, as the arm would move: no retries from far-away postures
         _, position_error, rotation_error = self.world.solve_ik(T_world_ee, other_seeds=False)
         return position_error < 0.003 and rotation_error < 0.05  # tighter than the close tolerance
+
+    def robot_snapshot(self) -> RobotSnapshot:
+        w = self.world
+        return RobotSnapshot(w.time, w.T_world_ee(), w.finger_width(), w.finger_speed())
 
     def observation(self) -> Observation:
         w = self.world
@@ -215,88 +248,74 @@ class TrialRunner:
         return Observation(
             time_s=w.time, step=self.step_index, remaining_steps=max(self.horizon - self.step_index, 0),
             T_world_ee=w.T_world_ee(), joint_positions=w.joint_positions(), finger_width_m=w.finger_width(),
-            gripper_closed=self.phase in ("closing", "retreat"), frames=frames,
+            gripper_closed=self.executive.gripper_closed, frames=frames,
             privileged=PrivilegedState(w.T_world_obj(), velocity, self.grasps_obj, self._reachable),
         )
 
     def _event(self, kind: str, **detail) -> None:
         self.events.append({"t_s": float(self.world.time), "kind": kind, **({"detail": detail} if detail else {})})
 
-    def _set_phase(self, phase: str) -> None:
-        self.phase, self.phase_started = phase, self.world.time
-
-    def _decide(self) -> None:
-        """One policy step: ask the policy (while it is in charge) and command the arm."""
-        w, c = self.world, self.config
-        T_ee = w.T_world_ee()
-        in_phase = w.time - self.phase_started
-        # closed once the fingers have stopped (on the object or on each other)
-        closed = self.phase == "closing" and (
-            (in_phase >= c.min_close_s - 1e-9 and w.finger_speed() < c.fingers_still_mps)
-            or in_phase >= c.max_close_s - 1e-9)
-        if closed and w.finger_width() > c.empty_grasp_width_m:
-            self._set_phase("retreat")
-        elif closed or (self.phase == "retreat" and w.finger_width() <= c.empty_grasp_width_m):
-            # nothing between the fingers (missed, or pulled out while carrying): reopen and
-            # back off along the approach axis, then the policy tries again
-            w.set_gripper(closed=False)
-            w.command_ee_pose(T_ee @ make_pose((0, 0, -c.back_off_m)), c.policy_dt_s * 2)
-            self._set_phase("reopening")
-            self._event("grasp_open", attempt=self.attempts)
-            return
-        if self.phase == "reopening":
-            if in_phase >= 2 * c.policy_dt_s - 1e-9:
-                self._set_phase("approach")
-            else:
-                return
-        if self.phase in ("approach", "closing"):
-            action = self.policy.act(self.observation())
-            if self.phase == "approach" and action.close:
-                w.set_gripper(closed=True)
+    def apply(self, command: JointCommand) -> None:
+        """A joint command at the robot: grasp attempts are counted from its gripper changes,
+        protective stops from its stop flag."""
+        w = self.world
+        if command.gripper_closed != self.gripper_closed:
+            w.set_gripper(closed=command.gripper_closed)
+            if command.gripper_closed:
                 self.attempts += 1
-                self._set_phase("closing")
                 self._event("grasp_close", attempt=self.attempts)
-            if np.any(action.delta):
-                delta = pose_from_delta(action.delta)
-                if self.phase == "closing":  # follow the object gently while the fingers close
-                    delta = limit_delta(delta, c.closing_track_m, c.closing_track_rad)
-                w.command_ee_pose(T_ee @ delta, c.policy_dt_s)
-        elif self.phase == "retreat":
-            self.frames.clear()  # no policy reads frames while carrying; keep memory flat
-            goal = np.asarray(c.judge.goal_position_m)
-            offset = goal - T_ee[:3, 3]
-            step = c.retreat_speed_mps * c.policy_dt_s
-            target = T_ee.copy()
-            target[:3, 3] += offset * min(1.0, step / max(np.linalg.norm(offset), 1e-9))
-            w.command_ee_pose(target, c.policy_dt_s)
+            else:
+                self._event("grasp_open", attempt=self.attempts)
+            self.gripper_closed = command.gripper_closed
+        if command.protective_stop and not self._stopped:
+            self.protective_stops += 1
+            self._event("protective_stop")
+        self._stopped = command.protective_stop
+        stop = command.halt or command.protective_stop
+        if command.limits is not None:
+            self.rated_limits = command.limits
+            if stop or command.q_target is not None:
+                w.follow_joints(None if stop else command.q_target, command.duration_s, command.limits,
+                                command.speed_scale, command.acceleration_scale, command.jerk_scale)
+        elif stop:
+            w.command_joints(w.joint_positions(), command.duration_s)
+        elif command.q_target is not None:
+            w.command_joints(command.q_target, command.duration_s)
 
-    def _physics(self) -> None:
+    def physics_step(self) -> bool:
+        """One physics step with camera, judge and safety figures; True while the trial goes on."""
         w, c = self.world, self.config
-        for k in range(self.substeps):
-            contacts = w.step()
-            self.judge.update(contacts)
-            if self.first_contact_time is None and (any(contacts.finger_contacts) or contacts.robot_pushes_object):
-                self.first_contact_time = w.time
-            if self.camera is not None and w.time >= self.next_frame_time - 1e-9:
-                self.frames.append(self.camera.render(w.scene_meshes(), self.camera_rng, capture_time=w.time))
-                self.next_frame_time += 1.0 / c.camera.fps
-            if k % c.metrics_every == 0:
-                ee = contacts.ee_position
-                if w.time > self._last_ee_time:
-                    self.max_ee_speed = max(self.max_ee_speed, float(np.linalg.norm(ee - self._last_ee) / (w.time - self._last_ee_time)))
-                self._last_ee, self._last_ee_time = ee, w.time
-                closest = w.p.getClosestPoints(w.robot, w.hand, 1.0)
-                if closest:
-                    self.min_hand_distance = min(self.min_hand_distance, min(pt[8] for pt in closest))
-            if self.judge.done:
-                return
+        contacts = w.step()
+        self.judge.update(contacts)
+        self.joint_meter.update(w.joint_velocities())
+        if self.first_contact_time is None and (any(contacts.finger_contacts) or contacts.robot_pushes_object):
+            self.first_contact_time = w.time
+        if self.camera is not None and w.time >= self.next_frame_time - 1e-9:
+            self.frames.append(self.camera.render(w.scene_meshes(), self.camera_rng, capture_time=w.time))
+            self.next_frame_time += 1.0 / c.camera.fps
+        if self._physics_steps % c.metrics_every == 0:
+            ee = contacts.ee_position
+            if w.time > self._last_ee_time:
+                self.max_ee_speed = max(self.max_ee_speed, float(np.linalg.norm(ee - self._last_ee) / (w.time - self._last_ee_time)))
+            self._last_ee, self._last_ee_time = ee, w.time
+            closest = w.p.getClosestPoints(w.robot, w.hand, 1.0)
+            if closest:
+                self.min_hand_distance = min(self.min_hand_distance, min(pt[8] for pt in closest))
+        self._physics_steps = (self._physics_steps + 1) % self.substeps
+        return not self.judge.done
 
     def step(self) -> bool:
-        """One policy step; returns True while the trial goes on."""
+        """One lock-step policy step; returns True while the trial goes on."""
         if self.judge.done:
             return False
-        self._decide()
-        self._physics()
+        self.step_frames = list(self.frames)
+        command = self.executive.step(self.robot_snapshot(), lambda: self.policy.act(self.observation()))
+        if self.executive.phase == "retreat":
+            self.frames.clear()  # no policy reads frames while carrying; keep memory flat
+        self.apply(self.to_joints(command, self))
+        for _ in range(self.substeps):
+            if not self.physics_step():
+                break
         self.step_index += 1
         return not self.judge.done
 
@@ -323,9 +342,10 @@ class TrialRunner:
             time_to_handover_s=j.success_time if j.outcome == "success" else None,
             grasp_attempts=self.attempts,
             min_hand_distance_m=float(max(self.min_hand_distance, 0.0)) if np.isfinite(self.min_hand_distance) else 1.0,
-            max_ee_speed_mps=self.max_ee_speed, protective_stops=0, sim_time_s=self.world.time,
+            max_ee_speed_mps=self.max_ee_speed, protective_stops=self.protective_stops, sim_time_s=self.world.time,
             grip=f"axis{self.world.grip.held_axis}{'+' if self.world.grip.held_sign > 0 else '-'}",
             events=self.timeline(),
+            **(self.joint_meter.ratios(self.rated_limits) if self.rated_limits is not None else {}),
         )
 
     def run(self, before_step: Callable[[HandoverWorld], None] | None = None) -> TrialResult:

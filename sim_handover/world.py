@@ -9,11 +9,8 @@ back toward the person.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import os
-import sys
 
 import numpy as np
 import pybullet as pb
@@ -21,31 +18,28 @@ import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
 from sim_handover.camera import LabelledMesh, Label
+from sim_handover.follower import JointFollower
+from sim_handover.kinematics import (
+    ARM_JOINTS,
+    FINGER_JOINTS,
+    FINGER_OPEN_M,
+    HAND_LINK,
+    PANDA_URDF,
+    PandaKinematics,
+    pb_from_pose,
+    pose_from_pb,
+    quiet_stdout,
+)
 from sim_handover.hand import Grip, HoldPose, R_world_hand, hand_parts_for
+from sim_handover.interface import JointLimits
 from sim_handover.motions import Motion
 from sim_handover.objects import MAX_PARTS, ObjectModel
 from sim_handover.shapes import Part, TriMesh, body_mesh
-from sim_handover.transforms import (
-    invert,
-    make_pose,
-    quat_from_rotation,
-    quat_wxyz_from_xyzw,
-    quat_xyzw_from_wxyz,
-    rotvec_from_rotation,
-    transform_points,
-)
+from sim_handover.transforms import invert, make_pose, transform_points
 
-ARM_JOINTS = tuple(range(7))
-FINGER_JOINTS = (9, 10)
-HAND_LINK = 8
 FINGER_LINKS = (9, 10)
-FINGER_OPEN_M = 0.04  # per finger; 0.08 m total opening
 ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
-# Panda limits (REFERENCE.md section 3), used for IK
-Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
-Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 # Release region in each finger's frame (HandoverSim): x +-11 mm, y +-9 mm, z 0..55 mm
-IK_DAMPING = 0.02  # damped least squares: keeps steps sane near singularities
 RELEASE_REGION_MIN = np.array([-0.011, -0.009, 0.0])
 RELEASE_REGION_MAX = np.array([0.011, 0.009, 0.055])
 
@@ -97,35 +91,12 @@ def _obj_mesh(path: str) -> TriMesh:
     return TriMesh(np.array(vertices), np.array(faces, dtype=np.int64))
 
 
-@contextlib.contextmanager
-def _quiet_stdout():
-    """PyBullet's C core prints 'argv[0]=' on every connect; keep it out of tables and JSON."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
-
-
-def _pose_from_pb(position, orientation_xyzw) -> np.ndarray:
-    return make_pose(position, quat_wxyz_from_xyzw(orientation_xyzw))
-
-
-def _pb_from_pose(T) -> tuple[list, list]:
-    return list(T[:3, 3]), list(quat_xyzw_from_wxyz(quat_from_rotation(T[:3, :3])))
-
-
 class HandoverWorld:
     def __init__(self, config: WorldConfig, obj: ObjectModel, grip: Grip, hold: HoldPose, motion: Motion):
         self.config, self.obj, self.grip, self.motion = config, obj, grip, motion
         self.dt = 1.0 / config.physics_hz
         self.time = 0.0
-        with _quiet_stdout():
+        with quiet_stdout():
             self.p = BulletClient(pb.GUI if config.gui else pb.DIRECT)
         self._client_id = self.p._client
         self._arm_gains = [config.arm_position_gain] * len(ARM_JOINTS)
@@ -137,7 +108,8 @@ class HandoverWorld:
         size = np.asarray(config.table_size_m)
         self.table_parts = [Part("box", tuple(size), make_pose((config.table_centre_x_m, 0, -size[2] / 2)))]
         self.table = self._create_body(self.table_parts, mass=0.0, rgba=(0.55, 0.45, 0.35, 1))
-        self.robot = p.loadURDF("franka_panda/panda.urdf", [0, 0, 0], useFixedBase=True,
+        self.kinematics = PandaKinematics(config.home_joints)
+        self.robot = p.loadURDF(PANDA_URDF, [0, 0, 0], useFixedBase=True,
                                 flags=pb.URDF_USE_INERTIA_FROM_FILE)
         for link in FINGER_LINKS:
             p.changeDynamics(self.robot, link, lateralFriction=config.finger_friction,
@@ -155,7 +127,7 @@ class HandoverWorld:
         self.hand = self._create_body(self.hand_parts, mass=0.0, rgba=(0.9, 0.75, 0.6, 1))
         p.setCollisionFilterPair(self.object, self.hand, -1, -1, 0)
         T_obj = self.T_world_obj_held(0.0)
-        pos, orn = _pb_from_pose(T_obj)
+        pos, orn = pb_from_pose(T_obj)
         p.resetBasePositionAndOrientation(self.object, pos, orn)
         self.hold_constraint = p.createConstraint(
             self.object, -1, -1, -1, pb.JOINT_FIXED, jointAxis=[0, 0, 0], parentFramePosition=[0, 0, 0],
@@ -164,7 +136,7 @@ class HandoverWorld:
         self._place_hand(T_obj @ self.T_obj_hand)
         T_world_hand = T_obj @ self.T_obj_hand
         self._held_orn_xyzw = orn
-        self._hand_orn_xyzw = _pb_from_pose(T_world_hand)[1]
+        self._hand_orn_xyzw = pb_from_pose(T_world_hand)[1]
         self._hand_offset_world = T_world_hand[:3, 3] - T_obj[:3, 3]
         self.released = False
         self.release_time: float | None = None
@@ -173,6 +145,8 @@ class HandoverWorld:
         self._arm_from = self.joint_positions()
         self._arm_to = self._arm_from.copy()
         self._arm_t0, self._arm_t1 = 0.0, 0.0
+        self.follower = JointFollower(self._arm_from, self.dt)
+        self.reference_q = self._arm_from.copy()  # what the joint controller tracks now
 
     # --- bodies ---------------------------------------------------------------------------
 
@@ -180,7 +154,7 @@ class HandoverWorld:
         p = self.p
         col_ids, vis_ids = [], []
         for part in parts:
-            pos, orn = _pb_from_pose(part.pose)
+            pos, orn = pb_from_pose(part.pose)
             if part.kind == "box":
                 kw = dict(shapeType=pb.GEOM_BOX, halfExtents=[s / 2 for s in part.size])
                 vkw = kw
@@ -231,7 +205,7 @@ class HandoverWorld:
         return body
 
     def _place_hand(self, T_world_hand: np.ndarray) -> None:
-        pos, orn = _pb_from_pose(T_world_hand)
+        pos, orn = pb_from_pose(T_world_hand)
         self.p.resetBasePositionAndOrientation(self.hand, pos, orn)
 
     # --- poses ----------------------------------------------------------------------------
@@ -241,17 +215,20 @@ class HandoverWorld:
         return make_pose(self.motion.position(t), self.R_world_obj)
 
     def T_world_obj(self) -> np.ndarray:
-        return _pose_from_pb(*self.p.getBasePositionAndOrientation(self.object))
+        return pose_from_pb(*self.p.getBasePositionAndOrientation(self.object))
 
     def T_world_hand(self) -> np.ndarray:
-        return _pose_from_pb(*self.p.getBasePositionAndOrientation(self.hand))
+        return pose_from_pb(*self.p.getBasePositionAndOrientation(self.hand))
 
     def T_world_ee(self) -> np.ndarray:
         state = self.p.getLinkState(self.robot, HAND_LINK, computeForwardKinematics=True)
-        return _pose_from_pb(state[4], state[5])
+        return pose_from_pb(state[4], state[5])
 
     def joint_positions(self) -> np.ndarray:
         return np.array([s[0] for s in self.p.getJointStates(self.robot, ARM_JOINTS)])
+
+    def joint_velocities(self) -> np.ndarray:
+        return np.array([s[1] for s in pb.getJointStates(self.robot, ARM_JOINTS, physicsClientId=self._client_id)])
 
     def finger_width(self) -> float:
         return float(sum(s[0] for s in self.p.getJointStates(self.robot, FINGER_JOINTS)))
@@ -270,63 +247,28 @@ class HandoverWorld:
         self._arm_to = self._arm_from.copy()
 
     def solve_ik(self, T_world_ee: np.ndarray, iterations: int = 8, other_seeds: bool = True) -> tuple[np.ndarray, float, float]:
-        """Joint positions reaching the hand pose, with the residual position (m) and
-        orientation (rad) errors measured by forward kinematics.
-
-        PyBullet's solver (seeded from the current state, pulled toward the home posture)
-        gives a first guess; damped least-squares steps on the full 6-D error then refine
-        it, as PyBullet alone often stops millimetres short or sticks at a joint limit. If
-        that still misses (and ``other_seeds``), the refinement is retried from the current
-        and home postures.
-        The simulation state is restored afterwards.
-        """
-        p = self.p
-        saved = p.getJointStates(self.robot, ARM_JOINTS)
-        q_now = np.array([s[0] for s in saved])
-        pos, orn = _pb_from_pose(T_world_ee)
-        rest = list(self.config.home_joints) + [FINGER_OPEN_M, FINGER_OPEN_M]
-        lower = list(Q_MIN) + [0.0, 0.0]
-        upper = list(Q_MAX) + [FINGER_OPEN_M, FINGER_OPEN_M]
-        ranges = [u - l for u, l in zip(upper, lower)]
-        guess = np.clip(np.array(p.calculateInverseKinematics(
-            self.robot, HAND_LINK, pos, orn, lowerLimits=lower, upperLimits=upper, jointRanges=ranges,
-            restPoses=rest, maxNumIterations=60, residualThreshold=1e-4)[:7]), Q_MIN, Q_MAX)
-        best = None
-        seeds = (guess, q_now, np.asarray(self.config.home_joints)) if other_seeds else (guess,)
-        for seed in seeds:
-            solution = self._refine_ik(T_world_ee, seed, iterations)
-            if best is None or solution[1] + 0.1 * solution[2] < best[1] + 0.1 * best[2]:
-                best = solution
-            if best[1] < 1e-3 and best[2] < 1e-2:
-                break
-        for j, s in zip(ARM_JOINTS, saved):
-            p.resetJointState(self.robot, j, s[0], s[1])
-        return best
-
-    def _refine_ik(self, T_world_ee: np.ndarray, q: np.ndarray, iterations: int) -> tuple[np.ndarray, float, float]:
-        """Damped least-squares steps from q; leaves the arm at the result (caller restores)."""
-        p = self.p
-        fingers = [s[0] for s in p.getJointStates(self.robot, FINGER_JOINTS)]
-        for it in range(iterations + 1):
-            for j, qj in zip(ARM_JOINTS, q):
-                p.resetJointState(self.robot, j, float(qj))
-            reached = self.T_world_ee()
-            error = np.concatenate([T_world_ee[:3, 3] - reached[:3, 3],
-                                    rotvec_from_rotation(T_world_ee[:3, :3] @ reached[:3, :3].T)])
-            position_error, rotation_error = float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:]))
-            if (position_error < 2e-4 and rotation_error < 2e-3) or it == iterations:
-                break
-            linear, angular = p.calculateJacobian(self.robot, HAND_LINK, [0, 0, 0], list(q) + fingers,
-                                                  [0.0] * 9, [0.0] * 9)
-            J = np.vstack([np.asarray(linear)[:, :7], np.asarray(angular)[:, :7]])
-            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + IK_DAMPING**2 * np.eye(6), error), Q_MIN, Q_MAX)
-        return q, position_error, rotation_error
+        """Joint positions reaching the hand pose from the arm's current posture, with the
+        residual position (m) and orientation (rad) errors (see ``PandaKinematics.solve_ik``)."""
+        return self.kinematics.solve_ik(T_world_ee, self.joint_positions(), iterations, other_seeds)
 
     def command_joints(self, q_target: np.ndarray, duration_s: float) -> None:
         """Move to q_target by linear interpolation over duration_s (smooth, rate-limited)."""
+        self.follower.reset(self.reference_q)
         self._arm_from = self.joint_positions()
         self._arm_to = np.asarray(q_target, dtype=float)
         self._arm_t0, self._arm_t1 = self.time, self.time + max(duration_s, self.dt)
+
+    def follow_joints(self, q_target: np.ndarray | None, duration_s: float, limits: JointLimits,
+                      speed_scale: float = 1.0, acceleration_scale: float = 1.0, jerk_scale: float = 1.0) -> None:
+        """Follow a jerk-limited trajectory to ``q_target`` (sim_handover/follower.py), re-planned
+        from the trajectory's state, within the scaled limits; ``None`` brakes to rest."""
+        if not self.follower.moving:
+            self.follower.reset(self.reference_q)  # continue from what the controller tracks now
+        self._arm_t1 = self._arm_t0  # no linear interpolation runs beside it
+        if q_target is None:
+            self.follower.halt(limits, acceleration_scale, jerk_scale)
+        else:
+            self.follower.move_to(q_target, duration_s, limits, speed_scale, acceleration_scale, jerk_scale)
 
     def command_ee_pose(self, T_world_ee: np.ndarray, duration_s: float) -> float:
         """IK to the target hand pose and move there over duration_s; returns the IK error."""
@@ -364,9 +306,16 @@ class HandoverWorld:
             back = self.config.hand_retract_speed_mps * min(t_next - self.release_time, 1.0)
             retract[:3, 3] += retract[:3, 0] * back
             self._place_hand(retract)
-        if self._arm_t1 > self._arm_t0:
+        if self.follower.moving:
+            q, dq, _ = self.follower.step()
+            self.reference_q = q
+            pb.setJointMotorControlArray(self.robot, ARM_JOINTS, pb.POSITION_CONTROL, targetPositions=q.tolist(),
+                                         targetVelocities=dq.tolist(), forces=ARM_FORCES,
+                                         positionGains=self._arm_gains, physicsClientId=cid)
+        elif self._arm_t1 > self._arm_t0:
             s = min(max((t_next - self._arm_t0) / (self._arm_t1 - self._arm_t0), 0.0), 1.0)
             q = self._arm_from + s * (self._arm_to - self._arm_from)
+            self.reference_q = q
             pb.setJointMotorControlArray(self.robot, ARM_JOINTS, pb.POSITION_CONTROL, targetPositions=q.tolist(),
                                          forces=ARM_FORCES, positionGains=self._arm_gains, physicsClientId=cid)
         pb.stepSimulation(physicsClientId=cid)
@@ -404,7 +353,7 @@ class HandoverWorld:
             if on_finger:
                 finger_any[i] = True
                 state = pb.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=cid)
-                local = transform_points(invert(_pose_from_pb(state[4], state[5])), np.array(on_finger))
+                local = transform_points(invert(pose_from_pb(state[4], state[5])), np.array(on_finger))
                 finger_region[i] = bool(np.all((local >= RELEASE_REGION_MIN) & (local <= RELEASE_REGION_MAX), axis=1).any())
         return ContactState(
             time=self.time,
@@ -430,7 +379,7 @@ class HandoverWorld:
                 filename = shape[4].decode() if isinstance(shape[4], bytes) else shape[4]
                 if not filename:
                     continue
-                T_local = _pose_from_pb(shape[5], shape[6])
+                T_local = pose_from_pb(shape[5], shape[6])
                 out.append((link, _obj_mesh(filename), T_local))
         return out
 
@@ -445,10 +394,10 @@ class HandoverWorld:
         links = sorted({link for link, _, _ in self._robot_link_meshes if link >= 0})
         # one call for all links: per-call overhead dominates at 15-30 frames per second
         states = dict(zip(links, p.getLinkStates(self.robot, links, computeForwardKinematics=True)))
-        base = _pose_from_pb(*p.getBasePositionAndOrientation(self.robot))
+        base = pose_from_pb(*p.getBasePositionAndOrientation(self.robot))
         bodies = []
         for link, mesh, T_local in self._robot_link_meshes:
-            T_link = base if link == -1 else _pose_from_pb(states[link][0], states[link][1])
+            T_link = base if link == -1 else pose_from_pb(states[link][0], states[link][1])
             bodies.append((f"robot/link{link + 1}", mesh, T_link @ T_local, Label.ROBOT))
         bodies.append(("object", self._static_meshes["object"], self.T_world_obj(), Label.OBJECT))
         bodies.append(("hand", self._static_meshes["hand"], self.T_world_hand(), Label.HAND))
@@ -466,3 +415,4 @@ class HandoverWorld:
         if self.p is not None:
             self.p.disconnect()
             self.p = None
+            self.kinematics.close()

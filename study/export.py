@@ -8,6 +8,10 @@ writes, under ``out_dir``:
   attempts, safety numbers and the trial's Hoffman fluency metrics from its events);
 - ``events.csv/.parquet``, ``answers.csv/.parquet`` (questionnaire answers, with the
   statement's construct and the reverse-coded value), ``sessions.csv/.parquet``;
+- ``incomplete.csv/.parquet``: trials that never finished (``incomplete``: left in flight
+  by a killed recorder, or still ``in_flight`` while a recorder writes), with their key and
+  event count. They have no result, so they are in no other table and in no count or rate;
+  ``summary.json`` counts them under ``incomplete``;
 - ``summary_by_{object,setting,participant,policy}.csv/.parquet`` and
   ``summary_by_object_setting.csv/.parquet``: success rate with counts (n, successes), time
   to handover (n, mean, std, median, min, max over successes), grasp attempts, failure rates
@@ -90,6 +94,16 @@ def trial_rows(store: StudyStore, drop_free_text: bool = False) -> tuple[list[di
                                "detail": json.dumps(without_free_text(e["detail"]) if drop_free_text else e["detail"],
                                                     sort_keys=True)})
     return rows, event_rows, flu
+
+
+def incomplete_rows(store: StudyStore) -> list[dict]:
+    """Trials without a result (``incomplete`` or ``in_flight``): their key and event count."""
+    codes = {p["id"]: p["code"] for p in store.participants()}
+    return [{"trial_id": t["id"], "session_id": t["session_id"], "participant": codes.get(t["participant_id"]),
+             "policy": t["policy"], "object": t["object"], "setting": t["setting"], "repeat": t["repeat"],
+             "seed": t["seed"], "status": t["status"], "n_events": len(store.events(t["id"])),
+             "recorded_at": t["recorded_at"]}
+            for t in store.trials(status=None) if t["status"] != "complete"]
 
 
 def group_rows(trials: list[Mapping], fluency_by_id: Mapping, by: str | tuple[str, ...]) -> list[dict]:
@@ -213,6 +227,7 @@ def export_study(db_path: str | Path, out_dir: str | Path, questionnaire: str | 
         trials, events, flu = trial_rows(store, drop_free_text)
         answers = answer_rows(store, q)
         stored = store.trials()
+        unfinished = incomplete_rows(store)
     files: list[Path] = []
     files += write_table(trials, out_dir, "trials")
     files += write_table(events, out_dir, "events", ["event_id", "trial_id", "session_id", "participant", "policy",
@@ -220,10 +235,14 @@ def export_study(db_path: str | Path, out_dir: str | Path, questionnaire: str | 
     files += write_table(answers, out_dir, "answers", ["answer_id", "participant_id", "participant", "session_id",
                                                        "statement_id", "construct", "text", "reverse", "value",
                                                        "scale", "value_coded", "answered_at"])
+    files += write_table(unfinished, out_dir, "incomplete", ["trial_id", "session_id", "participant", "policy",
+                                                             "object", "setting", "repeat", "seed", "status",
+                                                             "n_events", "recorded_at"])
     session_rows = [{"session_id": s["id"], "participant_id": s["participant_id"], "policy": s["policy"],
                      "checkpoint": s["checkpoint"], "software_version": s["software_version"], "seed": s["seed"],
                      "mode": s["mode"], "started_at": s["started_at"], "ended_at": s["ended_at"],
-                     "n_trials": sum(t["session_id"] == s["id"] for t in trials)} for s in sessions]
+                     "n_trials": sum(t["session_id"] == s["id"] for t in trials),
+                     "n_incomplete": sum(t["session_id"] == s["id"] for t in unfinished)} for s in sessions]
     files += write_table(session_rows, out_dir, "sessions")
     groups = {}
     for name, by in (("object", "object"), ("setting", "setting"), ("participant", "participant"),
@@ -240,6 +259,8 @@ def export_study(db_path: str | Path, out_dir: str | Path, questionnaire: str | 
         "schema": "handover.study_export/1",
         "db_schema_version": SCHEMA_VERSION,
         "successes": sum(t["success"] for t in trials),
+        "incomplete": {"n": len(unfinished), "in_flight": sum(t["status"] == "in_flight" for t in unfinished),
+                       "trials": unfinished},
         "time_to_handover_s": metrics.time_to_handover(trials),
         "grasp_attempts": metrics.grasp_attempts(trials),
         "failures": metrics.failure_rates(stored),

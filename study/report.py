@@ -60,11 +60,13 @@ def write_report(path: Path, summary: Mapping, groups: Mapping[str, Sequence[Map
     parts.append("<h2>Sessions</h2>")
     parts.append(html_table(summary.get("sessions", []), ["session_id", "participant_id", "policy", "checkpoint",
                                                           "software_version", "seed", "mode", "started_at",
-                                                          "ended_at", "n_trials"]))
+                                                          "ended_at", "n_trials", "n_incomplete"]))
     fr = summary["failure_rates"]
     t = summary["mean_time_to_handover_s"]
     flu = summary.get("fluency", {})
+    unfinished = summary["incomplete"]
     overall = [{"metric": "trials", "value": summary["n"]},
+               {"metric": "incomplete trials (no result; in no count below)", "value": unfinished["n"]},
                {"metric": "successes", "value": summary.get("successes")},
                {"metric": "success rate", "value": summary["success_rate"]},
                {"metric": "mean time to handover [s]", "value": t},
@@ -74,6 +76,11 @@ def write_report(path: Path, summary: Mapping, groups: Mapping[str, Sequence[Map
                *({"metric": f"{k} (mean over trials)", "value": flu[k]["mean"]}
                  for k in ("robot_idle", "human_idle", "concurrent_activity", "functional_delay") if k in flu)]
     parts.append("<h2>Overall</h2>" + html_table(overall, ["metric", "value"]))
+    if unfinished["trials"]:
+        parts.append("<h2>Incomplete trials</h2><p>Begun but never finished (the recorder or the simulator "
+                     "stopped mid-trial); they count in none of the numbers of this report.</p>"
+                     + html_table(unfinished["trials"], ["trial_id", "session_id", "participant", "policy", "object",
+                                                         "setting", "repeat", "seed", "status", "n_events"]))
     for name, fig in figures.items():
         parts.append(f"<h2>{html.escape(_TITLES.get(name, name))}</h2>"
                      f"<img alt='{html.escape(name)}' src='{data_uri(fig)}'>")

@@ -11,10 +11,20 @@ Version history
   ``mode``, and there was no ``questionnaire_answers`` table. A version-0 file is recognised by
   ``user_version = 0`` *and* an existing ``trials`` table (an empty file is simply created at
   the current version).
-1 (current, :data:`SCHEMA_V1`): the layout below. Migration 0 -> 1 rebuilds ``trials`` (to
+1 (:data:`SCHEMA_V1`): the layout below. Migration 0 -> 1 rebuilds ``trials`` (to
   add the outcome CHECK constraint), back-fills ``failures`` from the outcome (a failure
   outcome becomes a one-element list, anything else ``[]``), sets ``extra`` to ``{}``, adds
   ``sessions.mode`` and creates ``questionnaire_answers``.
+2 (current): trials recorded as they happen (the recorder node). ``trials`` gains
+  ``trial_uid`` (unique, the stream's id of the trial; NULL for one-shot records) and
+  ``status``: ``in_flight`` (begun, not finished), ``complete``, or ``incomplete`` (left in
+  flight by a killed writer); the result columns ``outcome``, ``grasp_attempts`` and
+  ``protective_stops`` are NULL exactly while a trial is not complete (:data:`TRIALS_V2`).
+  ``sessions`` gains ``session_uid`` (unique, NULL allowed). Migration 1 -> 2 rebuilds
+  ``trials`` (NOT NULL and CHECK constraints change); every existing trial is ``complete``.
+
+A new database is created at version 1 and brought up by the same migrations as an old
+one, so a fresh file and a migrated one cannot differ.
 
 JSON columns (``config``, ``failures``, ``extra``, ``detail``) hold UTF-8 JSON text.
 Timestamps are ISO 8601 UTC strings; ``events.t_s`` is seconds since the start of the trial.
@@ -27,7 +37,7 @@ import sqlite3
 # the simulator's outcome vocabulary: a pure module, no simulator comes with it
 from sim_handover.outcomes import FAILURES, OUTCOMES  # noqa: F401  (study.store imports them from here)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 EVENT_KINDS = (
@@ -132,34 +142,83 @@ _TRIALS_V1_DDL = SCHEMA_V1[SCHEMA_V1.index("CREATE TABLE trials"):SCHEMA_V1.inde
 _ANSWERS_V1_DDL = SCHEMA_V1[SCHEMA_V1.index("CREATE TABLE questionnaire_answers"):]
 
 
+TRIAL_STATUSES = ("in_flight", "complete", "incomplete")
+
+# trials at version 2: the result columns are NULL exactly while the trial is not complete
+TRIALS_V2 = f"""
+CREATE TABLE trials (
+    id                   INTEGER PRIMARY KEY,
+    session_id           INTEGER NOT NULL REFERENCES sessions(id),
+    participant_id       INTEGER REFERENCES participants(id),
+    trial_uid            TEXT,
+    status               TEXT NOT NULL DEFAULT 'complete'
+                         CHECK (status IN ({", ".join(f"'{s}'" for s in TRIAL_STATUSES)})),
+    object               TEXT NOT NULL,
+    setting              TEXT NOT NULL,
+    repeat               INTEGER NOT NULL,
+    seed                 INTEGER NOT NULL,
+    outcome              TEXT CHECK (outcome IN ({_OUTCOME_SQL})),
+    failures             TEXT NOT NULL DEFAULT '[]',
+    time_to_handover_s   REAL,
+    grasp_attempts       INTEGER,
+    min_hand_distance_m  REAL,
+    max_ee_speed_mps     REAL,
+    protective_stops     INTEGER,
+    sim_time_s           REAL,
+    extra                TEXT NOT NULL DEFAULT '{{}}',
+    recorded_at          TEXT NOT NULL,
+    CHECK ((status = 'complete') =
+           (outcome IS NOT NULL AND grasp_attempts IS NOT NULL AND protective_stops IS NOT NULL))
+)"""
+_TRIAL_INDEXES_V1 = ("CREATE INDEX trials_session ON trials(session_id)",
+                     "CREATE INDEX trials_participant ON trials(participant_id)")
+_TRIAL_INDEXES_V2 = (*_TRIAL_INDEXES_V1, "CREATE UNIQUE INDEX trials_uid ON trials(trial_uid)")
+
+# columns every trials layout since version 0 has, copied as they are by the rebuilds
+_TRIAL_COLUMNS_V0 = ("id, session_id, participant_id, object, setting, repeat, seed, outcome, time_to_handover_s, "
+                     "grasp_attempts, min_hand_distance_m, max_ee_speed_mps, protective_stops, sim_time_s, "
+                     "recorded_at")
+
+
+def _statements(script: str) -> list[str]:
+    return [stmt for stmt in script.split(";") if stmt.strip()]
+
+
+def _rebuild_trials(conn: sqlite3.Connection, ddl: str, indexes: tuple[str, ...], columns: str, select: str) -> None:
+    """Replace ``trials`` by the layout ``ddl`` and its ``indexes`` (SQLite's documented
+    table-rebuild procedure; foreign keys are off), copying ``columns`` from
+    ``SELECT select FROM trials``."""
+    conn.execute(ddl.replace("CREATE TABLE trials", "CREATE TABLE trials_new", 1))
+    conn.execute(f"INSERT INTO trials_new ({columns}) SELECT {select} FROM trials")
+    conn.execute("DROP TABLE trials")
+    conn.execute("ALTER TABLE trials_new RENAME TO trials")
+    for stmt in indexes:
+        conn.execute(stmt)
+
+
 def _migrate_0_to_1(conn: sqlite3.Connection) -> None:
     bad = _rows(conn, f"SELECT DISTINCT outcome FROM trials WHERE outcome NOT IN ({_OUTCOME_SQL})")
     if bad:
         raise MigrationError(f"version 0 -> 1: trials hold unknown outcomes {[b[0] for b in bad]}; "
                              f"expected one of {list(OUTCOMES)}")
     conn.execute("ALTER TABLE sessions ADD COLUMN mode TEXT")
-    conn.execute(_TRIALS_V1_DDL.replace("CREATE TABLE trials", "CREATE TABLE trials_v1", 1))
-    conn.execute(f"""
-        INSERT INTO trials_v1 (id, session_id, participant_id, object, setting, repeat, seed, outcome,
-                               failures, time_to_handover_s, grasp_attempts, min_hand_distance_m,
-                               max_ee_speed_mps, protective_stops, sim_time_s, extra, recorded_at)
-        SELECT id, session_id, participant_id, object, setting, repeat, seed, outcome,
-               CASE WHEN outcome IN ({_FAILURE_SQL}) THEN json_array(outcome) ELSE '[]' END,
-               time_to_handover_s, grasp_attempts, min_hand_distance_m, max_ee_speed_mps,
-               protective_stops, sim_time_s, '{{}}', recorded_at
-        FROM trials""")
-    conn.execute("DROP TABLE trials")
-    conn.execute("ALTER TABLE trials_v1 RENAME TO trials")
-    conn.execute("CREATE INDEX trials_session ON trials(session_id)")
-    conn.execute("CREATE INDEX trials_participant ON trials(participant_id)")
+    _rebuild_trials(conn, _TRIALS_V1_DDL, _TRIAL_INDEXES_V1, f"{_TRIAL_COLUMNS_V0}, failures, extra",
+                    f"{_TRIAL_COLUMNS_V0}, CASE WHEN outcome IN ({_FAILURE_SQL}) THEN json_array(outcome) "
+                    "ELSE '[]' END, '{}'")
     conn.execute("CREATE INDEX IF NOT EXISTS events_trial ON events(trial_id, t_s)")
-    for stmt in _ANSWERS_V1_DDL.split(";"):
-        if stmt.strip():
-            conn.execute(stmt)
+    for stmt in _statements(_ANSWERS_V1_DDL):
+        conn.execute(stmt)
+
+
+def _migrate_1_to_2(conn: sqlite3.Connection) -> None:
+    conn.execute("ALTER TABLE sessions ADD COLUMN session_uid TEXT")
+    conn.execute("CREATE UNIQUE INDEX sessions_uid ON sessions(session_uid)")
+    columns = f"{_TRIAL_COLUMNS_V0}, failures, extra"
+    _rebuild_trials(conn, TRIALS_V2, _TRIAL_INDEXES_V2, f"{columns}, status", f"{columns}, 'complete'")
 
 
 # MIGRATIONS[v] upgrades a database at version v to version v + 1.
-MIGRATIONS = {0: _migrate_0_to_1}
+MIGRATIONS = {0: _migrate_0_to_1, 1: _migrate_1_to_2}
 
 
 class MigrationError(RuntimeError):
@@ -198,15 +257,14 @@ def migrate(conn: sqlite3.Connection) -> int:
     if version == 0 and not _has_tables(conn):
         conn.execute("BEGIN IMMEDIATE")
         try:
-            for stmt in SCHEMA_V1.split(";"):
-                if stmt.strip():
-                    conn.execute(stmt)
-            conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            for stmt in _statements(SCHEMA_V1):
+                conn.execute(stmt)
+            conn.execute("PRAGMA user_version = 1")
             conn.execute("COMMIT")
         except BaseException:
             conn.execute("ROLLBACK")
             raise
-        return SCHEMA_VERSION
+        version = 1
     if version == 0:
         names = {r[0] for r in _rows(conn, "SELECT name FROM sqlite_master WHERE type = 'table'")}
         if "trials" not in names:

@@ -1,15 +1,20 @@
 """The study store: participants, sessions, trials, events and questionnaire answers in SQLite.
 
-Durability: the database runs in WAL journal mode with ``synchronous = FULL``, and every
-trial is written together with its events in ONE transaction, so a recorder killed at any
-moment loses at most the trial it was writing, never a committed one, and never leaves a
-trial without its events.
+Durability: the database runs in WAL journal mode with ``synchronous = FULL``. A trial is
+written either in one go, together with its events in ONE transaction (:meth:`StudyStore.record_trial`),
+or as it happens (the recorder node): :meth:`~StudyStore.begin_trial` commits a row marked
+``in_flight``, :meth:`~StudyStore.append_event` commits each event, and
+:meth:`~StudyStore.finish_trial` fills in the result and marks it ``complete`` in one
+transaction. Either way a writer killed at any moment loses at most the trial it was
+writing, never a committed one, and never leaves a complete trial without its events; the
+next recorder's :meth:`~StudyStore.recover` marks a trial left in flight ``incomplete``.
 
 Readers return plain dicts and lists (JSON columns decoded). A trial dict is the stored
-row: ``id, session_id, participant_id, policy, object, setting, repeat, seed, outcome,
-failures, time_to_handover_s, grasp_attempts, min_hand_distance_m, max_ee_speed_mps,
-protective_stops, sim_time_s, extra, recorded_at`` (``policy`` comes from its session);
-:func:`to_trial_json` turns it back into the Trials JSON record it was recorded from.
+row: ``id, session_id, participant_id, trial_uid, status, policy, object, setting, repeat,
+seed, outcome, failures, time_to_handover_s, grasp_attempts, min_hand_distance_m,
+max_ee_speed_mps, protective_stops, sim_time_s, extra, recorded_at`` (``policy`` comes from
+its session; the result fields are None unless ``status`` is ``complete``);
+:func:`to_trial_json` turns a complete one back into the Trials JSON record it was recorded from.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from collections.abc import Iterable, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
 
-from study.schema import EVENT_KINDS, FAILURES, OUTCOMES, migrate
+from study.schema import EVENT_KINDS, FAILURES, OUTCOMES, TRIAL_STATUSES, migrate
 
 # Trials JSON fields (DESIGN.md "Trials JSON") -> (kind, nullable, required)
 TRIAL_FIELDS: dict[str, tuple[str, bool, bool]] = {
@@ -85,6 +90,9 @@ def _check_value(where: str, field: str, value, kind: str, nullable: bool):
             raise bad()
         return list(value)
     raise AssertionError(kind)
+
+
+KEY_FIELDS = ("object", "setting", "repeat", "seed")  # identify a trial; known when it begins
 
 
 def validate_trial(trial: Mapping) -> tuple[dict, dict]:
@@ -209,12 +217,21 @@ class StudyStore:
                             (code, age, handedness, notes, json.dumps(dict(extra or {})), now_iso()))
             return cur.lastrowid
 
+    def ensure_participant(self, code: str) -> int:
+        """The id of the participant with ``code``, added if new."""
+        code = _check_value("participant", "code", code, "str", False)
+        row = self.conn.execute("SELECT id FROM participants WHERE code = ?", (code,)).fetchone()
+        return row["id"] if row else self.add_participant(code)
+
     def start_session(self, policy: str, software_version: str, *, checkpoint: str | None = None,
                       seed: int | None = None, mode: str | None = None, config: Mapping | None = None,
-                      participant_id: int | None = None, started_at: str | None = None) -> int:
+                      participant_id: int | None = None, started_at: str | None = None,
+                      session_uid: str | None = None) -> int:
         """Open a session (everything needed to replay it: policy, checkpoint, software
-        version, seed, config); returns its id."""
+        version, seed, config); returns its id. ``session_uid``: the id a trial-event stream
+        gives the session (unique), so a restarted recorder finds it again."""
         policy = _check_value("session", "policy", policy, "str", False)
+        session_uid = _check_value("session", "session_uid", session_uid, "str", True)
         software_version = _check_value("session", "software_version", software_version, "str", False)
         seed = _check_value("session", "seed", seed, "int", True)
         if config is not None and not isinstance(config, Mapping):
@@ -226,10 +243,13 @@ class StudyStore:
         with self._write() as c:
             if participant_id is not None:
                 self._require(c, "participants", participant_id, "session: participant_id")
+            if session_uid is not None and c.execute("SELECT 1 FROM sessions WHERE session_uid = ?",
+                                                     (session_uid,)).fetchone():
+                raise StudyDataError(f"session: session_uid {session_uid!r} already exists")
             cur = c.execute("INSERT INTO sessions (participant_id, policy, checkpoint, software_version, seed, "
-                            "mode, config, started_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                            "mode, config, started_at, session_uid) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                             (participant_id, policy, checkpoint, software_version, seed, mode, config_text,
-                             started_at or now_iso()))
+                             started_at or now_iso(), session_uid))
             return cur.lastrowid
 
     def end_session(self, session_id: int, *, ended_at: str | None = None) -> None:
@@ -251,13 +271,7 @@ class StudyStore:
         cols, extra = validate_trial(trial)
         events = list(events)
         with self._write() as c:
-            session = self._require(c, "sessions", session_id, "record_trial: session_id")
-            if session["ended_at"] is not None:
-                raise StudyDataError(f"record_trial: session {session_id} ended at {session['ended_at']}")
-            if participant_id is None:
-                participant_id = session["participant_id"]
-            else:
-                self._require(c, "participants", participant_id, "record_trial: participant_id")
+            participant_id = self._open_session_participant(c, "record_trial", session_id, participant_id)
             cur = c.execute(
                 "INSERT INTO trials (session_id, participant_id, object, setting, repeat, seed, outcome, failures, "
                 "time_to_handover_s, grasp_attempts, min_hand_distance_m, max_ee_speed_mps, protective_stops, "
@@ -268,11 +282,80 @@ class StudyStore:
                  cols["sim_time_s"], json.dumps(extra, allow_nan=False), recorded_at or now_iso()))
             trial_id = cur.lastrowid
             # events are checked as they are written: a bad one rolls back the trial too
-            for i, ev in enumerate(events):
-                t, kind, detail = validate_event(i, ev)
-                c.execute("INSERT INTO events (trial_id, t_s, kind, detail) VALUES (?, ?, ?, ?)",
-                          (trial_id, t, kind, detail))
+            self._insert_events(c, trial_id, events)
             return trial_id
+
+    def begin_trial(self, session_id: int, key: Mapping, events: Iterable[Mapping] = (), *, trial_uid: str,
+                    participant_id: int | None = None, recorded_at: str | None = None) -> int:
+        """Commit a trial that has started, with its first ``events``: its key (``object,
+        setting, repeat, seed``, the Trials JSON fields) and stream id ``trial_uid``
+        (unique), marked ``in_flight``; returns its id. More events follow with
+        :meth:`append_event`, the result with :meth:`finish_trial`."""
+        trial_uid = _check_value("begin_trial", "trial_uid", trial_uid, "str", False)
+        if not isinstance(key, Mapping):
+            raise StudyDataError(f"begin_trial: expected a dict with {list(KEY_FIELDS)}, got {type(key).__name__}")
+        cols = {}
+        for field in KEY_FIELDS:
+            if field not in key:
+                raise StudyDataError(f"begin_trial: missing field {field!r}")
+            cols[field] = _check_value("begin_trial", field, key[field], *TRIAL_FIELDS[field][:2])
+        with self._write() as c:
+            participant_id = self._open_session_participant(c, "begin_trial", session_id, participant_id)
+            if c.execute("SELECT 1 FROM trials WHERE trial_uid = ?", (trial_uid,)).fetchone():
+                raise StudyDataError(f"begin_trial: trial_uid {trial_uid!r} already exists")
+            trial_id = c.execute(
+                "INSERT INTO trials (session_id, participant_id, trial_uid, status, object, setting, repeat, seed, "
+                "recorded_at) VALUES (?, ?, ?, 'in_flight', ?, ?, ?, ?, ?)",
+                (session_id, participant_id, trial_uid, cols["object"], cols["setting"], cols["repeat"],
+                 cols["seed"], recorded_at or now_iso())).lastrowid
+            self._insert_events(c, trial_id, list(events))
+            return trial_id
+
+    def append_event(self, trial_id: int, event: Mapping) -> int:
+        """Commit one event ``{"t_s", "kind", "detail"?}`` of an in-flight trial; returns its id."""
+        t, kind, detail = validate_event(0, event)
+        with self._write() as c:
+            self._in_flight(c, "append_event", trial_id)
+            return c.execute("INSERT INTO events (trial_id, t_s, kind, detail) VALUES (?, ?, ?, ?)",
+                             (trial_id, t, kind, detail)).lastrowid
+
+    def finish_trial(self, trial_id: int, trial: Mapping, events: Iterable[Mapping] = (), *,
+                     recorded_at: str | None = None) -> None:
+        """Complete an in-flight trial with its Trials JSON record (whose key fields must be
+        the ones it began with) and any last ``events``, in one transaction."""
+        cols, extra = validate_trial(trial)
+        events = list(events)
+        with self._write() as c:
+            row = self._in_flight(c, "finish_trial", trial_id)
+            changed = [f for f in KEY_FIELDS if row[f] != cols[f]]
+            if changed:
+                began, says = {f: row[f] for f in changed}, {f: cols[f] for f in changed}
+                raise StudyDataError(f"finish_trial: trial {trial_id} began as {began}, the result says {says}")
+            c.execute(
+                "UPDATE trials SET status = 'complete', outcome = ?, failures = ?, time_to_handover_s = ?, "
+                "grasp_attempts = ?, min_hand_distance_m = ?, max_ee_speed_mps = ?, protective_stops = ?, "
+                "sim_time_s = ?, extra = ?, recorded_at = ? WHERE id = ?",
+                (cols["outcome"], json.dumps(cols["failures"]), cols["time_to_handover_s"], cols["grasp_attempts"],
+                 cols["min_hand_distance_m"], cols["max_ee_speed_mps"], cols["protective_stops"],
+                 cols["sim_time_s"], json.dumps(extra, allow_nan=False), recorded_at or now_iso(), trial_id))
+            self._insert_events(c, trial_id, events)
+
+    def mark_incomplete(self, session_id: int | None = None) -> list[int]:
+        """Mark the in-flight trials (of one session, or all) ``incomplete``; returns their ids.
+        They keep their key and events; exports count them apart, never as a result."""
+        where, args = "status = 'in_flight'", ()
+        if session_id is not None:
+            where, args = where + " AND session_id = ?", (session_id,)
+        with self._write() as c:
+            ids = [r["id"] for r in c.execute(f"SELECT id FROM trials WHERE {where} ORDER BY id", args)]
+            c.execute(f"UPDATE trials SET status = 'incomplete' WHERE {where}", args)
+            return ids
+
+    def recover(self) -> list[int]:
+        """At a recorder's start: the trials a killed writer left in flight become
+        ``incomplete`` (returns their ids). Call it only while no other recorder writes here;
+        a plain reader never calls it."""
+        return self.mark_incomplete()
 
     def import_trials_document(self, doc: Mapping, participant_id: int | None = None) -> int:
         """Record a whole Trials JSON document (``handover trials --out``) as one ended
@@ -332,9 +415,16 @@ class StudyStore:
     def session(self, session_id: int) -> dict:
         return _decode(self._require(self.conn, "sessions", session_id, "session"))
 
-    def trials(self, session_id: int | None = None, participant_id: int | None = None) -> list[dict]:
-        """Trials in id order (optionally of one session / participant), with ``policy``."""
+    def trials(self, session_id: int | None = None, participant_id: int | None = None,
+               status: str | None = "complete") -> list[dict]:
+        """Trials in id order (optionally of one session / participant), with ``policy``:
+        the complete ones, or those of another ``status`` (None: all)."""
         where, args = [], []
+        if status is not None:
+            if status not in TRIAL_STATUSES:
+                raise StudyDataError(f"trials: status must be one of {list(TRIAL_STATUSES)} or None, got {status!r}")
+            where.append("t.status = ?")
+            args.append(status)
         if session_id is not None:
             where.append("t.session_id = ?")
             args.append(session_id)
@@ -352,6 +442,15 @@ class StudyStore:
         if row is None:
             raise KeyError(f"trial: no trials row with id {trial_id}")
         return _decode(row)
+
+    def trial_by_uid(self, trial_uid: str) -> dict | None:
+        """The trial a stream named ``trial_uid`` (any status), or None."""
+        row = self.conn.execute("SELECT id FROM trials WHERE trial_uid = ?", (trial_uid,)).fetchone()
+        return None if row is None else self.trial(row["id"])
+
+    def session_by_uid(self, session_uid: str) -> dict | None:
+        row = self.conn.execute("SELECT * FROM sessions WHERE session_uid = ?", (session_uid,)).fetchone()
+        return None if row is None else _decode(row)
 
     def events(self, trial_id: int | None = None) -> list[dict]:
         """Events of one trial (or all) ordered by time, then insertion."""
@@ -374,6 +473,28 @@ class StudyStore:
 
     def integrity_check(self) -> str:
         return self.conn.execute("PRAGMA integrity_check").fetchone()["integrity_check"]
+
+    def _open_session_participant(self, c, what: str, session_id, participant_id):
+        """The participant a new trial of an open session belongs to (default: the session's)."""
+        session = self._require(c, "sessions", session_id, f"{what}: session_id")
+        if session["ended_at"] is not None:
+            raise StudyDataError(f"{what}: session {session_id} ended at {session['ended_at']}")
+        if participant_id is None:
+            return session["participant_id"]
+        self._require(c, "participants", participant_id, f"{what}: participant_id")
+        return participant_id
+
+    def _in_flight(self, c, what: str, trial_id) -> dict:
+        row = self._require(c, "trials", trial_id, f"{what}: trial_id")
+        if row["status"] != "in_flight":
+            raise StudyDataError(f"{what}: trial {trial_id} is {row['status']}, not in flight")
+        return row
+
+    @staticmethod
+    def _insert_events(c, trial_id: int, events: list[Mapping]) -> None:
+        for i, ev in enumerate(events):
+            t, kind, detail = validate_event(i, ev)
+            c.execute("INSERT INTO events (trial_id, t_s, kind, detail) VALUES (?, ?, ?, ?)", (trial_id, t, kind, detail))
 
     @staticmethod
     def _require(conn, table: str, row_id, what: str) -> dict:

@@ -386,7 +386,7 @@ def test_expert_handover_succeeds_and_the_simulator_agrees():
             assert p.getContactPoints(w.robot, w.object, link, -1), f"finger link {link} not on the object"
         assert not p.getContactPoints(w.object, w.table)
         assert not p.getContactPoints(w.robot, w.hand)
-        assert w.finger_width() > runner.config.empty_grasp_width_m
+        assert w.finger_width() > runner.config.executive.empty_grasp_width_m
         # the grasp is real: carried on to the goal point for another second, the object stays held
         w.command_ee_pose(make_pose(goal, w.T_world_ee()[:3, :3]), 0.5)
         for _ in range(int(1.0 / w.dt)):

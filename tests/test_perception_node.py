@@ -144,10 +144,10 @@ def test_malformed_clouds_are_counted_and_dropped_and_node_keeps_answering():
                 for payload in (b"\x00not msgpack", b"", Codec().encode(other)):
                     session.put(key, payload)
                 deadline = time.monotonic() + TIMEOUT_S
-                while sum(node.decoder.counters.values()) < 3 and time.monotonic() < deadline:
+                while sum(node.inbox.decoder.counters.values()) < 3 and time.monotonic() < deadline:
                     time.sleep(0.02)
-                assert node.decoder.counters["malformed"] == 2
-                assert node.decoder.counters["wrong_type"] == 1
+                assert node.inbox.decoder.counters["malformed"] == 2
+                assert node.inbox.decoder.counters["wrong_type"] == 1
                 after = _collect_tracks(session, _clouds(5, seq0=100), expect=5)
                 assert len(after) == 5
                 assert node.errors == 0

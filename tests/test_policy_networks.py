@@ -13,10 +13,14 @@ from policy import losses
 from policy.networks import ActionBounds, Actor, Critic
 from policy.pointnet import (
     PointNet2Trunk,
+    SetAbstraction,
     TrunkConfig,
     ball_query,
     farthest_point_sample,
     gather_points,
+    group,
+    sample_ball_layer,
+    sample_groups,
 )
 
 B, N = 2, 1024
@@ -81,14 +85,17 @@ def test_ball_query_sparse_pads_by_repeating_first():
 # ----------------------------------------------------------------------------- shapes
 
 
-def test_config_defaults_are_the_paper_sizes():
-    c = TrunkConfig()
+def test_paper_config_has_the_paper_sizes_and_default_differs_only_in_nsample():
+    c = TrunkConfig.paper()
     assert (c.sa1.npoint, c.sa1.radius, c.sa1.nsample, c.sa1.mlp) == (32, 0.02, 64, (64, 64, 128))
     assert (c.sa2.npoint, c.sa2.radius, c.sa2.nsample, c.sa2.mlp) == (32, 0.04, 128, (128, 128, 256))
     assert c.sa3.npoint is None and c.sa3.mlp == (256, 256, 512)
-    assert c.fc == (1024, 512) and c.out_dim == 512
-    s = TrunkConfig.cpu_small()
-    assert (s.sa1.nsample, s.sa2.nsample) == (32, 32) and s.fc == c.fc
+    assert c.fc == (1024, 512) and c.out_dim == 512 and c.norm == "batch"
+    d = TrunkConfig()
+    for name in ("sa1", "sa2", "sa3"):
+        paper, default = getattr(c, name), getattr(d, name)
+        assert dataclasses.replace(default, nsample=paper.nsample) == paper
+    assert d.fc == c.fc and d.sa1.nsample <= 64 and d.sa2.nsample <= 32
     with pytest.raises(dataclasses.FrozenInstanceError):
         c.norm = "layer"  # type: ignore[misc]
 
@@ -107,8 +114,8 @@ def test_trunk_output_shape(norm):
 def test_sa2_nsample_beyond_its_32_inputs_is_padding_only():
     # SA2 sees only SA1's 32 centres: nsample 128 (paper) and 32 give the same eval output.
     torch.manual_seed(0)
-    paper = PointNet2Trunk(1, TrunkConfig()).eval()
-    capped = PointNet2Trunk(1, dataclasses.replace(TrunkConfig(), sa2=dataclasses.replace(TrunkConfig().sa2, nsample=32)))
+    paper = PointNet2Trunk(1, TrunkConfig.paper()).eval()
+    capped = PointNet2Trunk(1, dataclasses.replace(TrunkConfig.paper(), sa2=dataclasses.replace(TrunkConfig().sa2, nsample=32)))
     capped.load_state_dict(paper.state_dict())
     capped.eval()
     pts, feats = _cloud()
@@ -116,9 +123,10 @@ def test_sa2_nsample_beyond_its_32_inputs_is_padding_only():
         torch.testing.assert_close(paper(pts, feats), capped(pts, feats))
 
 
-def test_actor_and_critic_shapes_paper_config():
+@pytest.mark.parametrize("trunk", [TrunkConfig(), TrunkConfig.paper()], ids=["default", "paper"])
+def test_actor_and_critic_shapes(trunk):
     torch.manual_seed(0)
-    actor, critic = Actor(), Critic()
+    actor, critic = Actor(trunk=trunk), Critic(trunk=trunk)
     pts, feats = _cloud()
     remaining = torch.tensor([20.0, 3.0])
     action, goal = actor(pts, feats, remaining)
@@ -127,7 +135,8 @@ def test_actor_and_critic_shapes_paper_config():
     assert out.q1.shape == (B, 1) and out.q2.shape == (B, 1)
     assert out.goal1.shape == (B, 7) and out.goal2.shape == (B, 7)
     assert critic.q1(pts, feats, action, remaining).shape == (B, 1)
-    assert critic.twin1.trunk.in_channels == 1 + 6
+    sa1_in = critic.twin1.trunk.sa1.mlp[0].in_features
+    assert sa1_in == 3 + 1 + 6 and actor.trunk.sa1.mlp[0].in_features == 3 + 1
 
 
 def test_actor_action_within_bounds_and_unit_goal_quaternion():
@@ -191,6 +200,74 @@ def test_gradients_reach_trunk_through_critic_action():
     loss.backward()
     g = actor.trunk.sa1.mlp[0].weight.grad
     assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+def test_set_abstraction_equals_grouping_then_mlp():
+    # the split first layer (per-point term gathered, per-centre term subtracted) must give
+    # what the textbook grouped computation gives
+    torch.manual_seed(0)
+    pts, _ = _cloud(batch=2, n=512)
+    feats = torch.randn(2, 512, 5)
+    for norm in ("batch", "none"):
+        sa = SetAbstraction(5, TrunkConfig().sa1, norm).train()
+        groups = sample_ball_layer(sa.cfg, pts)
+        new_xyz, out = sa(pts, feats, groups)
+        grouped = group(pts, feats, gather_points(pts, groups.centres), groups.neighbours)
+        torch.testing.assert_close(new_xyz, gather_points(pts, groups.centres))
+        torch.testing.assert_close(out, sa.mlp(grouped).amax(dim=2), rtol=1e-4, atol=1e-5)
+
+
+def test_critic_action_channels_equal_tiling_them_onto_every_point():
+    torch.manual_seed(0)
+    critic = Critic(trunk=TrunkConfig.cpu_small(norm="none"))
+    explicit = PointNet2Trunk(1 + 6, critic.twin1.trunk.config)
+    explicit.load_state_dict(critic.twin1.trunk.state_dict())
+    pts, feats = _cloud(batch=3, n=256)
+    action = (torch.rand(3, 6) * 2 - 1) * ActionBounds().scale()
+    tiled = torch.cat([feats, (action / ActionBounds().scale()).unsqueeze(1).expand(-1, 256, -1)], dim=-1)
+    torch.testing.assert_close(
+        critic.twin1.trunk(pts, feats, global_features=action / ActionBounds().scale()), explicit(pts, tiled),
+        rtol=1e-4, atol=1e-5,
+    )
+
+
+def test_shared_groups_give_the_same_outputs_and_wrong_ones_are_refused():
+    torch.manual_seed(0)
+    trunk = TrunkConfig()
+    actor, critic = Actor(trunk=trunk).eval(), Critic(trunk=trunk).eval()
+    pts, feats = _cloud(batch=2, n=1024)
+    remaining, action = torch.ones(2), torch.zeros(2, 6)
+    groups = sample_groups(pts, trunk)
+    assert groups[0].neighbours.shape == (2, 32, trunk.sa1.nsample)
+    assert groups[1].neighbours.shape == (2, 32, trunk.sa2.nsample)
+    with torch.no_grad():
+        for a, b in zip(actor(pts, feats, remaining), actor(pts, feats, remaining, groups)):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        for a, b in zip(critic(pts, feats, action, remaining), critic(pts, feats, action, remaining, groups)):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        torch.testing.assert_close(critic.q1(pts, feats, action, remaining, groups),
+                                   critic(pts, feats, action, remaining).q1, rtol=0, atol=0)
+        with pytest.raises(ValueError, match="sample_groups"):
+            actor(pts, feats, remaining, sample_groups(pts, TrunkConfig.paper()))
+
+
+@pytest.mark.parametrize("head", ["action", "actor_goal", "q1", "q2", "goal1", "goal2"])
+def test_every_head_sends_gradient_to_its_trunk(head):
+    torch.manual_seed(0)
+    actor, critic = Actor(trunk=TrunkConfig.cpu_small()), Critic(trunk=TrunkConfig.cpu_small())
+    pts, feats = _cloud(batch=4, n=256)
+    remaining = torch.arange(4, dtype=torch.float32)
+    if head in ("action", "actor_goal"):
+        action, goal = actor(pts, feats, remaining)
+        out, trunk = (action if head == "action" else goal), actor.trunk
+    else:
+        c = critic(pts, feats, torch.rand(4, 6) * 0.01, remaining)
+        out = getattr(c, head)
+        trunk = critic.twin1.trunk if head in ("q1", "goal1") else critic.twin2.trunk
+    out.square().sum().backward()
+    for layer in (trunk.sa1.mlp[0], trunk.sa2.mlp[0], trunk.sa3.mlp[0], trunk.fc[0]):
+        g = layer.weight.grad
+        assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
 
 
 # ----------------------------------------------------------------------------- overfit

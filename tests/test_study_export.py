@@ -99,6 +99,16 @@ def test_numbers_match_the_trials_json(study):
     for s, v in expected["by_setting"].items():
         assert by_setting[s]["n"] == v["n"] and by_setting[s]["success_rate"] == v["success_rate"]
         assert by_setting[s]["successes"] == sum(t["outcome"] == "success" for t in trials if t["setting"] == s)
+    # each participant's row matches the Trials JSON of that participant's run
+    by_participant = {g["participant"]: g for g in got["groups"]["participant"]}
+    for code, doc in zip(("P01", "P02"), docs):
+        row, own = by_participant[code], summarize(doc["trials"])
+        assert (row["n"], row["success_rate"], row["attempts_mean"]) == \
+            (own["n"], own["success_rate"], own["mean_grasp_attempts"])
+        assert {k: row[f"{k}_rate"] for k in own["failure_rates"]} == own["failure_rates"]
+        if own["mean_time_to_handover_s"] is not None:
+            assert row["time_mean_s"] == pytest.approx(own["mean_time_to_handover_s"], rel=1e-12)
+    assert got["incomplete"]["n"] == 0
 
 
 def _write_v0(path: Path) -> None:
@@ -136,6 +146,34 @@ def test_legacy_database_is_migrated_then_exported(tmp_path):
     assert [r["failure_drop"] for r in rows] == ["False", "True", "False"]
     assert rows[2]["fluency_robot_idle"] == ""        # no events: fluency undefined, not an error
     assert "likert" not in result["figures"]          # no answers, no Likert figure
+
+
+def test_incomplete_trials_are_counted_apart(tmp_path):
+    db = tmp_path / "study.db"
+    trial = {"object": "pen", "setting": "middle", "repeat": 0, "seed": 1, "outcome": "success", "failures": [],
+             "time_to_handover_s": 2.0, "grasp_attempts": 1, "min_hand_distance_m": 0.1,
+             "max_ee_speed_mps": 0.4, "protective_stops": 0}
+    key = {k: trial[k] for k in ("object", "setting", "repeat", "seed")}
+    with StudyStore(db) as store:
+        session = store.start_session("expert", "test")
+        store.record_trial(session, trial)
+        store.record_trial(session, {**trial, "repeat": 1, "outcome": "drop", "failures": ["drop"],
+                                     "time_to_handover_s": None})
+        killed = store.begin_trial(session, {**key, "repeat": 2}, [{"t_s": 0.0, "kind": "trial_start"}], trial_uid="a")
+        store.recover()                                          # as the next recorder's start does
+        store.begin_trial(session, {**key, "repeat": 3}, trial_uid="b")   # still being written
+    result = export_study(db, tmp_path / "out")
+    s = result["summary"]
+    assert (s["n"], s["success_rate"], s["failure_rates"]["drop"]) == (2, 0.5, 0.5)   # as if they were not there
+    assert (s["incomplete"]["n"], s["incomplete"]["in_flight"]) == (2, 1)
+    assert s["sessions"][0]["n_trials"] == 2 and s["sessions"][0]["n_incomplete"] == 2
+    with (tmp_path / "out" / "incomplete.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [(int(r["trial_id"]), r["status"], int(r["repeat"]), int(r["n_events"])) for r in rows] == \
+        [(killed, "incomplete", 2, 1), (killed + 1, "in_flight", 3, 0)]
+    with (tmp_path / "out" / "trials.csv").open() as f:
+        assert [int(r["repeat"]) for r in csv.DictReader(f)] == [0, 1]
+    assert "Incomplete trials" in (tmp_path / "out" / "report.html").read_text()
 
 
 def test_missing_database_is_a_clear_error(tmp_path):

@@ -47,7 +47,7 @@ def test_pragmas_and_version(store):
     assert store.conn.execute("PRAGMA journal_mode").fetchone()["journal_mode"] == "wal"
     assert store.conn.execute("PRAGMA synchronous").fetchone()["synchronous"] == 2  # FULL
     assert store.conn.execute("PRAGMA foreign_keys").fetchone()["foreign_keys"] == 1
-    assert schema.user_version(store.conn) == schema.SCHEMA_VERSION == 1
+    assert schema.user_version(store.conn) == schema.SCHEMA_VERSION == 2
 
 
 def test_round_trip(tmp_path):
@@ -231,10 +231,11 @@ def test_migration_from_version_0(tmp_path):
     db = tmp_path / "legacy.db"
     _write_v0(db)
     with StudyStore(db) as s:
-        assert schema.user_version(s.conn) == 1
+        assert schema.user_version(s.conn) == schema.SCHEMA_VERSION
         rows = s.trials()
-        assert [(r["id"], r["outcome"], r["failures"], r["extra"]) for r in rows] == \
-            [(1, "success", [], {}), (2, "drop", ["drop"], {}), (3, "aborted", [], {})]
+        assert [(r["id"], r["outcome"], r["failures"], r["extra"], r["status"]) for r in rows] == \
+            [(1, "success", [], {}, "complete"), (2, "drop", ["drop"], {}, "complete"),
+             (3, "aborted", [], {}, "complete")]
         assert rows[0]["time_to_handover_s"] == 2.5 and rows[2]["participant_id"] is None
         assert s.session(1)["mode"] is None and s.session(1)["config"] == {"a": 1}
         assert [e["kind"] for e in s.events(1)] == ["robot_motion_start", "success"]
@@ -252,6 +253,106 @@ def test_migration_from_version_0(tmp_path):
         assert _layout(fresh.conn) == migrated     # same tables and columns as a new database
     with StudyStore(db) as s:                      # reopening does not migrate again
         assert len(s.trials()) == 4
+
+
+def _write_v1(path):
+    """A version-1 file (the layout of schema.SCHEMA_V1) holding one session, trial and event."""
+    conn = sqlite3.connect(path)
+    conn.executescript(schema.SCHEMA_V1 + """
+        INSERT INTO sessions (id, policy, software_version, seed, mode, config, started_at)
+            VALUES (1, 'expert', '0.1.0', 3, 'lockstep', '{}', '2026-01-01T00:00:00+00:00');
+        INSERT INTO trials (id, session_id, object, setting, repeat, seed, outcome, failures, time_to_handover_s,
+                            grasp_attempts, min_hand_distance_m, max_ee_speed_mps, protective_stops, sim_time_s,
+                            extra, recorded_at)
+            VALUES (1, 1, 'pen', 'left', 0, 77, 'drop', '["drop", "timeout"]', NULL, 2, 0.2, 0.7, 0, 13.0,
+                    '{"grip": "axis0+"}', '2026-01-01T00:01:00+00:00');
+        INSERT INTO events VALUES (1, 1, 0.0, 'trial_start', '{}');
+        PRAGMA user_version = 1;""")
+    conn.commit()
+    conn.close()
+
+
+def test_migration_from_version_1(tmp_path):
+    db = tmp_path / "v1.db"
+    _write_v1(db)
+    with StudyStore(db) as s:
+        assert schema.user_version(s.conn) == 2 and s.integrity_check() == "ok"
+        (t,) = s.trials()
+        assert (t["status"], t["trial_uid"], t["failures"], t["extra"], t["grasp_attempts"]) == \
+            ("complete", None, ["drop", "timeout"], {"grip": "axis0+"}, 2)
+        assert [e["kind"] for e in s.events(1)] == ["trial_start"]
+        assert s.session(1)["session_uid"] is None
+        # trials can now be recorded as they happen, in the old session too
+        tid = s.begin_trial(1, {"object": "mug", "setting": "middle", "repeat": 1, "seed": 5}, trial_uid="u1")
+        assert s.trial(tid)["status"] == "in_flight" and s.trials() == [t]
+        with pytest.raises(sqlite3.IntegrityError):   # a complete trial needs its outcome
+            s.conn.execute("UPDATE trials SET status = 'complete' WHERE id = ?", (tid,))
+        migrated = _layout(s.conn)
+    with StudyStore(tmp_path / "fresh.db") as fresh:
+        assert _layout(fresh.conn) == migrated
+
+
+KEY = {"object": "mug", "setting": "s0", "repeat": 2, "seed": 1234}
+
+
+def test_trial_recorded_as_it_happens_equals_one_shot_record(store):
+    sid = store.start_session("expert", "0.1.0", session_uid="S1")
+    one_shot = store.record_trial(sid, trial_record(), events=EVENTS)
+    tid = store.begin_trial(sid, KEY, trial_uid="T1")
+    assert store.trial_by_uid("T1")["status"] == "in_flight" and store.trial(tid)["outcome"] is None
+    assert [t["id"] for t in store.trials()] == [one_shot]   # readers see complete trials by default
+    for e in EVENTS[:-1]:
+        store.append_event(tid, e)
+    store.finish_trial(tid, trial_record(), events=EVENTS[-1:])
+    a, b = store.trial(one_shot), store.trial(tid)
+    differ = {k for k in a if a[k] != b[k]}
+    assert differ <= {"id", "trial_uid", "recorded_at"} and b["status"] == "complete"
+    assert [(e["t_s"], e["kind"], e["detail"]) for e in store.events(tid)] == \
+        [(e["t_s"], e["kind"], e["detail"]) for e in store.events(one_shot)]
+    assert store.session_by_uid("S1")["id"] == sid and store.session_by_uid("nope") is None
+
+
+def test_in_flight_trial_errors(store):
+    sid = store.start_session("expert", "0.1.0")
+    store.start_session("expert", "0.1.0", session_uid="S")
+    with pytest.raises(StudyDataError, match="session_uid 'S' already exists"):
+        store.start_session("servo", "0.1.0", session_uid="S")
+    tid = store.begin_trial(sid, KEY, trial_uid="T1")
+    with pytest.raises(StudyDataError, match="trial_uid 'T1' already exists"):
+        store.begin_trial(sid, KEY, trial_uid="T1")
+    with pytest.raises(StudyDataError, match="missing field 'seed'"):
+        store.begin_trial(sid, {k: v for k, v in KEY.items() if k != "seed"}, trial_uid="T2")
+    with pytest.raises(StudyDataError, match=r"began as \{'repeat': 2\}, the result says \{'repeat': 3\}"):
+        store.finish_trial(tid, trial_record(repeat=3))
+    with pytest.raises(StudyDataError, match="unknown kind 'teleport'"):
+        store.append_event(tid, {"t_s": 1.0, "kind": "teleport"})
+    with pytest.raises(StudyDataError, match="'outcome'"):       # a bad result leaves it in flight
+        store.finish_trial(tid, trial_record(outcome="won"))
+    assert store.trial(tid)["status"] == "in_flight" and store.events(tid) == []
+    store.finish_trial(tid, trial_record())
+    with pytest.raises(StudyDataError, match=f"trial {tid} is complete, not in flight"):
+        store.append_event(tid, {"t_s": 1.0, "kind": "release"})
+
+
+def test_recover_marks_trials_left_in_flight_incomplete(tmp_path):
+    db = tmp_path / "study.db"
+    with StudyStore(db) as s:
+        a, b = s.start_session("expert", "0.1.0"), s.start_session("expert", "0.1.0")
+        done = s.record_trial(a, trial_record(repeat=0))
+        left_a = s.begin_trial(a, KEY, trial_uid="A")
+        s.append_event(left_a, EVENTS[0])
+        left_b = s.begin_trial(b, KEY, trial_uid="B")
+        assert s.mark_incomplete(session_id=b) == [left_b]
+    with StudyStore(db) as s:                 # opening alone (a reader) changes nothing
+        assert s.trial(left_a)["status"] == "in_flight"
+        assert s.recover() == [left_a] and s.recover() == []
+        assert [t["id"] for t in s.trials()] == [done]
+        assert [t["id"] for t in s.trials(status="incomplete")] == [left_a, left_b]
+        assert len(s.trials(status=None)) == 3 and len(s.events(left_a)) == 1
+        with pytest.raises(StudyDataError, match="not in flight"):
+            s.finish_trial(left_a, trial_record())
+        with pytest.raises(StudyDataError, match="status must be one of"):
+            s.trials(status="done")
 
 
 def test_failed_migration_leaves_version_0(tmp_path):

@@ -1,0 +1,152 @@
+"""``handover bench policy``: GA-DDPG network cost on this machine's CPU threads.
+
+Two figures (Bench JSON entries): batch-1 actor inference at 1024 points, and one TD3-style
+training update at the training batch size (critic step on both twins with the target
+networks' Bellman target and goal losses, then an actor step through Q1 with BC and goal
+losses, Polyak-averaged targets). Sampling/grouping indices are computed once per update for
+the current and the next states and shared by every network, as the trainer does.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from typing import Callable, Optional
+
+import torch
+
+from policy import losses
+from policy.networks import ActionBounds, Actor, Critic, normalise_goal
+from policy.pointnet import TrunkConfig, sample_groups
+
+POINTS = 1024
+TRAIN_BATCH = 128  # REFERENCE.md section 1: batch 128-250
+
+
+def synthetic_batch(batch: int, points: int = POINTS, seed: int = 0) -> dict:
+    """Clouds of an object-sized box 0.3 m in front of the hand, flag channel 0, and random
+    actions, goals, rewards: cost does not depend on the values."""
+    g = torch.Generator().manual_seed(seed)
+
+    def cloud():
+        return (torch.rand(batch, points, 3, generator=g) - 0.5) * torch.tensor([0.1, 0.06, 0.03]) + torch.tensor([0.0, 0.0, 0.3])
+
+    bounds = ActionBounds().scale()
+    return {
+        "points": cloud(), "next_points": cloud(), "features": torch.zeros(batch, points, 1),
+        "action": (torch.rand(batch, 6, generator=g) * 2 - 1) * bounds,
+        "goal": normalise_goal(torch.randn(batch, 7, generator=g)),
+        "remaining": torch.randint(1, 21, (batch,), generator=g).float(),
+        "reward": (torch.rand(batch, generator=g) < 0.1).float().unsqueeze(1),
+        "done": (torch.rand(batch, generator=g) < 0.1).float().unsqueeze(1),
+    }
+
+
+class TD3Step:
+    """Networks, targets and optimisers of one TD3 update with the goal auxiliary losses."""
+
+    def __init__(self, trunk: TrunkConfig, polyak: float = 0.999):
+        self.trunk = trunk
+        self.actor, self.critic = Actor(trunk=trunk), Critic(trunk=trunk)
+        self.actor_target, self.critic_target = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=3e-4)
+        self.polyak = polyak
+
+    def critic_step(self, b: dict, groups, next_groups) -> float:
+        with torch.no_grad():
+            next_action, _ = self.actor_target(b["next_points"], b["features"], b["remaining"] - 1, next_groups)
+            next_action = losses.target_policy_smoothing(next_action, self.actor.action_scale)
+            t = self.critic_target(b["next_points"], b["features"], next_action, b["remaining"] - 1, next_groups)
+            y = losses.td3_target(b["reward"], b["done"], t.q1, t.q2)
+        out = self.critic(b["points"], b["features"], b["action"], b["remaining"], groups)
+        loss = losses.critic_loss(out.q1, out.q2, y, out.goal1, out.goal2, b["goal"])
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+        return loss.item()
+
+    def actor_step(self, b: dict, groups) -> float:
+        action, goal = self.actor(b["points"], b["features"], b["remaining"], groups)
+        q = self.critic.q1(b["points"], b["features"], action, b["remaining"], groups)
+        loss = losses.actor_loss(action, q_of_pred=q, action_expert=b["action"], goal_pred=goal, goal_target=b["goal"])
+        self.actor_opt.zero_grad(set_to_none=True)
+        loss.backward()  # also fills the critic's grads; critic_step zeroes them first
+        self.actor_opt.step()
+        with torch.no_grad():
+            for net, target in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
+                for p, tp in zip(net.parameters(), target.parameters()):
+                    tp.lerp_(p, 1.0 - self.polyak)
+        return loss.item()
+
+    def groups(self, b: dict):
+        return sample_groups(b["points"], self.trunk), sample_groups(b["next_points"], self.trunk)
+
+
+def _ms(fn: Callable[[], object]) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return (time.perf_counter() - t0) * 1e3
+
+
+def time_inference(actor: Actor, calls: int, warmup: int = 30, points: int = POINTS, seed: int = 1) -> list[float]:
+    """Batch-1 actor calls in eval mode under inference_mode, as a rollout makes them
+    (sampling and grouping included); a new cloud every call."""
+    clouds = synthetic_batch(calls + warmup, points, seed)
+    actor.eval()
+    times = []
+    with torch.inference_mode():
+        for i in range(calls + warmup):
+            pts, feats = clouds["points"][i : i + 1], clouds["features"][i : i + 1]
+            ms = _ms(lambda: actor(pts, feats, clouds["remaining"][i : i + 1]))
+            if i >= warmup:
+                times.append(ms)
+    return times
+
+
+def time_updates(step: TD3Step, batch: int, updates: int, warmup: int = 1) -> dict[str, list[float]]:
+    """Per update: sampling of both states' groups, critic step, actor step (ms)."""
+    b = synthetic_batch(batch, seed=2)
+    step.actor.train(), step.critic.train()
+    out: dict[str, list[float]] = {"groups": [], "critic": [], "actor": [], "update": []}
+    for i in range(updates + warmup):
+        t0 = time.perf_counter()
+        groups, next_groups = step.groups(b)
+        t1 = time.perf_counter()
+        step.critic_step(b, groups, next_groups)
+        t2 = time.perf_counter()
+        step.actor_step(b, groups)
+        t3 = time.perf_counter()
+        if i >= warmup:
+            for k, v in (("groups", t1 - t0), ("critic", t2 - t1), ("actor", t3 - t2), ("update", t3 - t0)):
+                out[k].append(v * 1e3)
+    return out
+
+
+def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates: int = 5,
+                 batch: int = TRAIN_BATCH, threads: int = 2, seed: int = 0) -> dict:
+    from app.bench import stats
+
+    trunk = TrunkConfig() if trunk is None else trunk
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        torch.manual_seed(seed)
+        step = TD3Step(trunk)
+        inference = time_inference(copy.deepcopy(step.actor), calls)
+        train = time_updates(step, batch, updates)
+    finally:
+        torch.set_num_threads(previous_threads)
+    sizes = {"trunk": f"sa1 nsample {trunk.sa1.nsample}, sa2 nsample {trunk.sa2.nsample}, norm {trunk.norm}",
+             "threads": threads}
+    return {
+        "policy_actor_inference_ms": stats(inference, "ms", batch=1, points=POINTS, **sizes,
+                                           note="actor forward in eval mode, sampling and grouping included"),
+        "policy_train_update_ms": stats(
+            train["update"], "ms", batch=batch, points=POINTS, **sizes,
+            critic_step_ms=float(torch.tensor(train["critic"]).median()),
+            actor_step_ms=float(torch.tensor(train["actor"]).median()),
+            sample_groups_ms=float(torch.tensor(train["groups"]).median()),
+            note="one TD3 update: groups of s and s' once, critic step (targets, both twins, goal heads), "
+                 "actor step through Q1 (BC + goal), Polyak targets"),
+    }

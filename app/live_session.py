@@ -1,0 +1,61 @@
+"""``handover run``: the live session, every node a supervised process on loopback Zenoh.
+
+The simulator (camera and robot), perception, policy, safety, study recorder and dashboard
+nodes start under app/supervisor.py, each connected to the supervisor's session on a
+loopback port of its own choosing; Ctrl-C stops them all. A privileged policy (the expert)
+runs inside the simulator node, so no policy node starts for it.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import uuid
+from pathlib import Path
+
+from app.bench_pipeline import free_loopback_port
+from app.policies import PRIVILEGED_POLICIES
+from app.supervisor import NodeSpec, SupervisorConfig, run_supervised
+from app.transport import TransportConfig
+
+
+def node_argv(name: str, connect: str, namespace: str, *extra: str) -> tuple[str, ...]:
+    """How the supervisor starts a node: ``handover node NAME`` in this interpreter."""
+    return (sys.executable, "-m", "app.cli", "node", name, "--connect", connect, "--namespace", namespace, *extra)
+
+
+def pipeline_specs(policy: str, connect: str, namespace: str, config_file: Path | None = None) -> list[NodeSpec]:
+    """The nodes between camera and robot; no policy node for a privileged policy."""
+    config = ("--config", str(config_file)) if config_file else ()
+    specs = [NodeSpec("perception", node_argv("perception", connect, namespace)),
+             NodeSpec("safety", node_argv("safety", connect, namespace))]
+    if policy not in PRIVILEGED_POLICIES:
+        specs.append(NodeSpec("policy", node_argv("policy", connect, namespace, "--policy", policy, *config)))
+    return specs
+
+
+def session_specs(policy: str, connect: str, namespace: str, *, host: str, port: int, seed: int,
+                  db: Path | None, config_file: Path | None, gui: bool) -> list[NodeSpec]:
+    config = ("--config", str(config_file)) if config_file else ()
+    others = [*pipeline_specs(policy, connect, namespace, config_file),
+              NodeSpec("dashboard", node_argv("dashboard", connect, namespace, "--host", host, "--port", str(port)))]
+    if db is not None:
+        others.append(NodeSpec("recorder", node_argv("recorder", connect, namespace, "--db", str(db))))
+    # trials start once every other node is up: none is lost to the recorder or the dashboard
+    sim_extra = ("--policy", policy, "--seed", str(seed), *config, *(("--gui",) if gui else ()),
+                 "--wait-for", *(s.name for s in others))
+    return [NodeSpec("sim", node_argv("sim", connect, namespace, *sim_extra)), *others]
+
+
+def run_live_session(*, host: str, port: int, policy: str, seed: int, db: Path | None, config_file: Path | None,
+                     gui: bool = False, supervisor: SupervisorConfig = SupervisorConfig()) -> int:
+    """Blocks until Ctrl-C (0) or a node keeps failing (1)."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    zenoh_port = free_loopback_port()
+    namespace = f"live{uuid.uuid4().hex[:6]}"
+    connect = f"tcp/127.0.0.1:{zenoh_port}"
+    specs = session_specs(policy, connect, namespace, host=host, port=port, seed=seed, db=db,
+                          config_file=config_file, gui=gui)
+    print(f"live session: policy {policy}, nodes {', '.join(s.name for s in specs)}; "
+          f"dashboard on http://{host}:{port} (Ctrl-C to stop)", flush=True)
+    return run_supervised(specs, supervisor, TransportConfig(listen=(connect,), namespace=namespace))

@@ -1,0 +1,214 @@
+"""Dashboard node: the live session in the browser (viser), as a Zenoh node.
+
+It subscribes to ``camera/cloud``, ``perception/track``, ``robot/state``, ``policy/action``,
+``safety/status`` and ``trial/event``, and publishes only control messages
+(``control/session``, ``control/estop``; app/dashboard_controls.py). Zenoh callbacks only
+decode (bad payloads are counted by each topic's :class:`Decoder`) and update the pure
+:class:`DashboardState` under a lock; a render thread takes a snapshot at ``render_hz``
+and pushes it to viser (app/dashboard_view.py), so a slow or absent browser never holds up
+a callback, and a burst of messages costs one redraw.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+import logging
+import threading
+import time
+
+import numpy as np
+
+from app.dashboard_controls import estop_message, session_message
+from app.dashboard_draw import check_bindable, server_url
+from app.dashboard_state import DashboardConfig, DashboardState
+from app.dashboard_view import DashboardView, ViewConfig
+from app.messages import Codec, Decoder, topics
+from app.trial_events import TrialEventError
+from app.nodes.shell import run_node, undeclare_all
+from app.transport import TransportConfig
+
+_log = logging.getLogger(__name__)
+
+NODE_NAME = "dashboard"
+WATCHED_TOPICS = (topics.CAMERA_CLOUD, topics.PERCEPTION_TRACK, topics.ROBOT_STATE, topics.POLICY_ACTION,
+                  topics.SAFETY_STATUS, topics.TRIAL_EVENT)
+MIN_RENDER_HZ = 10.0  # the issue's floor: slower looks broken to a person watching a handover
+
+
+@dataclasses.dataclass(frozen=True)
+class DashboardNodeConfig:
+    """``port`` 0 lets the OS pick (tests); a taken port makes viser try the next ones."""
+
+    host: str = "127.0.0.1"
+    port: int = 8080
+    render_hz: float = 15.0
+    model: DashboardConfig = DashboardConfig()
+    view: ViewConfig = ViewConfig()
+
+    def __post_init__(self):
+        if not MIN_RENDER_HZ <= self.render_hz <= 120.0:
+            raise ValueError(f"render_hz must be in {MIN_RENDER_HZ:g}..120, got {self.render_hz!r}")
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port must be in 0..65535, got {self.port!r}")
+
+
+class ControlPublisher:
+    """Publishes the dashboard's control messages; called from viser's callback threads,
+    so one lock orders the sequence numbers and guards the shared encoder."""
+
+    def __init__(self, session, namespace: str, source: str = NODE_NAME):
+        self.source = source
+        self.sent: collections.Counter = collections.Counter()  # "estop" / session command -> count
+        self._codec = Codec()
+        self._lock = threading.Lock()
+        self._seq = 0
+        self._session = session.declare_publisher(topics.key(namespace, topics.CONTROL_SESSION))
+        self._estop = session.declare_publisher(topics.key(namespace, topics.CONTROL_ESTOP))
+
+    def session(self, command: str, params: dict) -> None:
+        with self._lock:
+            msg = session_message(command, params, source=self.source, seq=self._seq, now_s=time.time())
+            self._session.put(self._codec.encode(msg))
+            self._seq += 1
+            self.sent[command] += 1
+        _log.info("sent session command %s %s", command, params)
+
+    def estop(self, engaged: bool, reason: str) -> None:
+        with self._lock:
+            msg = estop_message(engaged, reason, source=self.source, seq=self._seq, now_s=time.time())
+            self._estop.put(self._codec.encode(msg))
+            self._seq += 1
+            self.sent["estop" if engaged else "estop_reset"] += 1
+        _log.warning("sent e-stop engaged=%s (%s)", engaged, reason)
+
+    def close(self) -> None:
+        for publisher in (self._session, self._estop):
+            try:
+                publisher.undeclare()
+            except Exception:  # the session may already be closed
+                pass
+
+
+class DashboardNode:
+    """Serves the dashboard on ``config.host:config.port`` and keeps it live from Zenoh.
+
+    ``render_times_s`` holds the duration of the most recent renders (snapshot and push),
+    the loop's own cost; :meth:`render_once` is the same step, for tests and the bench.
+    """
+
+    def __init__(self, session, namespace: str, config: DashboardNodeConfig = DashboardNodeConfig(), *,
+                 keep_render_times: int = 10_000):
+        import viser
+
+        self.config = config
+        self.state = DashboardState(config.model)
+        self.decoders = {topic: Decoder(topics.TYPES[topic]) for topic in WATCHED_TOPICS}
+        self.render_times_s: collections.deque[float] = collections.deque(maxlen=keep_render_times)
+        self.render_errors = 0
+        self._lock = threading.Lock()  # guards the state
+        self._render_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._closed = False
+        check_bindable(config.host)
+        self.server = viser.ViserServer(host=config.host, port=config.port, label="handover dashboard", verbose=False)
+        try:
+            self.controls = ControlPublisher(session, namespace)
+            self.view = DashboardView(self.server, self.controls, config.view)
+            self._subscribers = [
+                session.declare_subscriber(topics.key(namespace, topic), functools.partial(self._on_sample, topic))
+                for topic in WATCHED_TOPICS]
+        except BaseException:
+            self.server.stop()
+            raise
+        self._renderer = threading.Thread(target=self._render_loop, name="dashboard-render", daemon=True)
+        self._renderer.start()
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        return server_url(self.config.host, self.port)
+
+    def _on_sample(self, topic: str, sample) -> None:  # Zenoh callback thread: decode, update, return
+        msg = self.decoders[topic].decode(sample.payload)
+        if msg is None:
+            return
+        self.receive(topic, msg, time.time())
+
+    def receive(self, topic: str, msg, received_s: float) -> None:
+        """Take one decoded message into the state (what each subscriber does)."""
+        with self._lock:
+            try:
+                self.state.receive(topic, msg, received_s)
+            except TrialEventError as e:
+                bad = self.state.bad_events
+                if bad == 1 or bad % 100 == 0:
+                    _log.warning("ignored a trial event that breaks the stream contract (%d so far): %s", bad, e)
+
+    def render_once(self) -> float:
+        """Snapshot the state and push it to the browsers; returns the seconds it took."""
+        with self._render_lock:  # the loop and a direct caller (a test) must not interleave
+            t0 = time.perf_counter()
+            with self._lock:
+                snap = self.state.snapshot()
+            self.view.render(snap)
+            dt = time.perf_counter() - t0
+            self.render_times_s.append(dt)
+        return dt
+
+    def _render_loop(self) -> None:
+        period = 1.0 / self.config.render_hz
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.render_once()
+            except Exception:  # a bad frame must not freeze the page for the rest of the session
+                self.render_errors += 1
+                if self.render_errors == 1 or self.render_errors % 100 == 0:
+                    _log.exception("dashboard render failed (%d so far)", self.render_errors)
+            deadline += period
+            now = time.monotonic()
+            if deadline < now - period:  # fell behind (slow machine): skip, don't burst
+                deadline = now
+            self._stop.wait(max(deadline - now, 0.0))
+
+    def stats(self) -> dict:
+        """Counters and render timing so far (plain types, picklable)."""
+        times = np.fromiter(self.render_times_s, float)
+        with self._lock:
+            received = dict(self.state.versions)
+            bad_events = self.state.bad_events
+        return {
+            "received": received, "bad_events": bad_events,
+            "decoder": {topic: dict(d.counters) for topic, d in self.decoders.items()},
+            "controls_sent": dict(self.controls.sent), "renders": len(times), "render_errors": self.render_errors,
+            "render_median_s": float(np.median(times)) if len(times) else None,
+            "render_p99_s": float(np.percentile(times, 99)) if len(times) else None,
+        }
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        undeclare_all(*self._subscribers)
+        self._stop.set()
+        self._renderer.join(timeout=5.0)
+        self.controls.close()
+        self.server.stop()
+
+
+def run_dashboard_node(transport: TransportConfig = TransportConfig(), config: DashboardNodeConfig = DashboardNodeConfig(),
+                       *, on_start=None, **run) -> dict:
+    """A dashboard process (see :func:`app.nodes.shell.run_node` for ``run``'s keywords);
+    ``on_start`` gets the page's URL once it is served."""
+    def make(session, namespace: str) -> DashboardNode:
+        node = DashboardNode(session, namespace, config)
+        if on_start is not None:
+            on_start(node.url)
+        return node
+
+    return run_node(NODE_NAME, make, transport, **run)

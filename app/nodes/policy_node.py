@@ -1,0 +1,169 @@
+"""Policy node: ``robot/state`` and ``perception/track`` in, ``policy/action`` out.
+
+:class:`PolicyStage` is the policy with its grasp executive (sim_handover/executive.py), one
+trial at a time; :func:`policy_step` answers one robot state with one action message, using
+the latest track of the same trial. The simulator node runs the same stage in-process for a
+privileged policy (the expert reads the simulator's truth, which no wire carries).
+
+Each robot state is a policy tick (the robot publishes one per ``policy_dt_s``), so the
+policy runs at the rate it was trained at, whatever the camera's rate.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import zlib
+from typing import Callable
+
+import numpy as np
+
+from app.messages import Array, Codec, Header, PerceptionTrack, PolicyAction, RobotState, topics
+from app.nodes.shell import Inbox, run_node, undeclare_all
+from app.transport import TransportConfig
+from perception.pipeline import Track
+from sim_handover.executive import ArmCommand, GraspExecutive, RobotSnapshot
+from sim_handover.interface import Observation, Policy
+from sim_handover.transforms import delta_from_pose, invert
+from sim_handover.trial import TrialConfig
+
+_log = logging.getLogger(__name__)
+
+NODE_NAME = "policy"
+#: Track status on the wire -> the tracker's own word for it
+TRACK_STATUS = {"tracking": "tracking", "predicting": "predicting", "lost": "lost"}
+
+
+def trial_seed_of(trial_uid: str) -> int:
+    return zlib.crc32(trial_uid.encode())
+
+
+class PolicyStage:
+    """The policy and its executive for the trial in progress; a new trial resets both."""
+
+    def __init__(self, make_policy: Callable[[], Policy], config: TrialConfig = TrialConfig()):
+        self.make_policy, self.config = make_policy, config
+        self.horizon = int(np.ceil(config.judge.timeout_s / config.policy_dt_s))
+        self.trial_uid: str | None = None
+        self.policy: Policy | None = None
+        self.executive: GraspExecutive | None = None
+        self.steps = 0
+
+    def start_trial(self, trial_uid: str, seed: int) -> None:
+        self.trial_uid, self.steps = trial_uid, 0
+        self.policy = self.make_policy()
+        self.policy.reset(seed)
+        self.executive = GraspExecutive(self.config.executive, self.config.policy_dt_s, self.config.judge.goal_position_m)
+
+    def step(self, robot: RobotSnapshot, observe: Callable[[], Observation]) -> ArmCommand:
+        command = self.executive.step(robot, lambda: self.policy.act(observe()))
+        self.steps += 1
+        return command
+
+
+def track_from_message(msg: PerceptionTrack, clock_offset_s: float) -> Track:
+    """The track in the trial's clock (``capture_time_s - clock_offset_s``)."""
+    return Track(
+        capture_time=msg.header.capture_time_s - clock_offset_s, status=TRACK_STATUS[msg.status],
+        position=np.array(msg.position_m), velocity=np.array(msg.velocity_mps),
+        covariance=msg.covariance.to_numpy().copy(), object_points=msg.object_points_m.to_numpy().copy(),
+        hand_points=msg.hand_points_m.to_numpy().copy(), measured_centroid=None)
+
+
+def snapshot_from_state(state: RobotState) -> RobotSnapshot:
+    return RobotSnapshot(state.trial_time_s, state.T_world_ee.to_numpy().copy(), state.finger_width_m,
+                         state.finger_speed_mps)
+
+
+def action_message(command: ArmCommand, robot: RobotSnapshot, *, source: str, seq: int, capture_time_s: float,
+                   state_seq: int, trial_uid: str, phase: str) -> PolicyAction:
+    """An arm command as the wire action: the target relative to the hand pose it answers."""
+    move = command.T_world_ee is not None
+    delta = delta_from_pose(invert(robot.T_world_ee) @ command.T_world_ee) if move else np.zeros(6)
+    return PolicyAction(
+        header=Header(source=source, seq=seq, capture_time_s=capture_time_s),
+        delta_pose=tuple(float(v) for v in delta), close=command.gripper_closed,
+        T_ee_goal=None if command.T_ee_goal is None else Array.from_numpy(np.asarray(command.T_ee_goal, dtype=np.float64)),
+        duration_s=command.duration_s, move=move, phase=phase, state_seq=state_seq, trial_uid=trial_uid)
+
+
+def policy_step(stage: PolicyStage, state: RobotState, track: PerceptionTrack | None, seq: int) -> PolicyAction:
+    """One robot state (and the latest track of its trial) into one action message.
+
+    The action keeps the capture time of the camera frame behind its track (the robot
+    state's own time when it had no track), so the safety stage and the benches measure
+    latency from the frame the decision derives from."""
+    if state.trial_uid != stage.trial_uid:
+        stage.start_trial(state.trial_uid, trial_seed_of(state.trial_uid))
+    robot = snapshot_from_state(state)
+    clock_offset = state.header.capture_time_s - state.trial_time_s
+    live_track = track if track is not None and track.trial_uid == state.trial_uid else None
+
+    def observe() -> Observation:
+        if live_track is not None:
+            stage.policy.observe_track(track_from_message(live_track, clock_offset))
+        return Observation(
+            time_s=state.trial_time_s, step=stage.steps, remaining_steps=max(stage.horizon - stage.steps, 0),
+            T_world_ee=robot.T_world_ee, joint_positions=np.array(state.joint_positions_rad),
+            finger_width_m=state.finger_width_m, gripper_closed=state.gripper_closed, frames=[], privileged=None)
+
+    command = stage.step(robot, observe)
+    capture = live_track.header.capture_time_s if live_track is not None else state.header.capture_time_s
+    return action_message(command, robot, source=NODE_NAME, seq=seq, capture_time_s=capture,
+                          state_seq=state.header.seq, trial_uid=state.trial_uid, phase=stage.executive.phase)
+
+
+class PolicyNode:
+    """Answers every robot state with :func:`policy_step`; keeps the latest track."""
+
+    def __init__(self, session, namespace: str, make_policy: Callable[[], Policy], config: TrialConfig = TrialConfig()):
+        self.stage = PolicyStage(make_policy, config)
+        self.states = Inbox(RobotState, size=1)  # only the newest state matters
+        self.tracks = Inbox(PerceptionTrack, size=1)
+        self.latest_track: PerceptionTrack | None = None
+        self.codec = Codec()
+        self.seq = 0
+        self.errors = 0
+        self._stop = threading.Event()
+        self._publisher = session.declare_publisher(topics.key(namespace, topics.POLICY_ACTION))
+        self._subscribers = [
+            session.declare_subscriber(topics.key(namespace, topics.PERCEPTION_TRACK), self._on_track),
+            session.declare_subscriber(topics.key(namespace, topics.ROBOT_STATE), self.states.on_sample),
+        ]
+        self._worker = threading.Thread(target=self._run, name="policy-step", daemon=True)
+        self._worker.start()
+
+    def _on_track(self, sample) -> None:  # Zenoh callback thread: keep the newest only
+        msg = self.tracks.decoder.decode(sample.payload)
+        if msg is not None:
+            self.latest_track = msg
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            state = self.states.get(0.05)
+            if state is None:
+                continue
+            try:
+                action = policy_step(self.stage, state, self.latest_track, self.seq)
+            except Exception:  # a policy failure must not kill the node: no action, the safety stage holds
+                self.errors += 1
+                _log.exception("policy step failed on robot state seq %d", state.header.seq)
+                continue
+            self._publisher.put(self.codec.encode(action))
+            self.seq += 1
+
+    def stats(self) -> dict:
+        return {"published": self.seq, "errors": self.errors, "states": self.states.counters(),
+                "tracks": self.tracks.counters()}
+
+    def close(self) -> None:
+        undeclare_all(*self._subscribers)
+        self._stop.set()
+        self._worker.join(timeout=5.0)
+        undeclare_all(self._publisher)
+
+
+def run_policy_node(make_policy: Callable[[], Policy], transport: TransportConfig = TransportConfig(),
+                    config: TrialConfig = TrialConfig(), **run) -> dict:
+    return run_node(NODE_NAME, lambda session, namespace: PolicyNode(session, namespace, make_policy, config),
+                    transport, **run)

@@ -1,0 +1,199 @@
+"""Study recorder node: ``trial/event`` in, study store rows out (DESIGN.md, "Trial events").
+
+The work is the pure :func:`recorder_step` (one event into the store, no transport), which
+tests and lock-step code call directly; :class:`RecorderNode` wires it to a session. Every
+event is committed as it arrives (WAL, ``synchronous = FULL``), so a killed recorder loses at
+most the trial in flight, which the next recorder's start marks ``incomplete``. A bad event
+(malformed payload, unknown kind, a trial it never saw start, a field the contract refuses)
+is counted by reason and dropped; it never stops the node.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+from app.messages import Decoder, TrialEvent, topics
+from app.nodes.shell import run_node, undeclare_all
+from app.transport import TransportConfig
+from app.trial_events import (TIMELINE_KINDS, TrialEventError, parse_trial_start, result_from_end_detail, stamp,
+                              stored_event)
+from app.version import software_version
+from study.store import KEY_FIELDS, StudyDataError, StudyStore
+
+_log = logging.getLogger(__name__)
+
+NODE_NAME = "recorder"
+
+@dataclasses.dataclass(frozen=True)
+class Recorded:
+    """What one event did: ``action`` is ``began``, ``appended``, ``finished`` or ``dropped``
+    (then ``reason`` is ``unknown_kind``, ``invalid`` (the contract or the store refused a
+    field), ``unknown_trial`` (it never began), ``not_in_flight`` (it already ended or was
+    marked incomplete) or ``duplicate_start``, and ``message`` says why); ``abandoned``:
+    trials of the session a new start found still in flight, now ``incomplete``."""
+
+    action: str
+    trial_id: int | None = None
+    reason: str = ""
+    message: str = ""
+    abandoned: tuple[int, ...] = ()
+
+
+def _dropped(reason: str, message: str) -> Recorded:
+    return Recorded("dropped", reason=reason, message=message)
+
+
+def _begin(store: StudyStore, kind: str, detail: dict, version: str) -> Recorded:
+    start = parse_trial_start(detail)
+    uid = detail["trial_uid"]
+    if store.trial_by_uid(uid) is not None:
+        return _dropped("duplicate_start", f"trial_start: trial {uid!r} has already begun")
+    participant_id = store.ensure_participant(start["participant"]) if "participant" in start else None
+    session = store.session_by_uid(start["session_uid"])
+    if session is None:
+        session_id = store.start_session(start["policy"], version, checkpoint=start["checkpoint"] or None,
+                                         seed=start["seed"], mode=start.get("mode"), participant_id=participant_id,
+                                         session_uid=start["session_uid"])
+    elif session["policy"] != start["policy"]:
+        raise TrialEventError(f"trial_start: session {start['session_uid']!r} runs policy {session['policy']!r}, "
+                              f"not {start['policy']!r}")
+    else:
+        session_id = session["id"]
+    # trials of a session run one after another: one still in flight lost its publisher
+    abandoned = tuple(store.mark_incomplete(session_id))
+    key = {**{f: start[f] for f in KEY_FIELDS}, "seed": start["trial_seed"]}
+    trial_id = store.begin_trial(session_id, key, [stored_event(kind, detail)], trial_uid=uid,
+                                 participant_id=participant_id)
+    return Recorded("began", trial_id, abandoned=abandoned)
+
+
+def recorder_step(store: StudyStore, event: TrialEvent, *, version: str | None = None) -> Recorded:
+    """Write one trial event through ``store``: a ``trial_start`` opens the session (by its
+    ``session_uid``, with this software ``version``) if new and begins the trial, a timeline
+    event is appended, a ``trial_end`` completes the trial with its result. Bad input comes
+    back as ``Recorded("dropped", ...)``; only store failures (disk, locks) raise."""
+    kind, detail = event.kind, dict(event.detail)
+    if kind not in ("trial_start", "trial_end", *TIMELINE_KINDS):
+        return _dropped("unknown_kind", f"unknown trial event kind {kind!r}")
+    try:
+        uid, _ = stamp(detail)
+        if kind == "trial_start":
+            return _begin(store, kind, detail, version or software_version())
+        trial = store.trial_by_uid(uid)
+        if trial is None:
+            return _dropped("unknown_trial", f"{kind}: no trial {uid!r} has begun")
+        if trial["status"] != "in_flight":
+            return _dropped("not_in_flight", f"{kind}: trial {uid!r} is {trial['status']}")
+        if kind == "trial_end":
+            record = {**{f: trial[f] for f in KEY_FIELDS}, **result_from_end_detail(detail)}
+            store.finish_trial(trial["id"], record, [stored_event(kind, detail)])
+            return Recorded("finished", trial["id"])
+        store.append_event(trial["id"], stored_event(kind, detail))
+        return Recorded("appended", trial["id"])
+    except (TrialEventError, StudyDataError) as e:
+        return _dropped("invalid", str(e))
+
+
+_STOP = object()
+
+
+class RecorderNode:
+    """Records every event of ``handover/<namespace>/trial/event`` into the study store at ``db``.
+
+    A worker thread owns the store (SQLite connections stay in their thread) and calls
+    :meth:`StudyStore.recover` before the subscription opens; Zenoh's callback thread only
+    decodes and queues. The queue is unbounded: events are few, and none may be dropped.
+    """
+
+    def __init__(self, session, namespace: str, db: str | Path, *, log_interval_s: float = 5.0):
+        self.decoder = Decoder(TrialEvent, log_interval_s)
+        self.actions: Counter = Counter()
+        self.dropped: Counter = Counter()
+        self.errors = 0  # events whose write failed in the store itself (logged, dropped)
+        self.recovered: list[int] = []
+        self._log_interval_s = log_interval_s
+        self._last_log: dict[str, float] = {}
+        self._lock = threading.Lock()
+        self._queue: queue.Queue = queue.Queue()
+        self._opened = threading.Event()
+        self._open_error: BaseException | None = None
+        self._worker = threading.Thread(target=self._run, args=(str(db),), name="recorder-store", daemon=True)
+        self._worker.start()
+        self._opened.wait()
+        if self._open_error is not None:
+            self._worker.join()
+            raise self._open_error
+        self._subscriber = session.declare_subscriber(topics.key(namespace, topics.TRIAL_EVENT), self._on_event)
+        self._closed = False
+
+    def _on_event(self, sample) -> None:  # Zenoh callback thread
+        msg = self.decoder.decode(sample.payload)
+        if msg is not None:
+            self._queue.put(msg)
+
+    def _run(self, db: str) -> None:
+        try:
+            store = StudyStore(db)
+            self.recovered = store.recover()
+        except BaseException as e:  # handed to the constructor, which raises it
+            self._open_error = e
+            self._opened.set()
+            return
+        if self.recovered:
+            _log.warning("trials %s were left in flight by a previous recorder: marked incomplete", self.recovered)
+        self._opened.set()
+        version = software_version()
+        try:
+            while (event := self._queue.get()) is not _STOP:
+                self._record(store, event, version)
+        finally:
+            store.close()
+
+    def _record(self, store: StudyStore, event: TrialEvent, version: str) -> None:
+        try:
+            done = recorder_step(store, event, version=version)
+        except Exception:  # a store failure must not kill the recorder; the event is lost
+            with self._lock:
+                self.errors += 1
+            _log.exception("recording %s event failed", event.kind)
+            return
+        with self._lock:
+            self.actions[done.action] += 1
+            if done.action == "dropped":
+                self.dropped[done.reason] += 1
+        if done.abandoned:
+            _log.warning("trials %s never ended: marked incomplete", list(done.abandoned))
+        if done.action == "dropped":
+            now = time.monotonic()
+            if now - self._last_log.get(done.reason, -float("inf")) >= self._log_interval_s:
+                self._last_log[done.reason] = now
+                _log.warning("dropped trial event (%s): %s; %d so far", done.reason, done.message,
+                             self.dropped[done.reason])
+
+    def stats(self) -> dict:
+        """Counters so far (plain types, picklable)."""
+        with self._lock:
+            return {"recorded": dict(self.actions), "dropped": dict(self.dropped),
+                    "decoder": dict(self.decoder.counters), "errors": self.errors, "recovered": list(self.recovered)}
+
+    def close(self) -> None:
+        """Stop listening, write what is queued, close the store."""
+        if self._closed:
+            return
+        self._closed = True
+        undeclare_all(self._subscriber)
+        self._queue.put(_STOP)
+        self._worker.join()
+
+
+def run_recorder_node(db: str | Path, transport: TransportConfig = TransportConfig(), **run) -> dict:
+    """Blocking entry point of a recorder process (:func:`app.nodes.shell.run_node`: liveliness
+    token ``node/recorder`` and heartbeat once subscribed; ``run``: ``duration_s``,
+    ``stop_event``, ``ready_event``, ...); returns the final :meth:`RecorderNode.stats`."""
+    return run_node(NODE_NAME, lambda session, namespace: RecorderNode(session, namespace, db), transport, **run)

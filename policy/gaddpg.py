@@ -1,0 +1,226 @@
+"""``gaddpg``: the learned GA-DDPG policy on perception output (paper section 3).
+
+Each step: perception on the new frames, the object points in the current hand frame
+(``policy.features``), the actor's delta pose (clipped to the action bounds) and grasp goal.
+Closing is not learned yet: the cage test of the original system, or the goal head saying the
+hand is at the grasp with a few points caged, or the attempt's step budget running out.
+While the fingers close it steps toward the predicted grasp (the trial limits that motion).
+
+Inference only: imports no simulator internals beyond the observation types.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import types
+import typing
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from perception.pipeline import PerceptionConfig, Track
+from policy.cage import cage_count
+from policy.features import FeatureConfig, PolicyInput, label_channels, policy_input
+from policy.networks import ActionBounds, Actor, Critic
+from policy.perceive import PerceptionFeed
+from policy.pointnet import TrunkConfig
+from sim_handover.interface import Action, Observation
+from sim_handover.transforms import delta_from_pose, make_pose
+
+CHECKPOINT_SCHEMA = "handover.gaddpg/1"
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    trunk: TrunkConfig = TrunkConfig.cpu_small()
+    hidden: tuple[int, ...] = (256, 256)
+    bounds: ActionBounds = ActionBounds()
+
+
+@dataclasses.dataclass(frozen=True)
+class GADDPGConfig:
+    """Everything inference needs besides the weights; stored in every checkpoint."""
+
+    features: FeatureConfig = FeatureConfig()
+    network: NetworkConfig = NetworkConfig()
+    perception: PerceptionConfig = PerceptionConfig()
+    cage_points: int = 25  # of 1024 object points between the fingers: close
+    cage_points_at_goal: int = 6  # ... or this many once the goal head puts the hand at the grasp
+    at_goal_m: float = 0.012
+
+
+def build_actor(config: GADDPGConfig) -> Actor:
+    n = config.network
+    return Actor(config.features.point_channels, n.trunk, n.bounds, n.hidden)
+
+
+def build_critic(config: GADDPGConfig) -> Critic:
+    n = config.network
+    return Critic(config.features.point_channels, n.trunk, n.bounds, n.hidden)
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def network_inputs(points: np.ndarray, labels: np.ndarray, remaining, features: FeatureConfig,
+                   device: torch.device) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """Batched arrays ``(B, N, 3)``, ``(B, N)``, ``(B,)`` -> the networks' tensors."""
+    pts = torch.as_tensor(np.asarray(points, dtype=np.float32), device=device)
+    channels = None
+    if features.point_channels:
+        channels = torch.as_tensor(label_channels(np.asarray(labels), features), device=device)
+    rem = torch.as_tensor(np.asarray(remaining, dtype=np.float32), device=device)
+    return pts, channels, rem
+
+
+def goal_pose(goal: np.ndarray) -> np.ndarray:
+    """7-d goal ``[qw, qx, qy, qz, tx, ty, tz]`` -> 4x4 pose."""
+    return make_pose(goal[4:7], goal[:4] / max(np.linalg.norm(goal[:4]), 1e-9))
+
+
+class AttemptBudget:
+    """Steps left in the current grasp attempt; a new attempt starts when the gripper reopens."""
+
+    def __init__(self, horizon_steps: int):
+        self.horizon_steps = horizon_steps
+        self.reset()
+
+    def reset(self) -> None:
+        self.steps = 0
+        self._was_closed = False
+
+    def tick(self, obs: Observation) -> int:
+        """Remaining steps at this observation (then counts it, unless the gripper is closing)."""
+        if self._was_closed and not obs.gripper_closed:
+            self.steps = 0
+        self._was_closed = obs.gripper_closed
+        remaining = min(max(self.horizon_steps - self.steps, 0), obs.remaining_steps)
+        if not obs.gripper_closed:
+            self.steps += 1
+        return remaining
+
+
+@dataclasses.dataclass
+class Observed:
+    track: Track | None
+    remaining: int
+    input: PolicyInput | None  # None while perception has no track
+
+
+class PolicyObserver:
+    """Observation -> policy input: perception on the frames, the attempt budget, the features."""
+
+    def __init__(self, config: GADDPGConfig):
+        self.config = config
+        self.feed = PerceptionFeed(config.perception)
+        self.budget = AttemptBudget(config.features.horizon_steps)
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, seed: int) -> None:
+        self.feed.reset(seed)
+        self.budget.reset()
+        self.rng = np.random.default_rng(seed)
+
+    def observe(self, obs: Observation) -> Observed:
+        track = self.feed.update(obs.frames)
+        remaining = self.budget.tick(obs)
+        if track is None:
+            return Observed(None, remaining, None)
+        x = policy_input(track.object_points, obs.T_world_ee, remaining, self.config.features, self.rng,
+                         hand_points_world=track.hand_points)
+        return Observed(track, remaining, x)
+
+
+class GADDPGPolicy:
+    name = "gaddpg"
+    needs_camera = True
+
+    def __init__(self, actor: Actor, config: GADDPGConfig = GADDPGConfig(), device: torch.device | None = None,
+                 checkpoint: str | None = None):
+        self.config = config
+        self.device = device or default_device()
+        self.actor = actor.to(self.device).eval()
+        self.observer = PolicyObserver(config)
+        self.checkpoint = checkpoint
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: torch.device | None = None) -> "GADDPGPolicy":
+        actor, config = load_policy(path, device)
+        return cls(actor, config, device, checkpoint=str(path))
+
+    def reset(self, seed: int) -> None:
+        self.observer.reset(seed)
+
+    @torch.no_grad()
+    def predict(self, x: PolicyInput) -> tuple[np.ndarray, np.ndarray]:
+        """The actor's delta ``(6,)`` and grasp goal (4x4, relative to the current hand)."""
+        pts, channels, rem = network_inputs(x.points[None], x.labels[None], [x.remaining], self.config.features,
+                                            self.device)
+        action, goal = self.actor(pts, channels, rem)
+        return action[0].double().cpu().numpy(), goal_pose(goal[0].double().cpu().numpy())
+
+    def decide(self, seen: Observed, obs: Observation, delta: np.ndarray, T_ee_goal: np.ndarray) -> Action:
+        c = self.config
+        bound = c.network.bounds.scale().double().numpy()
+        if obs.gripper_closed:  # fingers closing: follow the grasp (the trial limits this motion)
+            return Action(np.clip(delta_from_pose(T_ee_goal), -bound, bound), T_ee_goal=T_ee_goal)
+        caged = cage_count(seen.track.object_points, obs.T_world_ee)
+        at_goal = np.linalg.norm(T_ee_goal[:3, 3]) < c.at_goal_m and caged >= c.cage_points_at_goal
+        if seen.remaining == 0 or caged >= c.cage_points or at_goal:
+            return Action(np.zeros(6), close=True, T_ee_goal=T_ee_goal)
+        return Action(np.clip(delta, -bound, bound), close=False, T_ee_goal=T_ee_goal)
+
+    def act(self, obs: Observation) -> Action:
+        seen = self.observer.observe(obs)
+        if seen.input is None:
+            return Action(np.zeros(6))
+        delta, T_ee_goal = self.predict(seen.input)
+        return self.decide(seen, obs, delta, T_ee_goal)
+
+
+# ------------------------------------------------------------------ checkpoint (actor + config)
+
+
+def config_from_dict(cls, table: dict):
+    """Rebuild a nested frozen dataclass from its ``dataclasses.asdict`` form."""
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in table:
+            continue
+        hint, value = hints[f.name], table[f.name]
+        options = [a for a in typing.get_args(hint) if a is not type(None)] if typing.get_origin(hint) in (typing.Union, types.UnionType) else [hint]
+        target = options[0]
+        if dataclasses.is_dataclass(target) and isinstance(value, dict):
+            value = config_from_dict(target, value)
+        elif typing.get_origin(target) is tuple and isinstance(value, (list, tuple)):
+            value = tuple(value)
+        values[f.name] = value
+    return cls(**values)
+
+
+def save_policy(path: str | Path, actor: Actor, config: GADDPGConfig, extra: dict | None = None) -> None:
+    """Atomically write the inference checkpoint: actor weights and the policy config."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu() for k, v in actor.state_dict().items()}
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save({"schema": CHECKPOINT_SCHEMA, "actor": state, "config": dataclasses.asdict(config),
+                "extra": extra or {}}, tmp)
+    tmp.replace(path)
+
+
+def load_policy(path: str | Path, device: torch.device | None = None) -> tuple[Actor, GADDPGConfig]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such gaddpg checkpoint (train one with `handover train --config ...`)")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(blob, dict) or blob.get("schema") != CHECKPOINT_SCHEMA:
+        raise ValueError(f"{path}: not a {CHECKPOINT_SCHEMA} checkpoint (schema {blob.get('schema') if isinstance(blob, dict) else None!r})")
+    config = config_from_dict(GADDPGConfig, blob["config"])
+    actor = build_actor(config)
+    actor.load_state_dict(blob["actor"])
+    return actor.to(device or default_device()).eval(), config

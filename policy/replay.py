@@ -1,0 +1,88 @@
+"""Replay buffer of policy steps, stored as whole episodes in a ring (numpy, CPU).
+
+A step's successor is the next slot unless the step ends its episode (``done``); episodes are
+added whole and always end with ``done``, so a surviving step's successor has survived too.
+Points are kept as float16 (hand frame, sub-millimetre near the gripper) to halve memory.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def _fields(n_points: int) -> dict[str, tuple[tuple[int, ...], type]]:
+    """field -> (per-step shape, dtype)"""
+    return {
+        "points": ((n_points, 3), np.float16),
+        "labels": ((n_points,), np.uint8),
+        "remaining": ((), np.float32),
+        "action": ((6,), np.float32),  # executed delta
+        "expert_action": ((6,), np.float32),  # the expert's clean action from this state
+        "has_expert": ((), np.bool_),
+        "goal": ((7,), np.float32),  # the grasp the expert aimed at, [qw, qx, qy, qz, t]
+        "has_goal": ((), np.bool_),
+        "reward": ((), np.float32),
+        "done": ((), np.bool_),
+    }
+
+
+class ReplayBuffer:
+    def __init__(self, capacity: int, n_points: int):
+        if capacity < 1:
+            raise ValueError(f"replay capacity must be >= 1, got {capacity}")
+        self.capacity, self.n_points = capacity, n_points
+        self.data = {k: np.zeros((capacity, *shape), dtype) for k, (shape, dtype) in _fields(n_points).items()}
+        self.size = 0
+        self.ptr = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add_episode(self, episode: dict[str, np.ndarray]) -> None:
+        n = len(episode["reward"])
+        if n == 0:
+            return
+        if not episode["done"][-1]:
+            raise ValueError("an episode must end with done")
+        if n > self.capacity:
+            raise ValueError(f"episode of {n} steps exceeds the replay capacity {self.capacity}")
+        idx = (self.ptr + np.arange(n)) % self.capacity
+        for key, array in self.data.items():
+            array[idx] = episode[key]
+        self.ptr = int((self.ptr + n) % self.capacity)
+        self.size = min(self.size + n, self.capacity)
+
+    def sample(self, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """``n`` random steps with their successors as ``next_points`` / ``next_labels`` /
+        ``next_remaining`` (a terminal step's successor is itself; the target ignores it)."""
+        if self.size == 0:
+            raise ValueError("sampling an empty replay buffer")
+        idx = rng.integers(0, self.size, n)
+        nxt = np.where(self.data["done"][idx], idx, (idx + 1) % self.capacity)
+        batch = {k: v[idx] for k, v in self.data.items()}
+        for k in ("points", "labels", "remaining"):
+            batch["next_" + k] = self.data[k][nxt]
+        return batch
+
+    def save(self, path: Path) -> None:
+        """Atomically write the filled part (in slot order) with the ring position."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, size=self.size, ptr=self.ptr, capacity=self.capacity,
+                 **{k: v[: self.size] for k, v in self.data.items()})
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path, capacity: int, n_points: int) -> "ReplayBuffer":
+        with np.load(path) as z:
+            if int(z["capacity"]) != capacity or z["points"].shape[1:] != (n_points, 3):
+                raise ValueError(f"{path}: buffer of capacity {int(z['capacity'])} and {z['points'].shape[1]} points, "
+                                 f"the config asks for {capacity} and {n_points}")
+            buffer = cls(capacity, n_points)
+            buffer.size, buffer.ptr = int(z["size"]), int(z["ptr"])
+            for k, v in buffer.data.items():
+                v[: buffer.size] = z[k]
+        return buffer

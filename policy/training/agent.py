@@ -1,0 +1,157 @@
+"""The learner's networks and their updates: BC (+ goal auxiliary) and TD3 with the goal
+auxiliary losses on actor and critic (paper Eqs. 3 and 4)."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+
+import numpy as np
+import torch
+from torch import nn
+
+from policy.gaddpg import GADDPGConfig, build_actor, build_critic, network_inputs
+from policy.losses import actor_loss, bc_loss, critic_loss, goal_aux_loss, target_policy_smoothing, td3_target
+from policy.pointnet import sample_groups
+from policy.training.config import OptimConfig
+
+
+def _optimizer(module: nn.Module, optim: OptimConfig) -> torch.optim.Adam:
+    trunk = [p for n, p in module.named_parameters() if ".trunk." in f".{n}"]
+    rest = [p for n, p in module.named_parameters() if ".trunk." not in f".{n}"]
+    return torch.optim.Adam([{"params": trunk, "lr": optim.lr_trunk, "base_lr": optim.lr_trunk},
+                             {"params": rest, "lr": optim.lr, "base_lr": optim.lr}])
+
+
+@torch.no_grad()
+def _polyak(target: nn.Module, source: nn.Module, tau: float) -> None:
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.lerp_(s, tau)
+    for t, s in zip(target.buffers(), source.buffers()):  # normalisation statistics
+        t.copy_(s)
+
+
+class Agent:
+    def __init__(self, policy: GADDPGConfig, optim: OptimConfig, device: torch.device):
+        self.policy, self.optim, self.device = policy, optim, device
+        self.actor = build_actor(policy).to(device)
+        self.critic = build_critic(policy).to(device)
+        self.actor_target = copy.deepcopy(self.actor).eval()
+        self.critic_target = copy.deepcopy(self.critic).eval()
+        self.actor_opt = _optimizer(self.actor, optim)
+        self.critic_opt = _optimizer(self.critic, optim)
+        self.updates = 0
+        self.scale = policy.network.bounds.scale(device=device)
+
+    # ------------------------------------------------------------------ plumbing
+
+    def _autocast(self):
+        if not self.optim.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
+    def tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        f = self.policy.features
+        out = {}
+        out["points"], out["channels"], out["remaining"] = network_inputs(
+            batch["points"], batch["labels"], batch["remaining"], f, self.device)
+        out["next_points"], out["next_channels"], out["next_remaining"] = network_inputs(
+            batch["next_points"], batch["next_labels"], batch["next_remaining"], f, self.device)
+        # sampling and grouping depend on the points only: once per batch for every network
+        out["groups"] = sample_groups(out["points"], self.policy.network.trunk)
+        out["next_groups"] = sample_groups(out["next_points"], self.policy.network.trunk)
+        for k in ("action", "expert_action", "goal", "reward"):
+            out[k] = torch.as_tensor(batch[k], dtype=torch.float32, device=self.device)
+        for k in ("has_expert", "has_goal", "done"):
+            out[k] = torch.as_tensor(batch[k], dtype=torch.bool, device=self.device)
+        return out
+
+    def _set_lr(self) -> float:
+        factor = self.optim.lr_decay ** (self.updates // self.optim.lr_decay_every)
+        for opt in (self.actor_opt, self.critic_opt):
+            for group in opt.param_groups:
+                group["lr"] = group["base_lr"] * factor
+        return self.optim.lr * factor
+
+    def _act(self, net: nn.Module, b, prefix: str = ""):
+        with self._autocast():
+            action, goal = net(b[prefix + "points"], b[prefix + "channels"], b[prefix + "remaining"],
+                               groups=b[prefix + "groups"])
+        return action.float(), goal.float()
+
+    def _critic(self, net: nn.Module, b, action: torch.Tensor, prefix: str = ""):
+        with self._autocast():
+            out = net(b[prefix + "points"], b[prefix + "channels"], action, b[prefix + "remaining"],
+                      groups=b[prefix + "groups"])
+        return [x.float() for x in out]
+
+    @staticmethod
+    def _step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    # ------------------------------------------------------------------ updates
+
+    def bc_update(self, batch: dict[str, np.ndarray]) -> dict[str, float]:
+        """Behaviour cloning on expert labels, plus the actor's goal auxiliary loss if enabled."""
+        lr = self._set_lr()
+        b = self.tensors(batch)
+        self.actor.train()
+        action, goal = self._act(self.actor, b)
+        bc = bc_loss(action, b["expert_action"], b["has_expert"])
+        aux = goal_aux_loss(goal, b["goal"], b["has_goal"])
+        self._step(self.actor_opt, bc + aux if self.optim.goal_aux else bc)
+        self.updates += 1
+        return {"bc_loss": bc.item(), "goal_loss": aux.item(), "lr": lr}
+
+    def td3_update(self, batch: dict[str, np.ndarray], use_q: bool = True) -> dict[str, float]:
+        """One critic update; every ``policy_delay`` updates an actor update (``-Q`` only when
+        ``use_q``: while the critic warms up the actor keeps to BC) and the target updates."""
+        o = self.optim
+        lr = self._set_lr()
+        b = self.tensors(batch)
+        self.actor.train()
+        self.critic.train()
+        with torch.no_grad():
+            next_action, _ = self._act(self.actor_target, b, "next_")
+            next_action = target_policy_smoothing(next_action, self.scale, o.target_noise, o.target_noise_clip)
+            tq1, tq2, _, _ = self._critic(self.critic_target, b, next_action, "next_")
+            y = td3_target(b["reward"].unsqueeze(-1), b["done"].unsqueeze(-1), tq1, tq2, o.gamma)
+        q1, q2, g1, g2 = self._critic(self.critic, b, b["action"])
+        goal_target = b["goal"] if o.goal_aux else None
+        lc = critic_loss(q1, q2, y, g1, g2, goal_target, b["has_goal"], smooth_l1=o.smooth_l1)
+        self._step(self.critic_opt, lc)
+        metrics = {"critic_loss": lc.item(), "q": q1.mean().item(), "target_q": y.mean().item(), "lr": lr}
+        if self.updates % o.policy_delay == 0:
+            action, goal = self._act(self.actor, b)
+            q = None
+            if use_q:
+                with self._autocast():
+                    q = self.critic.q1(b["points"], b["channels"], action, b["remaining"], groups=b["groups"]).float()
+            la = actor_loss(action, q, b["expert_action"], b["has_expert"], goal if o.goal_aux else None,
+                            goal_target, b["has_goal"], bc_weight=o.bc_weight)
+            self._step(self.actor_opt, la)
+            self.critic_opt.zero_grad(set_to_none=True)  # -Q reached the critic's weights: drop it
+            with torch.no_grad():
+                metrics.update(actor_loss=la.item(), bc_loss=bc_loss(action, b["expert_action"], b["has_expert"]).item(),
+                               goal_loss=goal_aux_loss(goal, b["goal"], b["has_goal"]).item())
+            _polyak(self.actor_target, self.actor, o.tau)
+            _polyak(self.critic_target.twin1, self.critic.twin1, o.tau)
+        self.updates += 1
+        if self.updates % o.twin2_copy_every == 0:
+            _polyak(self.critic_target.twin2, self.critic.twin2, 1.0)
+        return metrics
+
+    # ------------------------------------------------------------------ state
+
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
+                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+                "updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
+            getattr(self, name).load_state_dict(state[name])
+        self.updates = int(state["updates"])

@@ -1,0 +1,128 @@
+"""The training configuration: every default in one place, overridden by a TOML file
+(``[policy]``, ``[scenes]``, ``[schedule]``, ``[exploration]``, ``[optim]``; see configs/train/).
+
+Training runs in three phases, in order: ``bc`` (expert demonstrations with DART noise, behaviour
+cloning), ``dagger`` (learner rollouts relabelled by the expert), ``td3`` (GA-DDPG: TD3 with the
+goal auxiliary losses on a mixed expert / on-policy batch). The ablation rows are configs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from policy.gaddpg import GADDPGConfig
+from sim_handover.motions import SETTINGS
+from sim_handover.trial import TrialConfig
+
+PHASES = ("bc", "dagger", "td3")
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    # library object names, pool_NNN names, or the groups "library" and "pool_train"
+    objects: tuple[str, ...] = ("library", "pool_train")
+    settings: tuple[str, ...] = SETTINGS
+    library_fraction: float = 0.5  # of the rollouts, when both library and pool objects are in
+    pool_objects: int = 0  # use only this many pool_train objects (seeded pick); 0: all
+
+    def __post_init__(self):
+        unknown = [s for s in self.settings if s not in SETTINGS]
+        if unknown or not self.settings:
+            raise ValueError(f"scenes.settings: unknown {unknown or 'empty'}; choose from {', '.join(SETTINGS)}")
+        if not self.objects:
+            raise ValueError("scenes.objects: empty")
+        if not 0.0 <= self.library_fraction <= 1.0:
+            raise ValueError(f"scenes.library_fraction must be in [0, 1], got {self.library_fraction}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleConfig:
+    bc_iterations: int = 10
+    dagger_iterations: int = 20
+    td3_iterations: int = 40
+    demos_per_iteration: int = 24  # expert trials per bc iteration
+    rollouts_per_iteration: int = 12  # learner trials per dagger / td3 iteration
+    updates_per_iteration: int = 20
+    critic_warmup_iterations: int = 5  # td3: the actor ignores Q for this many first td3 iterations
+    checkpoint_every: int = 5
+
+    def __post_init__(self):
+        counts = dataclasses.asdict(self)
+        bad = {k: v for k, v in counts.items() if v < 0 or (k == "checkpoint_every" and v < 1)}
+        if bad:
+            raise ValueError(f"schedule: counts must be >= 0 (checkpoint_every >= 1), got {bad}")
+        if self.bc_iterations < 1:
+            raise ValueError("schedule.bc_iterations must be >= 1: every later phase learns from the demonstrations")
+
+    @property
+    def iterations(self) -> int:
+        return self.bc_iterations + self.dagger_iterations + self.td3_iterations
+
+    def phase(self, iteration: int) -> str:
+        if iteration < self.bc_iterations:
+            return "bc"
+        return "dagger" if iteration < self.bc_iterations + self.dagger_iterations else "td3"
+
+    def td3_index(self, iteration: int) -> int:
+        return iteration - self.bc_iterations - self.dagger_iterations
+
+
+@dataclasses.dataclass(frozen=True)
+class ExplorationConfig:
+    dart_probability: float = 0.3  # of the expert's steps perturbed in a demonstration
+    dart_translation_m: float = 0.04  # uniform in +-this per axis (REFERENCE.md)
+    dart_rotation_rad: float = 0.2
+    expert_init_max_steps: int = 15  # learner rollouts start with 0..this many expert steps
+    dagger_labels: bool = True  # learner states get the expert's action as a BC label (DAgger)
+    noise_start_m: float = 0.03  # td3 exploration, uniform, decaying linearly over the td3 phase
+    noise_start_rad: float = math.radians(8.0)
+    noise_end_m: float = 0.005
+    noise_end_rad: float = math.radians(1.0)
+
+    def noise(self, fraction: float) -> tuple[float, float]:
+        f = min(max(fraction, 0.0), 1.0)
+        return (self.noise_start_m + f * (self.noise_end_m - self.noise_start_m),
+                self.noise_start_rad + f * (self.noise_end_rad - self.noise_start_rad))
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    batch_size: int = 128
+    onpolicy_fraction: float = 0.7  # of a batch, once the on-policy buffer has data
+    lr: float = 3e-4  # heads and MLPs
+    lr_trunk: float = 1e-3  # point trunks
+    lr_decay: float = 0.5  # step decay ...
+    lr_decay_every: int = 2000  # ... every this many updates
+    goal_aux: bool = True  # goal auxiliary losses on actor (and critic in td3)
+    bc_weight: float = 0.2  # lambda of the td3 actor loss
+    gamma: float = 0.95
+    tau: float = 0.001  # Polyak rate of the actor target and critic target twin 1 (0.999 kept)
+    twin2_copy_every: int = 3000  # critic target twin 2: hard copy every this many updates
+    policy_delay: int = 2
+    target_noise: float = 0.2  # TD3 smoothing, fractions of the action bound
+    target_noise_clip: float = 0.5
+    smooth_l1: bool = True  # critic TD loss as in the original code
+    bf16: bool = False  # autocast the network passes to bfloat16 (CPU AMX / GPU)
+    expert_capacity: int = 50_000
+    onpolicy_capacity: int = 100_000
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    seed: int = 0
+    workers: int = 2  # rollout processes; 1 runs them in this process
+    device: str = "auto"  # auto (cuda if present), cpu or cuda
+    threads: int = 0  # torch threads for the updates; 0: torch's default
+    policy: GADDPGConfig = GADDPGConfig()
+    trial: TrialConfig = TrialConfig()
+    scenes: SceneConfig = SceneConfig()
+    schedule: ScheduleConfig = ScheduleConfig()
+    exploration: ExplorationConfig = ExplorationConfig()
+    optim: OptimConfig = OptimConfig()
+
+    def __post_init__(self):
+        if self.seed < 0 or self.workers < 1 or self.threads < 0:
+            raise ValueError(f"seed and threads must be >= 0 and workers >= 1, got {self.seed}, {self.threads}, {self.workers}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")

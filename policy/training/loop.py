@@ -1,0 +1,292 @@
+"""``handover train``: the training loop, its checkpoints and its metrics (DESIGN.md, Commands).
+
+Each iteration: rollouts in worker processes (demonstrations in the bc phase, learner rollouts
+later), then ``updates_per_iteration`` updates on batches from the replay buffers, then one
+line of metrics appended to ``metrics.jsonl``. Every ``checkpoint_every`` iterations (and at
+the end) the run directory gets, each written atomically: the replay buffers, ``state.pt``
+(networks, targets, optimisers; the last file written, so a crash leaves the previous
+checkpoint whole), ``policy.pt`` (what ``gaddpg`` loads) and ``training.png``. ``--resume``
+continues after the last checkpoint. Every random choice of an iteration is seeded by the
+config's seed and the iteration, so a resumed run makes the choices the uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from policy.gaddpg import save_policy
+from policy.replay import ReplayBuffer
+from policy.training.agent import Agent
+from policy.training.config import SceneConfig, TrainConfig
+from policy.training.plot import plot_training
+from policy.training.rollout import RolloutJob, RolloutResult, run_rollout, worker_init
+from sim_handover.objects import HOUSEHOLD_OBJECTS, pool_split
+from sim_handover.trial import TrialKey
+
+STATE_SCHEMA = "handover.train-state/1"
+MAX_ROLLOUTS_PER_ITERATION = 1000  # trial repeats are numbered iteration * this + index
+
+
+def scene_objects(scenes: SceneConfig, seed: int) -> tuple[list[str], list[str]]:
+    """(library objects, pool objects) of the training scenes; held-out test objects refused."""
+    train_pool = pool_split("train")
+    library, pool = [], []
+    for name in scenes.objects:
+        if name == "library":
+            library += HOUSEHOLD_OBJECTS
+        elif name == "pool_train":
+            pool += train_pool
+        elif name in HOUSEHOLD_OBJECTS:
+            library.append(name)
+        elif name in train_pool:
+            pool.append(name)
+        elif name in pool_split("test"):
+            raise ValueError(f"scenes.objects: {name} is a held-out test object; train on pool_train objects only")
+        else:
+            raise ValueError(f"scenes.objects: unknown {name!r}; library names, pool_NNN, 'library' or 'pool_train'")
+    library, pool = list(dict.fromkeys(library)), list(dict.fromkeys(pool))
+    if scenes.pool_objects and len(pool) > scenes.pool_objects:
+        pick = np.random.default_rng([seed, 7]).choice(len(pool), scenes.pool_objects, replace=False)
+        pool = [pool[i] for i in sorted(pick)]
+    return library, pool
+
+
+def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None) -> list[RolloutJob]:
+    """The rollouts of one iteration (seeded by the config's seed and the iteration)."""
+    s, e = config.schedule, config.exploration
+    phase = s.phase(iteration)
+    rng = np.random.default_rng([config.seed, iteration, 0])
+    library, pool = scene_objects(config.scenes, config.seed)
+    count = s.demos_per_iteration if phase == "bc" else s.rollouts_per_iteration
+    if count > MAX_ROLLOUTS_PER_ITERATION:
+        raise ValueError(f"schedule: at most {MAX_ROLLOUTS_PER_ITERATION} rollouts per iteration, got {count}")
+    jobs = []
+    for j in range(count):
+        from_library = bool(library) and (not pool or rng.random() < config.scenes.library_fraction)
+        names = library if from_library else pool
+        key = TrialKey(str(names[rng.integers(len(names))]), str(config.scenes.settings[rng.integers(len(config.scenes.settings))]),
+                       iteration * MAX_ROLLOUTS_PER_ITERATION + j, config.seed)
+        if phase == "bc":
+            jobs.append(RolloutJob(key, "expert", config.policy, config.trial,
+                                   dart=(e.dart_probability, e.dart_translation_m, e.dart_rotation_rad)))
+        else:
+            noise = (0.0, 0.0)
+            if phase == "td3":
+                noise = e.noise(s.td3_index(iteration) / max(s.td3_iterations - 1, 1))
+            jobs.append(RolloutJob(key, "learner", config.policy, config.trial, actor_path=str(actor_path),
+                                   noise=noise, expert_steps=int(rng.integers(0, e.expert_init_max_steps + 1))))
+    return jobs
+
+
+def mixed_batch(expert: ReplayBuffer, onpolicy: ReplayBuffer, config: TrainConfig,
+                rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """``batch_size`` steps: ``onpolicy_fraction`` of them on-policy (once there are any), the rest expert."""
+    size = config.optim.batch_size
+    n_on = int(round(size * config.optim.onpolicy_fraction)) if len(onpolicy) else 0
+    if not len(expert):
+        n_on = size
+    parts = [b.sample(n, rng) for b, n in ((expert, size - n_on), (onpolicy, n_on)) if n > 0]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device = 'cuda' but no CUDA device is available")
+    return torch.device(name)
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save(obj, tmp)
+    tmp.replace(path)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+class RolloutPool:
+    """Worker processes for the rollouts (forked before any network is built), or this process."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self.pool = mp.get_context("fork").Pool(workers, initializer=worker_init, maxtasksperchild=100) \
+            if workers > 1 else None
+
+    def run(self, jobs: list[RolloutJob]) -> list[RolloutResult]:
+        return list(self.pool.imap(run_rollout, jobs)) if self.pool else [run_rollout(j) for j in jobs]
+
+    def close(self) -> None:
+        if self.pool:
+            self.pool.close()
+            self.pool.join()
+
+
+@dataclasses.dataclass
+class RunFiles:
+    out: Path
+
+    @property
+    def state(self) -> Path:
+        return self.out / "state.pt"
+
+    @property
+    def policy(self) -> Path:
+        return self.out / "policy.pt"
+
+    @property
+    def rollout_actor(self) -> Path:
+        return self.out / "rollout_actor.pt"
+
+    @property
+    def metrics(self) -> Path:
+        return self.out / "metrics.jsonl"
+
+    @property
+    def figure(self) -> Path:
+        return self.out / "training.png"
+
+    def replay(self, name: str, iteration: int) -> Path:
+        return self.out / f"replay_{name}_{iteration:05d}.npz"
+
+
+def _check_resumable(stored: dict, config: TrainConfig, path: Path) -> None:
+    """The checkpoint's networks and buffers must fit the config; schedules may change."""
+    current = _plain(config)
+    for section, field in (("policy", None), ("optim", "expert_capacity"), ("optim", "onpolicy_capacity")):
+        old = stored[section] if field is None else stored[section][field]
+        new = current[section] if field is None else current[section][field]
+        if old != new:
+            raise ValueError(f"{path}: the checkpoint's [{section}]{'.' + field if field else ''} differs from the config's; "
+                             "resume with the config it was trained with (only schedules may change)")
+
+
+def _plain(config: TrainConfig) -> dict:
+    """The config as plain JSON values (enums become their values), for files and checkpoints."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def _summarise_rollouts(results: list[RolloutResult]) -> dict:
+    outcomes = Counter(r.outcome for r in results)
+    goal_errors = [r.goal_error_m for r in results if r.goal_error_m is not None]
+    return {"rollouts": len(results), "success": outcomes["success"] / len(results) if results else None,
+            "outcomes": dict(outcomes), "steps": int(sum(len(r.episode.get("reward", ())) for r in results)),
+            "goal_error_m": float(np.mean(goal_errors)) if goal_errors else None}
+
+
+def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> list[dict]:
+    """Train (or continue training) into ``out``; returns the metrics of the iterations run now."""
+    files = RunFiles(Path(out))
+    if files.state.exists() and not resume:
+        raise FileExistsError(f"{files.state} exists: pass --resume to continue that run, or choose another --out")
+    if resume and not files.state.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint {files.state} to continue from")
+    files.out.mkdir(parents=True, exist_ok=True)
+    total = config.schedule.iterations
+    with contextlib.ExitStack() as stack:
+        pool = RolloutPool(config.workers)  # forked first, before torch spins up its threads
+        stack.callback(pool.close)
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        device = _device(config.device)
+        torch.manual_seed(config.seed)  # the initial weights
+        agent = Agent(config.policy, config.optim, device)
+        n_points = config.policy.features.n_points
+        expert = ReplayBuffer(config.optim.expert_capacity, n_points)
+        onpolicy = ReplayBuffer(config.optim.onpolicy_capacity, n_points)
+        start = 0
+        if resume:
+            state = torch.load(files.state, map_location=device, weights_only=True)
+            if state.get("schema") != STATE_SCHEMA:
+                raise ValueError(f"{files.state}: not a {STATE_SCHEMA} checkpoint")
+            _check_resumable(state["config"], config, files.state)
+            agent.load_state_dict(state["agent"])
+            expert = ReplayBuffer.load(files.out / state["replay"]["expert"], config.optim.expert_capacity, n_points)
+            onpolicy = ReplayBuffer.load(files.out / state["replay"]["onpolicy"], config.optim.onpolicy_capacity, n_points)
+            start = int(state["iteration"]) + 1
+            # iterations after the checkpoint are run again: drop their metrics
+            kept = [line for line in (files.metrics.read_text().splitlines() if files.metrics.exists() else [])
+                    if line.strip() and json.loads(line)["iteration"] < start]
+            _atomic_write_text(files.metrics, "".join(line + "\n" for line in kept))
+        elif files.metrics.exists():
+            files.metrics.unlink()  # a fresh run in a directory without a checkpoint
+        _atomic_write_text(files.out / "config.json", json.dumps(_plain(config), indent=1))
+        bar = stack.enter_context(tqdm(total=total, initial=start, desc="train", unit="it", disable=not progress,
+                                       dynamic_ncols=True))
+        rows = []
+        for iteration in range(start, total):
+            row = _iteration(config, iteration, agent, pool, expert, onpolicy, files)
+            rows.append(row)
+            with files.metrics.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            if (iteration + 1) % config.schedule.checkpoint_every == 0 or iteration == total - 1:
+                _checkpoint(config, iteration, agent, expert, onpolicy, files)
+            bar.set_postfix(phase=row["phase"], success=row["success"], bc=row.get("bc_loss"), refresh=False)
+            bar.update()
+    return rows
+
+
+def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutPool, expert: ReplayBuffer,
+               onpolicy: ReplayBuffer, files: RunFiles) -> dict:
+    s = config.schedule
+    phase = s.phase(iteration)
+    torch.manual_seed(int(np.random.SeedSequence([config.seed, iteration, 2]).generate_state(1)[0]))
+    rng = np.random.default_rng([config.seed, iteration, 1])
+    t0 = time.perf_counter()
+    if phase != "bc":
+        agent.actor.eval()
+        save_policy(files.rollout_actor, agent.actor, config.policy)
+    results = pool.run(iteration_jobs(config, iteration, files.rollout_actor))
+    for r in results:
+        if r.outcome == "error" or not len(r.episode.get("reward", ())):
+            continue
+        if r.behaviour == "expert":
+            expert.add_episode(r.episode)
+        else:
+            episode = dict(r.episode, has_expert=r.episode["has_expert"] & config.exploration.dagger_labels)
+            onpolicy.add_episode(episode)
+    t1 = time.perf_counter()
+    sums: dict[str, list[float]] = defaultdict(list)
+    if len(expert) or len(onpolicy):
+        use_q = phase == "td3" and s.td3_index(iteration) >= s.critic_warmup_iterations
+        for _ in range(s.updates_per_iteration):
+            batch = mixed_batch(expert, onpolicy, config, rng)
+            metrics = agent.td3_update(batch, use_q) if phase == "td3" else agent.bc_update(batch)
+            for k, v in metrics.items():
+                sums[k].append(v)
+    t2 = time.perf_counter()
+    errors = [r.error for r in results if r.error]
+    return {"iteration": iteration, "phase": phase, **_summarise_rollouts(results),
+            **{k: float(np.mean(v)) for k, v in sums.items()}, "updates": agent.updates,
+            "expert_buffer": len(expert), "onpolicy_buffer": len(onpolicy), "rollout_s": t1 - t0,
+            "update_s": t2 - t1, "errors": errors[:2]}
+
+
+def _checkpoint(config: TrainConfig, iteration: int, agent: Agent, expert: ReplayBuffer, onpolicy: ReplayBuffer,
+                files: RunFiles) -> None:
+    replay = {"expert": files.replay("expert", iteration).name, "onpolicy": files.replay("onpolicy", iteration).name}
+    expert.save(files.out / replay["expert"])
+    onpolicy.save(files.out / replay["onpolicy"])
+    _atomic_torch_save({"schema": STATE_SCHEMA, "iteration": iteration, "agent": agent.state_dict(),
+                        "config": _plain(config), "replay": replay}, files.state)
+    for old in files.out.glob("replay_*.npz"):  # only the checkpoint's own buffers are kept
+        if old.name not in replay.values():
+            old.unlink()
+    save_policy(files.policy, agent.actor, config.policy,
+                extra={"iteration": iteration, "seed": config.seed, "updates": agent.updates})
+    plot_training(files.metrics, files.figure)

@@ -1,0 +1,49 @@
+"""Training curves from a run's metrics.jsonl: losses, rollout success and goal error per iteration."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def read_metrics(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def plot_training(metrics_path: Path, out_path: Path) -> Path:
+    """Write a PNG of the curves (matplotlib, no display); returns its path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_metrics(metrics_path)
+    panels = [("losses", ("bc_loss", "goal_loss", "critic_loss")), ("rollout success", ("success",)),
+              ("goal error (m)", ("goal_error_m",))]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2))
+    for ax, (title, keys) in zip(axes, panels):
+        for key in keys:
+            pts = [(r["iteration"], r[key]) for r in rows if r.get(key) is not None]
+            if pts:
+                ax.plot(*zip(*pts), marker=".", label=key)
+        ax.set_title(title)
+        ax.set_xlabel("iteration")
+        if title == "losses":
+            ax.set_yscale("log")
+        if ax.lines:
+            ax.legend(fontsize=7)
+    # shade the phases so the curves read against the schedule
+    for ax in axes:
+        for phase, colour in (("dagger", "#eef"), ("td3", "#efe")):
+            its = [r["iteration"] for r in rows if r.get("phase") == phase]
+            if its:
+                ax.axvspan(min(its) - 0.5, max(its) + 0.5, color=colour, zorder=0)
+    fig.tight_layout()
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(f".{out_path.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(out_path)
+    return out_path

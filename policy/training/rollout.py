@@ -1,0 +1,171 @@
+"""Training rollouts: one handover trial whose policy steps are recorded for the replay buffers.
+
+Two behaviours share one recorder:
+
+* ``expert``: a demonstration. The expert acts, its action executed with DART noise (some
+  steps perturbed, then it re-plans from wherever it ended up); the clean action is the label.
+* ``learner``: the actor acts (after 0..k expert steps, the expert-initialised start), with
+  exploration noise in the td3 phase; the expert re-plans from every learner state and its
+  first action and goal are the labels (DAgger).
+
+Every step records the policy input (perception on the camera frames, as at inference), the
+executed action, the expert's action and goal. The reward is sparse and comes from the trial's
+outcome as the judge saw it: 1 on the closing step of the final attempt of a successful trial.
+An episode is one grasp attempt: it ends when the gripper closes or the trial ends.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import traceback
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policy.gaddpg import GADDPGConfig, GADDPGPolicy, PolicyObserver, load_policy
+from sim_handover.expert import ExpertPlanner
+from sim_handover.interface import Action, Observation
+from sim_handover.objects import resolve_object
+from sim_handover.transforms import point_matching_distance, quat_from_rotation
+from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutJob:
+    """Everything a worker needs for one rollout; picklable."""
+
+    key: TrialKey
+    behaviour: str  # expert | learner
+    policy: GADDPGConfig
+    trial: TrialConfig
+    actor_path: str | None = None  # learner weights (written by the trainer each iteration)
+    dart: tuple[float, float, float] = (0.0, 0.0, 0.0)  # probability, translation m, rotation rad
+    noise: tuple[float, float] = (0.0, 0.0)  # learner exploration, uniform: translation m, rotation rad
+    expert_steps: int = 0  # learner rollouts: the expert acts for this many first steps
+
+    def __post_init__(self):
+        if self.behaviour not in ("expert", "learner"):
+            raise ValueError(f"behaviour must be expert or learner, got {self.behaviour!r}")
+        if self.behaviour == "learner" and self.actor_path is None:
+            raise ValueError("a learner rollout needs actor_path")
+
+
+@dataclasses.dataclass
+class RolloutResult:
+    key: TrialKey
+    behaviour: str
+    outcome: str  # the judge's outcome, or "error"
+    episode: dict[str, np.ndarray]  # replay fields (policy.replay), one row per recorded step
+    goal_error_m: float | None  # learner goal head vs the expert's goal, mean point-matching distance
+    error: str | None = None
+
+
+def _goal_vector(T_ee_goal: np.ndarray) -> np.ndarray:
+    return np.concatenate([quat_from_rotation(T_ee_goal[:3, :3]), T_ee_goal[:3, 3]])
+
+
+def _uniform_noise(rng: np.random.Generator, translation: float, rotation: float) -> np.ndarray:
+    return rng.uniform(-1.0, 1.0, 6) * np.array([translation] * 3 + [rotation] * 3)
+
+
+class RecordingPolicy:
+    """Acts as the job's behaviour and records every approach step."""
+
+    needs_camera = True
+
+    def __init__(self, job: RolloutJob, learner: GADDPGPolicy | None):
+        self.job = job
+        self.name = f"record-{job.behaviour}"
+        self.learner = learner
+        self.observer = learner.observer if learner is not None else PolicyObserver(job.policy)
+        self.expert = ExpertPlanner()
+        self.bound = job.policy.network.bounds.scale().double().numpy()
+        self.reset(job.key.trial_seed)
+
+    def reset(self, seed: int) -> None:
+        self.observer.reset(seed)
+        self.expert.reset(seed)
+        self.rng = np.random.default_rng([seed, 1])
+        self.steps: list[dict] = []
+        self.goal_errors: list[float] = []
+        self.approach_steps = 0
+
+    def act(self, obs: Observation) -> Action:
+        seen = self.observer.observe(obs)
+        # the expert plans with the same step budget the learner sees
+        label = self.expert.act(dataclasses.replace(obs, remaining_steps=seen.remaining))
+        if obs.gripper_closed or seen.input is None:
+            # fingers closing, or perception not ready: not a learned step, nobody records it
+            if self.learner is not None and seen.input is not None and self.job.behaviour == "learner":
+                delta, goal = self.learner.predict(seen.input)
+                return self.learner.decide(seen, obs, delta, goal)
+            return label
+        expert_turn = self.job.behaviour == "expert" or self.approach_steps < self.job.expert_steps
+        self.approach_steps += 1
+        if expert_turn:
+            executed = label
+            p, dt, dr = self.job.dart
+            if not label.close and self.rng.random() < p:
+                noisy = np.clip(label.delta + _uniform_noise(self.rng, dt, dr), -self.bound, self.bound)
+                executed = Action(noisy, close=False, T_ee_goal=label.T_ee_goal)
+        if self.learner is not None:
+            delta, goal = self.learner.predict(seen.input)
+            if label.T_ee_goal is not None:
+                self.goal_errors.append(point_matching_distance(goal, label.T_ee_goal))
+            if not expert_turn:
+                delta = np.clip(delta + _uniform_noise(self.rng, *self.job.noise), -self.bound, self.bound)
+                executed = self.learner.decide(seen, obs, delta, goal)
+        has_goal = label.T_ee_goal is not None
+        self.steps.append({
+            "points": seen.input.points, "labels": seen.input.labels, "remaining": seen.input.remaining,
+            "action": np.asarray(executed.delta, np.float32), "expert_action": np.asarray(label.delta, np.float32),
+            "has_expert": has_goal, "goal": _goal_vector(label.T_ee_goal) if has_goal else np.zeros(7),
+            "has_goal": has_goal, "close": bool(executed.close),
+        })
+        return executed
+
+    def episode(self, success: bool) -> dict[str, np.ndarray]:
+        """The recorded steps as replay fields: done at every close and at the end, reward 1
+        on the last step of a successful trial (its final, successful attempt)."""
+        n = len(self.steps)
+        fields = ("points", "labels", "remaining", "action", "expert_action", "has_expert", "goal", "has_goal")
+        episode = {k: np.array([s[k] for s in self.steps]) for k in fields} if n else {}
+        done = np.array([s["close"] for s in self.steps], dtype=bool)
+        reward = np.zeros(n, np.float32)
+        if n:
+            done[-1] = True
+            reward[-1] = float(success)
+        episode["done"], episode["reward"] = done, reward
+        return episode
+
+
+_ACTOR_CACHE: dict[tuple[str, float], GADDPGPolicy] = {}
+
+
+def _learner(job: RolloutJob) -> GADDPGPolicy:
+    """The learner of this job's weights file, loaded once per worker and file version."""
+    path = Path(job.actor_path)
+    key = (str(path), path.stat().st_mtime)
+    if key not in _ACTOR_CACHE:
+        _ACTOR_CACHE.clear()
+        actor, config = load_policy(path, torch.device("cpu"))
+        _ACTOR_CACHE[key] = GADDPGPolicy(actor, config, torch.device("cpu"))
+    return _ACTOR_CACHE[key]
+
+
+def run_rollout(job: RolloutJob) -> RolloutResult:
+    """One recorded trial; an exception becomes an ``error`` result instead of killing the run."""
+    try:
+        learner = _learner(job) if job.behaviour == "learner" else None
+        recorder = RecordingPolicy(job, learner)
+        result = TrialRunner(job.key, recorder, job.trial, model=resolve_object(job.key.object)).run()
+        errors = recorder.goal_errors
+        return RolloutResult(job.key, job.behaviour, result.outcome, recorder.episode(result.outcome == "success"),
+                             float(np.mean(errors)) if errors else None)
+    except Exception:
+        return RolloutResult(job.key, job.behaviour, "error", {}, None, traceback.format_exc())
+
+
+def worker_init() -> None:
+    torch.set_num_threads(1)  # one core per rollout process; the trainer keeps its own threads

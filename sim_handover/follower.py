@@ -1,0 +1,91 @@
+"""The arm's joint controller: a jerk-limited trajectory re-planned online toward the newest target.
+
+As on a real arm, the controller runs ruckig every control cycle (here every physics step)
+from the state of the trajectory it is following (position, velocity, acceleration) toward
+the newest commanded target, within the limits that command carries, and never faster than
+the command's duration (``minimum_duration``). A halt brakes to rest wherever the arm gets
+to (ruckig's velocity interface, target velocity 0). Only single-target planning is used;
+ruckig's intermediate waypoints (a cloud service) never are.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+from sim_handover.interface import JointLimits
+
+N_JOINTS = 7
+
+
+class JointFollower:
+    def __init__(self, q0, dt: float):
+        self._otg = Ruckig(N_JOINTS, dt)
+        self._out = OutputParameter(N_JOINTS)
+        self._input: InputParameter | None = None  # None: at rest, nothing to follow
+        self.q = np.asarray(q0, dtype=float).copy()
+        self.dq = np.zeros(N_JOINTS)
+        self.ddq = np.zeros(N_JOINTS)
+        self.failures = 0  # plans ruckig refused (the arm then brakes at its rated limits)
+
+    def reset(self, q) -> None:
+        self.q, self.dq, self.ddq = np.asarray(q, dtype=float).copy(), np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+        self._input = None
+
+    @property
+    def moving(self) -> bool:
+        return self._input is not None
+
+    def _new_input(self, limits: JointLimits, speed_scale: float, acceleration_scale: float,
+                   jerk_scale: float) -> InputParameter:
+        inp = InputParameter(N_JOINTS)
+        inp.current_position, inp.current_velocity, inp.current_acceleration = self.q, self.dq, self.ddq
+        inp.max_velocity = np.asarray(limits.velocity, float) * speed_scale
+        inp.max_acceleration = np.asarray(limits.acceleration, float) * acceleration_scale
+        inp.max_jerk = np.asarray(limits.jerk, float) * jerk_scale
+        inp.target_velocity = np.zeros(N_JOINTS)
+        inp.target_acceleration = np.zeros(N_JOINTS)
+        return inp
+
+    def move_to(self, q_target, duration_s: float, limits: JointLimits, speed_scale: float = 1.0,
+                acceleration_scale: float = 1.0, jerk_scale: float = 1.0) -> None:
+        """Follow a new trajectory to ``q_target`` at rest, taking at least ``duration_s``.
+        A ``speed_scale`` of 0 (or less) halts instead."""
+        if not speed_scale > 0:
+            self.halt(limits, acceleration_scale, jerk_scale)
+            return
+        inp = self._new_input(limits, speed_scale, acceleration_scale, jerk_scale)
+        inp.target_position = np.asarray(q_target, dtype=float)
+        inp.minimum_duration = float(duration_s)
+        self._input = inp
+
+    def halt(self, limits: JointLimits, acceleration_scale: float = 1.0, jerk_scale: float = 1.0) -> None:
+        """Brake to rest within the given fractions of the rated limits."""
+        if not self.moving:
+            return
+        inp = self._new_input(limits, 1.0, acceleration_scale, jerk_scale)
+        inp.control_interface = ControlInterface.Velocity
+        self._input = inp
+
+    def step(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance one control cycle; the reference (q, dq, ddq) to track."""
+        if self._input is None:
+            return self.q, self.dq, self.ddq
+        result = self._otg.update(self._input, self._out)
+        if result not in (Result.Working, Result.Finished):
+            # a refused plan must not leave the arm running on: brake at the limits it had
+            self.failures += 1
+            braking = self._input.control_interface == ControlInterface.Velocity
+            self._input.control_interface = ControlInterface.Velocity
+            result = Result.Error if braking else self._otg.update(self._input, self._out)
+            if result not in (Result.Working, Result.Finished):
+                self._input, self.dq, self.ddq = None, np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+                return self.q, self.dq, self.ddq
+        self._out.pass_to_input(self._input)
+        self.q = np.array(self._out.new_position)
+        self.dq = np.array(self._out.new_velocity)
+        self.ddq = np.array(self._out.new_acceleration)
+        if result == Result.Finished:
+            self.dq, self.ddq = np.zeros(N_JOINTS), np.zeros(N_JOINTS)  # at rest (target, or braked)
+            self._input = None
+        return self.q, self.dq, self.ddq

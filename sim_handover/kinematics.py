@@ -1,0 +1,130 @@
+"""The Panda's kinematic model (pybullet_data's URDF): forward kinematics and IK.
+
+One model for the simulated arm and for a real one: the simulator's world uses it for its
+own IK, and the live safety node, which has no simulator, turns policy targets into joint
+targets with it. It runs in a PyBullet client of its own (DIRECT, no physics), so solving
+never disturbs a simulation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+from pybullet_utils.bullet_client import BulletClient
+
+from sim_handover.transforms import make_pose, quat_from_rotation, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz, rotvec_from_rotation
+
+PANDA_URDF = "franka_panda/panda.urdf"
+ARM_JOINTS = tuple(range(7))
+FINGER_JOINTS = (9, 10)
+HAND_LINK = 8
+FINGER_OPEN_M = 0.04  # per finger; 0.08 m total opening
+# Panda joint limits (REFERENCE.md section 3)
+Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+IK_DAMPING = 0.02  # damped least squares: keeps steps sane near singularities
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """PyBullet's C core prints 'argv[0]=' on every connect; keep it out of tables and JSON."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def pose_from_pb(position, orientation_xyzw) -> np.ndarray:
+    return make_pose(position, quat_wxyz_from_xyzw(orientation_xyzw))
+
+
+def pb_from_pose(T) -> tuple[list, list]:
+    return list(T[:3, 3]), list(quat_xyzw_from_wxyz(quat_from_rotation(T[:3, :3])))
+
+
+class PandaKinematics:
+    """``home_joints``: the posture IK is pulled toward (and retried from) when it misses."""
+
+    def __init__(self, home_joints):
+        self.home_joints = np.asarray(home_joints, dtype=float)
+        with quiet_stdout():
+            self.p = BulletClient(pb.DIRECT)
+        self.p.setAdditionalSearchPath(pybullet_data.getDataPath())
+        self.robot = self.p.loadURDF(PANDA_URDF, [0, 0, 0], useFixedBase=True)
+        self._set(self.home_joints)
+
+    def _set(self, q) -> None:
+        for j, qj in zip(ARM_JOINTS, q):
+            self.p.resetJointState(self.robot, j, float(qj))
+
+    def _hand_pose(self) -> np.ndarray:
+        state = self.p.getLinkState(self.robot, HAND_LINK, computeForwardKinematics=True)
+        return pose_from_pb(state[4], state[5])
+
+    def forward(self, q) -> np.ndarray:
+        """T_world_ee of the hand at joint positions q."""
+        self._set(q)
+        return self._hand_pose()
+
+    def solve_ik(self, T_world_ee: np.ndarray, q_now, iterations: int = 8,
+                 other_seeds: bool = True) -> tuple[np.ndarray, float, float]:
+        """Joint positions reaching the hand pose from ``q_now``, with the residual position
+        (m) and orientation (rad) errors measured by forward kinematics.
+
+        PyBullet's solver (seeded from ``q_now``, pulled toward the home posture) gives a
+        first guess; damped least-squares steps on the full 6-D error then refine it, as
+        PyBullet alone often stops millimetres short or sticks at a joint limit. If that
+        still misses (and ``other_seeds``), the refinement is retried from ``q_now`` and
+        the home posture.
+        """
+        q_now = np.asarray(q_now, dtype=float)
+        self._set(q_now)
+        pos, orn = pb_from_pose(T_world_ee)
+        rest = list(self.home_joints) + [FINGER_OPEN_M, FINGER_OPEN_M]
+        lower = list(Q_MIN) + [0.0, 0.0]
+        upper = list(Q_MAX) + [FINGER_OPEN_M, FINGER_OPEN_M]
+        ranges = [u - l for u, l in zip(upper, lower)]
+        guess = np.clip(np.array(self.p.calculateInverseKinematics(
+            self.robot, HAND_LINK, pos, orn, lowerLimits=lower, upperLimits=upper, jointRanges=ranges,
+            restPoses=rest, maxNumIterations=60, residualThreshold=1e-4)[:7]), Q_MIN, Q_MAX)
+        best = None
+        seeds = (guess, q_now, self.home_joints) if other_seeds else (guess,)
+        for seed in seeds:
+            solution = self._refine(T_world_ee, seed, iterations)
+            if best is None or solution[1] + 0.1 * solution[2] < best[1] + 0.1 * best[2]:
+                best = solution
+            if best[1] < 1e-3 and best[2] < 1e-2:
+                break
+        return best
+
+    def _refine(self, T_world_ee: np.ndarray, q: np.ndarray, iterations: int) -> tuple[np.ndarray, float, float]:
+        """Damped least-squares steps from q."""
+        fingers = [FINGER_OPEN_M, FINGER_OPEN_M]  # they do not move the hand link
+        for it in range(iterations + 1):
+            reached = self.forward(q)
+            error = np.concatenate([T_world_ee[:3, 3] - reached[:3, 3],
+                                    rotvec_from_rotation(T_world_ee[:3, :3] @ reached[:3, :3].T)])
+            position_error, rotation_error = float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:]))
+            if (position_error < 2e-4 and rotation_error < 2e-3) or it == iterations:
+                break
+            linear, angular = self.p.calculateJacobian(self.robot, HAND_LINK, [0, 0, 0], list(q) + fingers,
+                                                       [0.0] * 9, [0.0] * 9)
+            J = np.vstack([np.asarray(linear)[:, :7], np.asarray(angular)[:, :7]])
+            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + IK_DAMPING**2 * np.eye(6), error), Q_MIN, Q_MAX)
+        return q, position_error, rotation_error
+
+    def close(self) -> None:
+        if self.p is not None:
+            self.p.disconnect()
+            self.p = None

@@ -1,0 +1,114 @@
+"""The learned policy at inference: its close rules, its step budget, checkpoints, a whole trial."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from app.config import load_config
+from app.policies import make_policy
+from perception.pipeline import Track
+from policy.gaddpg import AttemptBudget, GADDPGPolicy, Observed, build_actor, save_policy
+from policy.cage import CAGE_MAX, CAGE_MIN
+from policy.features import policy_input
+from policy.training.config import TrainConfig
+from sim_handover.interface import Observation
+from sim_handover.judge import JudgeConfig
+from sim_handover.outcomes import OUTCOMES
+from sim_handover.transforms import make_pose, transform_points
+from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
+
+TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.toml"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    config = load_config(TrainConfig, TINY).policy
+    torch.manual_seed(3)
+    path = tmp_path_factory.mktemp("ckpt") / "policy.pt"
+    save_policy(path, build_actor(config).eval(), config)
+    return path
+
+
+def _observation(gripper_closed=False, remaining_steps=80) -> Observation:
+    return Observation(time_s=1.0, step=5, remaining_steps=remaining_steps, T_world_ee=make_pose((0.4, 0.0, 0.4)),
+                       joint_positions=np.zeros(7), finger_width_m=0.08, gripper_closed=gripper_closed, frames=[],
+                       privileged=None)
+
+
+def _seen(policy: GADDPGPolicy, object_points: np.ndarray, obs: Observation, remaining: int) -> Observed:
+    track = Track(0.0, "tracking", object_points.mean(0), np.zeros(3), np.eye(6), object_points.astype(np.float32),
+                  np.zeros((0, 3), np.float32), object_points.mean(0))
+    x = policy_input(track.object_points, obs.T_world_ee, remaining, policy.config.features, np.random.default_rng(0))
+    return Observed(track, remaining, x)
+
+
+def test_close_rules_and_action_bounds(checkpoint):
+    policy = GADDPGPolicy.from_checkpoint(checkpoint, torch.device("cpu"))
+    obs = _observation()
+    rng = np.random.default_rng(0)
+    far = transform_points(obs.T_world_ee, rng.uniform(-0.02, 0.02, (1024, 3)) + [0, 0, 0.3])
+    caged = transform_points(obs.T_world_ee, rng.uniform(CAGE_MIN + 1e-3, CAGE_MAX - 1e-3, (1024, 3)))
+    goal_far = make_pose((0.0, 0.0, 0.2))
+    huge = np.array([1.0, -1.0, 1.0, 2.0, -2.0, 2.0])
+    moving = policy.decide(_seen(policy, far, obs, 10), obs, huge, goal_far)
+    bound = policy.config.network.bounds
+    assert not moving.close and np.allclose(np.abs(moving.delta), [bound.translation_m] * 3 + [bound.rotation_rad] * 3)
+    assert policy.decide(_seen(policy, far, obs, 0), obs, huge, goal_far).close  # budget spent
+    assert policy.decide(_seen(policy, caged, obs, 10), obs, huge, goal_far).close  # cage test
+    closing = policy.decide(_seen(policy, far, obs, 10), _observation(gripper_closed=True), huge, goal_far)
+    assert not closing.close and closing.delta[2] == pytest.approx(bound.translation_m)  # follows the goal
+
+
+def test_attempt_budget_restarts_when_the_gripper_reopens():
+    budget = AttemptBudget(horizon_steps=3)
+    remaining = [budget.tick(_observation()) for _ in range(4)]
+    assert remaining == [3, 2, 1, 0]
+    assert budget.tick(_observation(gripper_closed=True)) == 0
+    assert budget.tick(_observation()) == 3  # a new attempt
+    assert budget.tick(_observation(remaining_steps=1)) == 1  # never past the trial's own end
+
+
+def test_a_checkpoint_reloads_to_identical_actions(checkpoint):
+    a = GADDPGPolicy.from_checkpoint(checkpoint, torch.device("cpu"))
+    b = make_policy(str(checkpoint))
+    obs = _observation()
+    points = transform_points(obs.T_world_ee, np.random.default_rng(1).uniform(-0.03, 0.03, (1024, 3)) + [0, 0, 0.2])
+    x = _seen(a, points, obs, 7).input
+    (delta_a, goal_a), (delta_b, goal_b) = a.predict(x), b.predict(x)
+    np.testing.assert_array_equal(delta_a, delta_b)
+    np.testing.assert_array_equal(goal_a, goal_b)
+    with pytest.raises(SystemExit, match="no such gaddpg checkpoint"):
+        make_policy(str(checkpoint.with_name("missing.pt")))
+
+
+def test_gaddpg_runs_a_trial_from_a_checkpoint_on_perception_only(checkpoint):
+    policy = GADDPGPolicy.from_checkpoint(checkpoint, torch.device("cpu"))
+    config = TrialConfig(judge=dataclasses.replace(JudgeConfig(), timeout_s=3.0))
+    runner = TrialRunner(TrialKey("medicine_box", "middle", 0, 0), policy, config)
+    full_observation = runner.observation
+    actions = []
+
+    def without_truth():  # the learned policy must manage without the simulator's privileged state
+        obs = full_observation()
+        obs.privileged = None
+        return obs
+
+    def recording_act(obs, act=policy.act):
+        action = act(obs)
+        actions.append(action)
+        return action
+
+    runner.observation = without_truth
+    policy.act = recording_act
+    result = runner.run()
+    assert result.outcome in OUTCOMES and result.outcome != "error"
+    acted = [a for a in actions if a.T_ee_goal is not None]
+    assert len(acted) > 5  # perception tracked the object and the actor drove the arm
+    bound = policy.config.network.bounds.scale().numpy()
+    assert all(np.all(np.abs(a.delta) <= bound + 1e-9) for a in actions)
+    assert all(np.allclose(a.T_ee_goal[:3, :3] @ a.T_ee_goal[:3, :3].T, np.eye(3), atol=1e-6) for a in acted)

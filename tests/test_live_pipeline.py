@@ -1,0 +1,99 @@
+"""The live pipeline: policy and safety steps on messages, and whole trials through real node
+processes over Zenoh on loopback (app/realtime.py), against the same trials in lock-step."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import uuid
+
+import numpy as np
+import pytest
+
+from app.messages import Array, Codec, EStop, Header, PerceptionTrack, RobotState, topics
+from app.nodes.policy_node import PolicyStage, policy_step
+from app.nodes.sim_node import SimNode
+from app.policies import make_policy
+from app.realtime import live_pipeline, run_realtime_trials
+from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
+
+HOME_T = np.array([[0.0, 0.0, 1.0, 0.3], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.5], [0, 0, 0, 1.0]])
+
+
+def robot_state(seq: int, uid: str, t: float) -> RobotState:
+    return RobotState(header=Header(source="test", seq=seq, capture_time_s=1000.0 + t),
+                      joint_positions_rad=(0.0, -0.4, 0.0, -2.6, 0.0, 3.1, 0.785), finger_width_m=0.08,
+                      T_world_ee=Array.from_numpy(HOME_T), trial_uid=uid, trial_time_s=t)
+
+
+def box_track(uid: str, t: float) -> PerceptionTrack:
+    rng = np.random.default_rng(0)
+    points = (np.array([0.6, 0.0, 0.3]) + rng.uniform(-0.03, 0.03, (1024, 3))).astype(np.float32)
+    return PerceptionTrack(header=Header(source="test", seq=0, capture_time_s=1000.0 + t),
+                           object_points_m=Array.from_numpy(points),
+                           hand_points_m=Array.from_numpy(np.zeros((0, 3), np.float32)),
+                           position_m=(0.6, 0.0, 0.3), velocity_mps=(0.0, 0.0, 0.0),
+                           covariance=Array.from_numpy(np.eye(6) * 1e-4), status="tracking", trial_uid=uid)
+
+
+def test_policy_step_answers_a_state_with_an_action_of_its_trial():
+    stage = PolicyStage(functools.partial(make_policy, "servo"))
+    action = policy_step(stage, robot_state(7, "a-0", 0.3), box_track("a-0", 0.28), seq=0)
+    assert action.trial_uid == "a-0" and action.state_seq == 7 and action.phase == "approach"
+    assert action.move and np.any(action.delta_pose)  # the servo heads for the box
+    assert action.header.capture_time_s == pytest.approx(1000.28)  # the camera frame behind the decision
+    # a track of another trial is not used: nothing to act on yet
+    idle = policy_step(stage, robot_state(8, "a-1", 0.0), box_track("a-0", 0.3), seq=1)
+    assert stage.trial_uid == "a-1" and not idle.move
+
+
+STATIC = [TrialKey("mug", "left", 0, 0), TrialKey("pen", "right", 0, 0)]
+
+
+def test_realtime_trials_agree_with_lockstep_in_outcome_on_static_settings():
+    lockstep = [TrialRunner(k, make_policy("expert")).run() for k in STATIC]
+    realtime, stats = run_realtime_trials(STATIC, "expert", functools.partial(make_policy, "expert"))
+    assert [r.outcome for r in realtime] == [r.outcome for r in lockstep]
+    # everything the robot did came through the safety node
+    assert len(stats["latency_s"]["command"]) >= sum(r.sim_time_s for r in realtime) / 0.15 * 0.8
+    for r in realtime:
+        assert r.grasp_attempts >= 1 and r.protective_stops == 0
+
+
+def test_servo_runs_through_the_policy_node():
+    key = TrialKey("mug", "middle", 0, 0)
+    [result], stats = run_realtime_trials([key], "servo", functools.partial(make_policy, "servo"))
+    assert result.outcome in ("success", "drop", "timeout", "hand_contact")
+    assert len(stats["latency_s"]["action"]) > 5  # actions from the policy node process
+    assert len(stats["latency_s"]["track"]) > 10  # tracks from the perception node process
+    assert result.grasp_attempts >= 1
+
+
+def test_estop_mid_approach_stops_the_robot_until_the_trial_ends():
+    key = TrialKey("plate", "middle", 0, 0)
+    short = dataclasses.replace(TrialConfig().judge, timeout_s=4.0)
+    with live_pipeline("expert") as (session, namespace):
+        sim = SimNode(session, namespace, TrialConfig(judge=short), policy_name="expert", session_uid=uuid.uuid4().hex[:8],
+                      privileged_policy=functools.partial(make_policy, "expert"))
+        estop = session.declare_publisher(topics.key(namespace, topics.CONTROL_ESTOP))
+        positions = []
+
+        def press_at_step_5(runner):
+            positions.append((runner.world.time, runner.world.T_world_ee()[:3, 3].copy()))
+            if runner.step_index == 5:
+                estop.put(Codec().encode(EStop(header=Header(source="test", seq=0, capture_time_s=0.0),
+                                               engaged=True, reason="test")))
+
+        try:
+            result = sim.run_trial(key, on_step=press_at_step_5)
+        finally:
+            estop.undeclare()
+            sim.close()
+    assert result.protective_stops == 1
+    assert result.outcome == "timeout" and result.grasp_attempts == 0
+    # moving before the press; still from 0.5 s after it (the hold settles within that)
+    t_press = positions[5][0]
+    moving = np.linalg.norm(positions[5][1] - positions[1][1])
+    after = [p for t, p in positions if t > t_press + 0.5]
+    assert moving > 0.05
+    assert max(np.linalg.norm(p - after[0]) for p in after) < 0.005

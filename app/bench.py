@@ -146,15 +146,28 @@ def bench_perception(config: TrialConfig, repeats: int, seed: int) -> dict:
 
 
 def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int = 10,
-                   pipeline_frames: int = 1000, soak_s: float = 0.0) -> dict:
+                   pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0) -> dict:
     config = TrialConfig()
     results = {}
+    if which == "faults":  # node processes and wall-clock trials: on its own
+        from app.bench_faults import bench_faults
+
+        return {"schema": BENCH_SCHEMA, "version": software_version(), "results": bench_faults()}
     if which in ("pipeline", "all"):  # two processes: before pinning this one to a core
         from app.bench_pipeline import bench_transport_perception
         from app.bench_stages import bench_pipeline_stages
 
         results.update(bench_transport_perception(frames=pipeline_frames, fps=30.0, soak_s=soak_s))
-        results.update(bench_pipeline_stages(frames=pipeline_frames, fps=30.0))
+        if browsers:  # the stage bench, alone and watched, in alternating rounds
+            from app.bench_browsers import bench_pipeline_browsers
+
+            results.update(bench_pipeline_browsers(frames=pipeline_frames, fps=30.0, browsers=browsers))
+        else:
+            results.update(bench_pipeline_stages(frames=pipeline_frames, fps=30.0))
+    if which in ("policy", "all"):  # two threads: before pinning this process to a core
+        from app.bench_policy import bench_policy
+
+        results.update(bench_policy(seed=seed))
     _one_core()
     if which in ("sim", "all"):
         results.update(bench_camera(config, frames, seed))

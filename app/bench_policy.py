@@ -68,15 +68,21 @@ class TD3Step:
 
     def actor_step(self, b: dict, groups) -> float:
         action, goal = self.actor(b["points"], b["features"], b["remaining"], groups)
-        q = self.critic.q1(b["points"], b["features"], action, b["remaining"], groups)
+        self.critic.requires_grad_(False)  # Q1's gradient w.r.t. the action only: no weight grads
+        try:
+            q = self.critic.q1(b["points"], b["features"], action, b["remaining"], groups)
+        finally:
+            self.critic.requires_grad_(True)
         loss = losses.actor_loss(action, q_of_pred=q, action_expert=b["action"], goal_pred=goal, goal_target=b["goal"])
         self.actor_opt.zero_grad(set_to_none=True)
-        loss.backward()  # also fills the critic's grads; critic_step zeroes them first
+        loss.backward()
         self.actor_opt.step()
         with torch.no_grad():
             for net, target in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
                 for p, tp in zip(net.parameters(), target.parameters()):
                     tp.lerp_(p, 1.0 - self.polyak)
+                for buf, tbuf in zip(net.buffers(), target.buffers()):  # BatchNorm statistics
+                    tbuf.copy_(buf)
         return loss.item()
 
     def groups(self, b: dict):

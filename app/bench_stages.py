@@ -11,12 +11,18 @@ Figures: ``stage_perception_ms`` (capture -> track here), ``stage_policy_ms`` (t
 action here: robot-state transport, policy step, action transport), ``stage_safety_ms``
 (action -> command here: validation, IK, transport), ``pipeline_capture_to_command_ms`` (end
 to end) and ``pipeline_frames_lost`` (frames with no command within ``lost_after_s``).
+
+``watchers``, if given, is entered once the nodes are alive and left after the last frame:
+whatever it starts watches the same namespace while every frame is timed (app/bench_browsers.py:
+a dashboard node and browsers).
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
+from typing import Callable, ContextManager
 
 import numpy as np
 
@@ -31,13 +37,17 @@ TRIAL_UID = "bench-0"
 
 
 def bench_pipeline_stages(frames: int = 1000, fps: float = 30.0, points: int = 1024, *, warmup: int = 30,
-                          lost_after_s: float = 1.0, policy: str = "servo") -> dict:
+                          lost_after_s: float = 1.0, policy: str = "servo",
+                          watchers: Callable[[object, str], ContextManager] | None = None) -> dict:
     if frames < 1 or fps <= 0:
         raise ValueError("frames must be >= 1 and fps > 0")
     period = 1.0 / fps
     arrivals: dict[str, dict[float, float]] = {"track": {}, "action": {}, "command": {}}
     lock = threading.Lock()
-    with live_pipeline(policy) as (session, namespace):
+    with contextlib.ExitStack() as stack:
+        session, namespace = stack.enter_context(live_pipeline(policy))
+        if watchers is not None:
+            stack.enter_context(watchers(session, namespace))
         key = lambda name: topics.key(namespace, name)  # noqa: E731
         codec = Codec()
         state_pub = session.declare_publisher(key(topics.ROBOT_STATE))

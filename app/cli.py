@@ -155,9 +155,21 @@ def _realtime_trials(keys, policy: str, trial_config: TrialConfig, config: Path 
     return results
 
 
-def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "all"]] = "all",
+def compare(a: tyro.conf.Positional[Path], b: tyro.conf.Positional[Path]) -> None:
+    """Compare two Trials JSON files trial by trial (e.g. lockstep against realtime).
+
+    Args:
+        a: first Trials JSON (``handover trials --out``).
+        b: second Trials JSON.
+    """
+    from app.compare import compare_trials, format_comparison, load_trials_document
+
+    print(format_comparison(compare_trials(load_trials_document(a), load_trials_document(b)), a.name, b.name))
+
+
+def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "policy", "faults", "all"]] = "all",
           out: Path | None = None, trials: int = 6, frames: int = 200, objects: int = 10,
-          pipeline_frames: int = 1000, soak_s: float = 0.0, seed: int = 0) -> None:
+          pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0, seed: int = 0) -> None:
     """Benchmarks; prints a table and writes the Bench JSON.
 
     Args:
@@ -165,19 +177,23 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
             ground truth on the five settings, perception step time), pipeline (camera capture
             to perception track over Zenoh on loopback, the perception node in its own
             process; then capture to a command at the robot per stage, through perception,
-            policy and safety node processes).
+            policy and safety node processes), policy (GA-DDPG actor batch-1 inference at
+            1024 points and one training update, 2 threads), faults (the safety layer's fault
+            cases: safe state, time to reach it, record complete; not part of all).
         out: write the Bench JSON here.
         trials: headless expert trials timed for throughput.
         frames: camera frames timed for frame cost.
         objects: library objects (first N) tracked through all five settings.
         pipeline_frames: clouds sent at 30 fps through the pipeline bench.
         soak_s: stretch the pipeline bench to at least this long (300 for the 5-minute soak).
+        browsers: with pipeline, time the stages alone and with a dashboard node and this many
+            headless Chromium pages on it, in alternating rounds, and report the p99 ratio.
         seed: seed of the benchmark trials.
     """
     from app.bench import run_benchmarks
 
     doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed, objects=objects,
-                         pipeline_frames=pipeline_frames, soak_s=soak_s)
+                         pipeline_frames=pipeline_frames, soak_s=soak_s, browsers=browsers)
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(doc, indent=1))
@@ -185,7 +201,8 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
 
 
 def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed: int = 0,
-        headless: bool = True, config: Path | None = None, db: Path | None = Path("runs/study.db")) -> None:
+        headless: bool = True, config: Path | None = None, db: Path | None = Path("runs/study.db"),
+        mcap: Path | None = None) -> None:
     """Live session: every node a supervised process over Zenoh on loopback; trials run
     continuously in real time, shown and steered in the browser on host:port.
 
@@ -197,6 +214,8 @@ def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed:
         headless: no PyBullet window (pass --no-headless for the PyBullet GUI as well).
         config: TOML overriding the trial configuration.
         db: study store that records every trial (pass --db None to record nothing).
+        mcap: also record the raw streams (clouds, tracks, states, actions, commands, events) to
+            this MCAP file, for `handover replay` and Foxglove.
     """
     from app.live_session import run_live_session
 
@@ -208,21 +227,22 @@ def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed:
     if db is not None:
         db.parent.mkdir(parents=True, exist_ok=True)
     sys.exit(run_live_session(host=host, port=port, policy=policy, seed=seed, db=db, config_file=config,
-                              gui=not headless))
+                              gui=not headless, mcap=mcap))
 
 
-def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "sim", "recorder", "dashboard"]],
+def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "sim", "recorder", "dashboard", "mcap"]],
          listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[str, ...] = (), router: bool = False,
          namespace: str = "default", duration_s: float | None = None, db: Path | None = None,
          policy: str = "servo", config: Path | None = None, seed: int = 0, objects: str = "all",
          settings: str = "all", host: str = "127.0.0.1", port: int = 8080, gui: bool = False,
-         wait_for: tuple[str, ...] = ()) -> None:
+         wait_for: tuple[str, ...] = (), out: Path | None = None, viewer_channels: bool = True) -> None:
     """Run one node alone (e.g. on another machine), until Ctrl-C.
 
     Args:
         name: perception, policy, safety, sim (the simulated camera and robot, trials on end),
-            or recorder (trial events into the study store; needs --db), or dashboard (the
-            browser view and session controls, served on host:port).
+            or recorder (trial events and questionnaire answers into the study store; needs
+            --db), or dashboard (the browser view and session controls, served on host:port), or
+            mcap (every pipeline topic into an MCAP file; needs --out).
         listen: Zenoh endpoints to listen on (loopback by default; name another address to serve a network).
         connect: Zenoh endpoints of peers or a router to connect to.
         router: run as a client of the router given in --connect instead of as a peer.
@@ -238,6 +258,9 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
         port: dashboard port.
         gui: the sim node opens the PyBullet window.
         wait_for: nodes the sim node waits for (alive) before each trial.
+        out: MCAP file the mcap node writes (if it exists: the next free FILE.N.mcap beside it).
+        viewer_channels: the mcap node also writes Foxglove channels (clouds, track, frames as
+            JSON; --no-viewer-channels: the raw streams only, less than half the file).
     """
     import dataclasses
 
@@ -245,6 +268,8 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
 
     if (name == "recorder") != (db is not None):
         raise SystemExit("error: --db PATH goes with `node recorder`, and only with it")
+    if (name == "mcap") != (out is not None):
+        raise SystemExit("error: --out FILE.mcap goes with `node mcap`, and only with it")
     try:
         transport = TransportConfig(mode="client" if router else "peer", listen=() if router else listen,
                                     connect=connect, namespace=namespace)
@@ -258,7 +283,12 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
     if name == "recorder":
         _run_recorder(db, transport, duration_s)
         return
-    if name == "perception":
+    if name == "mcap":
+        from app.mcap_io import McapConfig
+        from app.nodes.mcap_node import run_mcap_node
+
+        stats = run_mcap_node(out, transport, McapConfig(viewer=viewer_channels), duration_s=duration_s)
+    elif name == "perception":
         from app.nodes.perception_node import run_perception_node
 
         stats = run_perception_node(transport, duration_s=duration_s)
@@ -291,6 +321,37 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
                              settings=_choose(settings, SETTINGS, "setting"), seed=seed, wait_for=wait_for,
                              duration_s=duration_s)
     print(f"node {name}: {_summary(stats)}", flush=True)
+
+
+def replay(file: tyro.conf.Positional[Path], speed: float = 1.0, topics: tuple[str, ...] = (),
+           namespace: str = "default", listen: tuple[str, ...] = ("tcp/127.0.0.1:0",),
+           connect: tuple[str, ...] = (), wait_for: tuple[str, ...] = (), wait_timeout_s: float = 30.0) -> None:
+    """Republish a recorded session (`handover node mcap`, `handover run --mcap`) over Zenoh in
+    its recorded timing, e.g. to feed a perception or policy node or the dashboard.
+
+    Args:
+        file: MCAP file of a session (one a crash cut short plays up to its last complete chunk).
+        speed: playback rate (2.0: twice as fast).
+        topics: only these topics (e.g. camera/cloud robot/state); default: every recorded one.
+        namespace: key space handover/<namespace>/... to publish on (not necessarily the recorded one).
+        listen: Zenoh endpoints to listen on (loopback by default).
+        connect: Zenoh endpoints of the nodes or router to feed.
+        wait_for: nodes to wait for (alive) before the first message, e.g. perception.
+        wait_timeout_s: how long to wait for them.
+    """
+    from app.mcap_io import McapFileError
+    from app.replay import run_replay
+    from app.transport import TransportConfig
+
+    try:
+        transport = TransportConfig(listen=listen, connect=connect, namespace=namespace)
+        stats = run_replay(file, transport, speed=speed, only=topics, wait_for=wait_for, wait_timeout_s=wait_timeout_s)
+    except (ValueError, McapFileError, TimeoutError) as e:
+        raise SystemExit(f"error: {e}") from None
+    except KeyboardInterrupt:
+        raise SystemExit("replay: interrupted") from None
+    print(f"replayed {stats['messages']} messages {stats['sent']}"
+          + ("" if stats["complete"] else f" ({file} ends early: its recorder did not close it)"), flush=True)
 
 
 def _check_policy(policy: str) -> None:
@@ -365,12 +426,15 @@ def train(config: Path, resume: bool = False, out: Path | None = None, progress:
         rows = train_policy(train_config, out, resume=resume, progress=progress)
     except (FileExistsError, FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
-    last = rows[-1] if rows else {}
-    print(f"trained to iteration {last.get('iteration', '-')}; policy {out / 'policy.pt'}, "
+    if not rows:
+        print(f"{out}: all {train_config.schedule.iterations} iterations are done already; "
+              "raise the schedule's iteration counts to train on")
+        return
+    print(f"trained to iteration {rows[-1]['iteration']}; policy {out / 'policy.pt'}, "
           f"curves {out / 'training.png'}, metrics {out / 'metrics.jsonl'}")
 
 
-def train_plot(run: Path, out: Path | None = None) -> None:
+def train_plot(run: tyro.conf.Positional[Path], out: Path | None = None) -> None:
     """Plot a training run's curves (losses, rollout success, goal error) from its metrics.jsonl.
 
     Args:
@@ -384,10 +448,84 @@ def train_plot(run: Path, out: Path | None = None) -> None:
     print(f"wrote {plot_training(run / 'metrics.jsonl', out or run / 'training.png')}")
 
 
+def train_grasp_score(out: Path, samples: int = 1000, seed: int = 0, workers: int = 1, data: Path | None = None,
+                      config: Path | None = None, max_data_minutes: float | None = None, progress: bool = True) -> None:
+    """Train the grasp-score evaluator of the close gate: simulator data (gripper poses around
+    held objects, closed and judged), BCE, threshold picked on held-out validation objects.
+
+    Args:
+        out: run directory: data_{train,val,test}.npz (+ .json), grasp_score.pt, metrics.json, roc.png.
+        samples: simulated grasp samples in all (70% train, 15% validation, 15% test).
+        seed: seed of the data and the training.
+        workers: parallel sample processes.
+        data: reuse the datasets of this earlier run directory instead of generating them.
+        config: TOML with [data] and [train] tables (configs/grasp_score.toml).
+        max_data_minutes: stop generating data after this long and train on what is done.
+        progress: show progress.
+    """
+    from policy.grasp_score_train import GraspScoreRunConfig, train_grasp_score as train_score
+
+    if samples < 3 or workers < 1 or seed < 0:
+        raise SystemExit(f"--samples must be >= 3, --workers >= 1, --seed >= 0 (got {samples}, {workers}, {seed})")
+    try:
+        run_config = load_config(GraspScoreRunConfig, config)
+        doc = train_score(out, samples, seed, run_config, workers=workers, data_dir=data, progress=progress,
+                          version=software_version(),
+                          max_data_s=None if max_data_minutes is None else 60 * max_data_minutes)
+    except (SpecError, FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
+    test = doc["metrics"]["test"]
+    print(f"threshold {doc['threshold']:.3f} (validation); test: n {test['n']}, ROC AUC {test['roc_auc']}, "
+          f"precision {test['precision']}, recall {test['recall']}; wrote {out / 'grasp_score.pt'}, "
+          f"{out / 'metrics.json'}, {out / 'roc.png'}")
+
+
+def gate_trials(policies: str = "servo,servo+gate", objects: str = "all", settings: str = "all", repeats: int = 1,
+                seed: int = 0, workers: int = 1, near_m: float = 0.03, out: Path | None = None,
+                progress: bool = True) -> None:
+    """The grasp-score gate in trials: the same trials under each policy; success, attempts per
+    success and the time from arriving near the grasp (within --near-m of where it closed, in
+    the object frame) to closing.
+
+    Args:
+        policies: comma-separated policy names, e.g. servo,servo+gate.
+        objects: 'all', or comma-separated library names / pool_NNN.
+        settings: 'all', or comma-separated settings.
+        repeats: trials per object and setting.
+        seed: batch seed (the same trials for every policy).
+        workers: parallel trial processes.
+        near_m: how near the closing place counts as arrived.
+        out: write the comparison JSON here.
+        progress: show the progress bar.
+    """
+    from app.lockstep import LockstepSafety
+    from policy.grasp_score_train import compare_gate
+    from sim_handover.batch import expand_trials
+
+    names = [p.strip() for p in policies.split(",") if p.strip()]
+    for name in names:
+        _check_policy(name)
+        make_policy(name)  # fail early on missing weights
+    keys = expand_trials(_choose(objects, HOUSEHOLD_OBJECTS, "object"), _choose(settings, SETTINGS, "setting"),
+                         repeats, seed)
+    doc = compare_gate(keys, tuple(names), make_policy, LockstepSafety, workers=workers, near_m=near_m,
+                       progress=progress)
+    for name, r in doc["policies"].items():
+        aps = f"{r['attempts_per_success']:.2f}" if r["attempts_per_success"] is not None else "n/a"
+        wait = f"{r['arrival_to_close_s_median']:.2f} s" if r["arrival_to_close_s_median"] is not None else "n/a"
+        print(f"{name:>14}: success {r['success_rate']:.1%} of {r['n']}, attempts/success {aps}, "
+              f"arrival->close median {wait} ({r['closed_trials']} closed), failures {r['failure_rates']}")
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"version": software_version(), "seed": seed, **doc}, indent=1))
+        print(f"wrote {out}")
+
+
 def main() -> None:
     tyro.extras.subcommand_cli_from_dict(
-        {"trials": trials, "bench": bench, "run": run, "node": node, "export": export, "train": train,
-         "train-plot": train_plot},
+        {"trials": trials, "compare": compare, "bench": bench, "run": run, "node": node, "replay": replay,
+         "export": export, "train": train, "train-plot": train_plot,
+         "train-grasp-score": train_grasp_score, "gate-trials": gate_trials},
         description="Human-to-robot handover: simulation, evaluation and live sessions.",
     )
 

@@ -35,12 +35,14 @@ def pipeline_specs(policy: str, connect: str, namespace: str, config_file: Path 
 
 
 def session_specs(policy: str, connect: str, namespace: str, *, host: str, port: int, seed: int,
-                  db: Path | None, config_file: Path | None, gui: bool) -> list[NodeSpec]:
+                  db: Path | None, config_file: Path | None, gui: bool, mcap: Path | None = None) -> list[NodeSpec]:
     config = ("--config", str(config_file)) if config_file else ()
     others = [*pipeline_specs(policy, connect, namespace, config_file),
               NodeSpec("dashboard", node_argv("dashboard", connect, namespace, "--host", host, "--port", str(port)))]
     if db is not None:
         others.append(NodeSpec("recorder", node_argv("recorder", connect, namespace, "--db", str(db))))
+    if mcap is not None:
+        others.append(NodeSpec("mcap", node_argv("mcap", connect, namespace, "--out", str(mcap))))
     # trials start once every other node is up: none is lost to the recorder or the dashboard
     sim_extra = ("--policy", policy, "--seed", str(seed), *config, *(("--gui",) if gui else ()),
                  "--wait-for", *(s.name for s in others))
@@ -48,14 +50,15 @@ def session_specs(policy: str, connect: str, namespace: str, *, host: str, port:
 
 
 def run_live_session(*, host: str, port: int, policy: str, seed: int, db: Path | None, config_file: Path | None,
-                     gui: bool = False, supervisor: SupervisorConfig = SupervisorConfig()) -> int:
+                     gui: bool = False, mcap: Path | None = None,
+                     supervisor: SupervisorConfig = SupervisorConfig()) -> int:
     """Blocks until Ctrl-C (0) or a node keeps failing (1)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     zenoh_port = free_loopback_port()
     namespace = f"live{uuid.uuid4().hex[:6]}"
     connect = f"tcp/127.0.0.1:{zenoh_port}"
     specs = session_specs(policy, connect, namespace, host=host, port=port, seed=seed, db=db,
-                          config_file=config_file, gui=gui)
+                          config_file=config_file, gui=gui, mcap=mcap)
     print(f"live session: policy {policy}, nodes {', '.join(s.name for s in specs)}; "
           f"dashboard on http://{host}:{port} (Ctrl-C to stop)", flush=True)
     return run_supervised(specs, supervisor, TransportConfig(listen=(connect,), namespace=namespace))

@@ -20,9 +20,8 @@ from typing import Callable
 
 import numpy as np
 
-from app.robot_model import PandaRobotModel
-from safety.limits import PANDA_LIMITS
-from safety.stage import JointDecision, PersonView, SafetyStage, SafetyStageConfig
+from app.robot_model import PANDA_JOINT_LIMITS, PandaRobotModel
+from safety.stage import JointDecision, PersonView, SafetyStage, SafetyStageConfig, centroid_velocity
 from safety.watchdog import InputSpec, PROTECTIVE_STOP, Watchdog, WatchdogConfig
 from perception.pipeline import Perception
 from sim_handover.camera import frame_to_points
@@ -30,9 +29,6 @@ from sim_handover.executive import ArmCommand
 from sim_handover.interface import JointCommand, JointLimits
 from sim_handover.shapes import body_mesh
 from sim_handover.transforms import delta_from_pose, invert
-
-#: The Panda's rated limits as its joint controller knows them.
-PANDA_JOINT_LIMITS = JointLimits(PANDA_LIMITS.velocity, PANDA_LIMITS.acceleration, PANDA_LIMITS.jerk)
 
 HAND_SURFACE_POINTS = 400
 
@@ -61,9 +57,8 @@ class CameraOrTrueHand:
         self._last: HandSighting | None = None
 
     def _sighting(self, points: np.ndarray, t: float) -> HandSighting:
-        velocity = None
-        if self._last is not None and t > self._last.capture_time_s and len(points) and len(self._last.points):
-            velocity = (points.mean(axis=0) - self._last.points.mean(axis=0)) / (t - self._last.capture_time_s)
+        velocity = None if self._last is None else centroid_velocity(self._last.points, self._last.capture_time_s,
+                                                                       points, t)
         self._last = HandSighting(points, velocity, t)
         return self._last
 

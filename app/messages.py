@@ -191,16 +191,29 @@ class SafetyCommand(Message):
     duration_s: float = 0.15
     move: bool = True
     trial_uid: str = ""
+    # the joint controller follows a jerk-limited trajectory within these fractions of the
+    # arm's rated limits; ``halt`` (or a protective stop) brakes to rest instead of moving
+    halt: bool = False
+    speed_scale: float = 1.0
+    acceleration_scale: float = 1.0
+    jerk_scale: float = 1.0
+    # re-sent between decisions (>= 20 Hz, for the robot's command watchdog): ``move`` is then
+    # False and ``header.capture_time_s`` that of the decision it repeats
+    keepalive: bool = False
 
 
 class SafetyStatus(Message):
     """``hand_distance_m`` is ``None`` while no hand is seen; ``reasons`` name the active
-    limits or watchdogs."""
+    limits or watchdogs; ``speed_scale`` is the commanded fraction of the rated joint speed,
+    ``separation_scale`` the separation monitor's share of it."""
 
     protective_stop: bool
     estop_latched: bool
     hand_distance_m: float | None = None
     reasons: tuple[str, ...] = ()
+    speed_scale: float = 1.0
+    separation_scale: float = 1.0
+    halted: bool = False
 
 
 class TrialEvent(Message):

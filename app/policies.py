@@ -1,5 +1,6 @@
 """Policy names usable on the command line (DESIGN.md): ``expert``, ``servo``, ``gaddpg`` (the
-shipped checkpoint), or the path of any gaddpg checkpoint (``*.pt``)."""
+shipped checkpoint), or the path of any gaddpg checkpoint (``*.pt``);
+``servo+gate`` is the servo closing by the shipped grasp-score gate (policy/grasp_gate.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from policy.servo import ServoPolicy
 from sim_handover.expert import ExpertPlanner
 from sim_handover.interface import Policy
 
-POLICY_NAMES = ("expert", "servo", "gaddpg")
+POLICY_NAMES = ("expert", "servo", "gaddpg", "servo+gate")
 #: Policies that read the simulator's truth, which no wire carries: live, they run inside the simulator node.
 PRIVILEGED_POLICIES = ("expert",)
 # what `handover train --out checkpoints/gaddpg` writes and `--policy gaddpg` loads
@@ -32,6 +33,8 @@ def make_policy(name: str) -> Policy:
         return ExpertPlanner()
     if name == "servo":
         return ServoPolicy()
+    if name == "servo+gate":
+        return ServoPolicy(close_gate=_shipped_gate(name))
     checkpoint = checkpoint_of(name)
     if checkpoint is not None:
         import torch
@@ -43,3 +46,14 @@ def make_policy(name: str) -> Policy:
         except (FileNotFoundError, ValueError) as e:
             raise SystemExit(f"policy {name!r}: {e}") from None
     raise SystemExit(f"unknown policy {name!r}; available: {', '.join(POLICY_NAMES)} or a checkpoint path (*.pt)")
+
+
+def _shipped_gate(name: str):
+    from policy.checkpoint import CheckpointError
+    from policy.grasp_gate import ScoreGate
+    from policy.grasp_score import DEFAULT_CHECKPOINT as GRASP_SCORE_CHECKPOINT, GraspScorer
+
+    try:
+        return ScoreGate(GraspScorer.from_checkpoint(GRASP_SCORE_CHECKPOINT))
+    except (FileNotFoundError, CheckpointError) as e:
+        raise SystemExit(f"policy {name!r}: grasp-score weights: {e} (train them with `handover train-grasp-score`)") from None

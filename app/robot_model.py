@@ -10,7 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from safety.limits import PANDA_LIMITS
+from sim_handover.interface import JointLimits
 from sim_handover.kinematics import ARM_JOINTS, HAND_LINK, PandaKinematics
+
+#: The Panda's rated limits as its joint controller knows them (the follower's and the meter's).
+PANDA_JOINT_LIMITS = JointLimits(PANDA_LIMITS.velocity, PANDA_LIMITS.acceleration, PANDA_LIMITS.jerk)
 
 TCP_IN_HAND = (0.0, 0.0, 0.105)  # between the fingertips (REFERENCE.md gripper keypoints)
 GRIPPER_POINTS_IN_HAND = np.array([

@@ -24,7 +24,7 @@ class FeatureConfig:
 
     def __post_init__(self):
         if self.n_object_points < 1 or self.hand_points < 0 or self.horizon_steps < 1:
-            raise ValueError(f"features: n_object_points and horizon_steps must be >= 1 and hand_points >= 0, got {self}")
+            raise ValueError(f"features: n_object_points and horizon_steps must be >= 1, hand_points >= 0; got {self}")
 
     @property
     def n_points(self) -> int:

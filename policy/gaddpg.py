@@ -12,7 +12,6 @@ Inference only: imports no simulator internals beyond the observation types.
 from __future__ import annotations
 
 import dataclasses
-import os
 import types
 import typing
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch
 
 from perception.pipeline import PerceptionConfig, Track
 from policy.cage import cage_count
+from policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from policy.features import FeatureConfig, PolicyInput, label_channels, policy_input
 from policy.networks import ActionBounds, Actor, Critic
 from policy.perceive import PerceptionFeed
@@ -173,15 +173,18 @@ class GADDPGPolicy:
             return Action(np.zeros(6), close=True, T_ee_goal=T_ee_goal)
         return Action(np.clip(delta, -bound, bound), close=False, T_ee_goal=T_ee_goal)
 
-    def act(self, obs: Observation) -> Action:
-        seen = self.observer.observe(obs)
+    def respond(self, seen: Observed, obs: Observation) -> Action:
+        """The action for an observed step: hold still until perception has a track."""
         if seen.input is None:
             return Action(np.zeros(6))
         delta, T_ee_goal = self.predict(seen.input)
         return self.decide(seen, obs, delta, T_ee_goal)
 
+    def act(self, obs: Observation) -> Action:
+        return self.respond(self.observer.observe(obs), obs)
 
-# ------------------------------------------------------------------ checkpoint (actor + config)
+
+# ------------------------------------------------------------------ checkpoint (actor + config, policy.checkpoint)
 
 
 def config_from_dict(cls, table: dict):
@@ -192,8 +195,9 @@ def config_from_dict(cls, table: dict):
         if f.name not in table:
             continue
         hint, value = hints[f.name], table[f.name]
-        options = [a for a in typing.get_args(hint) if a is not type(None)] if typing.get_origin(hint) in (typing.Union, types.UnionType) else [hint]
-        target = options[0]
+        target = hint
+        if typing.get_origin(hint) in (typing.Union, types.UnionType):  # X | None: the X
+            target = next(a for a in typing.get_args(hint) if a is not type(None))
         if dataclasses.is_dataclass(target) and isinstance(value, dict):
             value = config_from_dict(target, value)
         elif typing.get_origin(target) is tuple and isinstance(value, (list, tuple)):
@@ -202,25 +206,23 @@ def config_from_dict(cls, table: dict):
     return cls(**values)
 
 
-def save_policy(path: str | Path, actor: Actor, config: GADDPGConfig, extra: dict | None = None) -> None:
-    """Atomically write the inference checkpoint: actor weights and the policy config."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu() for k, v in actor.state_dict().items()}
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save({"schema": CHECKPOINT_SCHEMA, "actor": state, "config": dataclasses.asdict(config),
-                "extra": extra or {}}, tmp)
-    tmp.replace(path)
+def save_policy(path: str | Path, actor: Actor, config: GADDPGConfig, meta: dict | None = None) -> None:
+    """Atomically write the inference checkpoint: actor weights, the policy config, meta."""
+    save_checkpoint(path, {"actor": actor}, {"schema": CHECKPOINT_SCHEMA, **dataclasses.asdict(config)}, meta or {})
 
 
 def load_policy(path: str | Path, device: torch.device | None = None) -> tuple[Actor, GADDPGConfig]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such gaddpg checkpoint (train one with `handover train --config ...`)")
-    blob = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(blob, dict) or blob.get("schema") != CHECKPOINT_SCHEMA:
-        raise ValueError(f"{path}: not a {CHECKPOINT_SCHEMA} checkpoint (schema {blob.get('schema') if isinstance(blob, dict) else None!r})")
-    config = config_from_dict(GADDPGConfig, blob["config"])
+    checkpoint = load_checkpoint(path)
+    table = dict(checkpoint.config)
+    if table.pop("schema", None) != CHECKPOINT_SCHEMA or "actor" not in checkpoint.state_dicts:
+        raise CheckpointError(f"{path}: not a {CHECKPOINT_SCHEMA} policy (no gaddpg config and actor)")
+    config = config_from_dict(GADDPGConfig, table)
     actor = build_actor(config)
-    actor.load_state_dict(blob["actor"])
+    try:
+        actor.load_state_dict(checkpoint.state_dicts["actor"])
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: the actor does not fit its saved weights: {e}") from e
     return actor.to(device or default_device()).eval(), config

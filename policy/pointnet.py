@@ -11,8 +11,8 @@ Structure (GA-DDPG, REFERENCE.md section 1; ``TrunkConfig.paper()`` has these si
     SA3  group-all,                           MLP [256+3, 256, 256, 512]
     FC   512 -> 1024 -> 512 (norm, ReLU after each)
 
-``TrunkConfig()`` (the default, "cpu") keeps every layer and width and takes fewer
-neighbours per ball; see its docstring and the README section "Policy network on CPU".
+``TrunkConfig()`` (the default, "cpu") keeps every layer and width, takes fewer neighbours
+per ball; see its docstring and the README, "Policy network on CPU".
 
 Conventions copied from the reference PointNet++ CUDA ops (``pointnet2_ops``):
 
@@ -41,7 +41,7 @@ Where the time goes, and what is done about it (all exact, not approximations):
 
 Normalisation choice (``TrunkConfig.norm``):
 
-* ``"batch"`` (as the paper's PointNet++): ``BatchNorm1d`` over all grouped rows of a
+* ``"batch"`` (default, as the paper's PointNet++): ``BatchNorm1d`` over all grouped rows of a
   channel. In ``train()`` mode the FC layers need a batch of at least 2; run rollouts
   (batch 1) in ``eval()`` mode, which uses the running statistics.
 * ``"layer"``: ``LayerNorm`` over the channels of each row; batch-size independent, the
@@ -254,10 +254,27 @@ class SetAbstraction(nn.Module):
 
 @dataclasses.dataclass(frozen=True)
 class TrunkConfig:
-    """Every size of the trunk. The defaults are the "cpu" sizes; ``paper()`` the paper's."""
+    """Every size of the trunk. The defaults are the "cpu" sizes, ``paper()`` the paper's.
 
-    sa1: SAConfig = SAConfig(32, 0.02, 32, (64, 64, 128))
-    sa2: SAConfig = SAConfig(32, 0.04, 32, (128, 128, 256))
+    "cpu" keeps every layer, width, radius, centre count and the normalisation of the paper
+    and takes fewer neighbours per ball, chosen by measurement on 2 CPU cores (README,
+    "Policy network on CPU"):
+
+    * nsample 16 in SA1 (paper 64) and SA2 (paper 128): the MLP rows of the two ball layers
+      are most of the cost. SA1's 2 cm balls hold about 180 of the 1024 object points, so
+      max-pooling sees a random 16 instead of a random 64; SA2's 4 cm balls over the 32 SA1
+      centres hold 12 distinct centres on average (the paper's 128 are mostly repeats) and
+      more than 16 in about a fifth of the balls (small or end-on views), which lose some.
+
+    BatchNorm stays (as the paper): without it (or with LayerNorm) the trunk measured a
+    little faster but did not fit a fixed batch of 8 clouds in 30 Adam steps (loss 0.34 ->
+    0.20, LayerNorm 0.31 -> 0.23; BatchNorm 0.38 -> 0.07): relative xyz inside a 2 cm ball
+    are too small a signal without rescaling. Polyak averaging of ``parameters()`` does not
+    touch BatchNorm's running statistics: average or copy ``buffers()`` too.
+    """
+
+    sa1: SAConfig = SAConfig(32, 0.02, 16, (64, 64, 128))
+    sa2: SAConfig = SAConfig(32, 0.04, 16, (128, 128, 256))
     sa3: SAConfig = SAConfig(None, 0.0, 0, (256, 256, 512))
     fc: Tuple[int, ...] = (1024, 512)
     norm: str = "batch"
@@ -284,7 +301,17 @@ class TrunkConfig:
         in ``train()`` mode weight the repeats differently, so training is not bit-identical).
         SA1 (1024 points, nsample 64 -> 32) does drop neighbours in dense regions.
         """
-        return dataclasses.replace(cls(), norm=norm)
+        d = cls()
+        return cls(sa1=dataclasses.replace(d.sa1, nsample=32), sa2=dataclasses.replace(d.sa2, nsample=32),
+                   sa3=d.sa3, fc=d.fc, norm=norm)
+
+    @classmethod
+    def named(cls, name: str) -> "TrunkConfig":
+        """``"cpu"`` (the default sizes), ``"paper"`` or ``"cpu_small"``."""
+        configs = {"cpu": cls, "paper": cls.paper, "cpu_small": cls.cpu_small}
+        if name not in configs:
+            raise ValueError(f"trunk config must be one of {sorted(configs)}, got {name!r}")
+        return configs[name]()
 
 
 def sample_groups(points: Tensor, config: TrunkConfig) -> Tuple[BallGroups, BallGroups]:

@@ -83,10 +83,15 @@ class ServoPolicy:
     name = "servo"
     needs_camera = True
 
-    def __init__(self, config: ServoConfig = ServoConfig()):
+    def __init__(self, config: ServoConfig = ServoConfig(), close_gate=None):
         self.config = config
         self.feed = PerceptionFeed(config.perception)
         self._on_final_line = False
+        # optional grasp-score gate (policy/grasp_gate.ScoreGate): it decides when to close,
+        # with the cage test as its fallback; without it the cage test alone closes
+        self.close_gate = close_gate
+        if close_gate is not None:
+            self.name = "servo+gate"
 
     @property
     def track(self) -> Track | None:
@@ -98,6 +103,8 @@ class ServoPolicy:
     def reset(self, seed: int) -> None:
         self.feed.reset(seed)
         self._on_final_line = False
+        if self.close_gate is not None:
+            self.close_gate.reset(seed)
 
     def act(self, obs: Observation) -> Action:
         c = self.config
@@ -106,16 +113,24 @@ class ServoPolicy:
             return Action(np.zeros(6))
         T_ee = obs.T_world_ee
         caged = cage_count(track.object_points, T_ee)
-        if caged >= c.cage_points:
+        if caged >= c.cage_points and self.close_gate is None:
             return Action(np.zeros(6), close=True)
         aim = track.predicted_position(obs.time_s + c.latency_s)
         grasp = grasp_pose(track, T_ee, c, aim)
-        if grasp is None:
-            return Action(np.zeros(6))
-        e = invert(grasp) @ T_ee
-        if np.linalg.norm(e[:3, 3]) < c.at_grasp_m and caged >= c.cage_points_at_grasp:
-            # at the grasp: a large object spreads its 1024 points thin, so fewer suffice
+        e = None if grasp is None else invert(grasp) @ T_ee
+        # at the grasp: a large object spreads its 1024 points thin, so fewer suffice
+        at_grasp = e is not None and np.linalg.norm(e[:3, 3]) < c.at_grasp_m and caged >= c.cage_points_at_grasp
+        score = None
+        if self.close_gate is not None:
+            decision = self.close_gate.decide(track, T_ee, caged >= c.cage_points or at_grasp, obs.remaining_steps,
+                                              obs.gripper_closed)
+            score = decision.score
+            if decision.close:
+                return Action(np.zeros(6), close=True, grasp_score=score)
+        elif at_grasp:
             return Action(np.zeros(6), close=True)
+        if grasp is None:
+            return Action(np.zeros(6), grasp_score=score)
         # hysteresis: once on the approach line, noise in the grasp estimate does not send it back
         slack = c.final_line_slack if self._on_final_line else 1.0
         aligned = (np.linalg.norm(e[:2, 3]) < c.align_tolerance_m * slack and e[2, 3] < 0.01
@@ -124,4 +139,4 @@ class ServoPolicy:
         target = grasp if aligned else grasp @ make_pose((0, 0, -c.standoff_m))
         step = c.final_approach_m if aligned else c.max_translation_m
         delta = limit_delta(invert(T_ee) @ target, step, c.max_rotation_rad)
-        return Action(delta_from_pose(delta), close=False, T_ee_goal=invert(T_ee) @ grasp)
+        return Action(delta_from_pose(delta), close=False, T_ee_goal=invert(T_ee) @ grasp, grasp_score=score)

@@ -69,12 +69,13 @@ PANDA_LIMITS = PandaLimits()
 class JointMargins:
     """Distance kept from the hard joint limits (rad), one number for every joint.
 
-    0.05 rad (~2.9 deg) leaves room for tracking error and for the controller's own
-    limit check, which stops the real robot on a violation. Joint 6's lower limit
-    (-0.0175) and joint 4's upper limit (-0.0698) still leave wide ranges with it.
+    0.02 rad (~1.1 deg) leaves four times the joint controller's tracking error (< 0.005 rad
+    while moving) for the controller's own limit check, which stops the real robot on a
+    violation. A wider margin costs reach: many grasps need joint 6 near its upper limit,
+    and 0.05 rad there left the hand ~2 deg off the grasp, adding seconds of crawling.
     """
 
-    margin_rad: float = 0.05
+    margin_rad: float = 0.02
 
     def __post_init__(self):
         if not np.isfinite(self.margin_rad) or self.margin_rad < 0:

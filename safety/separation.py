@@ -40,9 +40,13 @@ class SeparationConfig:
     - ``intrusion_distance_m`` (C) 0.03: fingers the depth camera misses (thin, occluded).
     - ``sensor_uncertainty_m`` (Z_d) 0.02: depth noise and segmentation error at ~1 m.
     - ``robot_uncertainty_m`` (Z_r) 0.01: robot surface points come from coarse geometry.
-    - ``ramp_m`` 0.30, ``min_scale`` 0.2: slow down over 30 cm before S_p to 20 % speed.
-    - ``final_approach_scale`` 0.1, ``contact_distance_m`` 0.02: the on-purpose approach to
-      the held object at 10 % speed; stop when within 2 cm of any hand point.
+    - ``ramp_m`` 0.15, ``min_scale`` 0.5: slow down over 15 cm before S_p to half speed. In
+      a handover the gripper must come within a few cm of the hand: a longer, deeper ramp
+      (30 cm, 20 %) slowed every approach from its start and doubled the time to handover.
+    - ``final_approach_scale`` 0.5, ``contact_distance_m`` 0.02: the on-purpose approach to
+      the held object at half the profile's joint speed (no faster than ``min_scale``, so the
+      speed never rises as the hand gets nearer), under the profile's Cartesian cap; stop
+      when within 2 cm of any hand point.
     """
 
     v_h_mps: float = 1.6
@@ -54,9 +58,9 @@ class SeparationConfig:
     intrusion_distance_m: float = 0.03
     sensor_uncertainty_m: float = 0.02
     robot_uncertainty_m: float = 0.01
-    ramp_m: float = 0.30
-    min_scale: float = 0.2
-    final_approach_scale: float = 0.1
+    ramp_m: float = 0.15
+    min_scale: float = 0.5
+    final_approach_scale: float = 0.5
     contact_distance_m: float = 0.02
 
     def __post_init__(self):

@@ -61,6 +61,14 @@ class PersonView:
     hand_velocity_mps: np.ndarray | None = None
 
 
+def centroid_velocity(previous: np.ndarray, previous_t: float, points: np.ndarray, t: float) -> np.ndarray | None:
+    """The hand's velocity from two sightings (centroids of their points); None when one of
+    them has no points or no time passed. The ISO defaults apply where it is None."""
+    if len(previous) == 0 or len(points) == 0 or t <= previous_t:
+        return None
+    return (points.mean(axis=0) - previous.mean(axis=0)) / (t - previous_t)
+
+
 @dataclasses.dataclass(frozen=True)
 class SafetyStageConfig:
     bounds: ActionBounds = DEFAULT_BOUNDS

@@ -26,14 +26,18 @@ class TrajectoryError(ValueError):
 class HRISpeedProfile:
     """Fractions of the Panda limits for motion near people, and the Cartesian speed cap.
 
-    Defaults: 0.5 m/s TCP cap (the issue's default), half the joint velocity limits, 30 % of
-    the acceleration and 5 % of the jerk limits: Panda jerk limits (>= 3750 rad/s^3) are far
-    above what reads as smooth to a person next to the robot.
+    Defaults: 0.5 m/s TCP cap (the issue's default; it, not the joint speed, bounds the hand
+    near a person), 80 % of the joint velocity limits (the wrist must turn the gripper to a
+    grasp as fast as the expert asks: at 50 % handovers took ~1 s longer; the rest leaves room
+    for the joint controller's tracking overshoot), 45 % of the acceleration limits (each
+    policy step's target is reached at rest, so acceleration sets the speed over a 3-6 cm
+    step; at 30 % handovers took ~0.7 s longer) and 5 % of the jerk limits: Panda jerk limits
+    (>= 3750 rad/s^3) are far above what reads as smooth to a person next to the robot.
     """
 
     cartesian_speed_cap_mps: float = 0.5
-    velocity_fraction: float = 0.5
-    acceleration_fraction: float = 0.3
+    velocity_fraction: float = 0.8
+    acceleration_fraction: float = 0.45
     jerk_fraction: float = 0.05
 
     def __post_init__(self):

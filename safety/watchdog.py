@@ -6,8 +6,10 @@ HRI profile) or ``protective_stop`` (fastest jerk-limited stop). Defaults:
   monitor is blind.
 - ``command`` 0.10 s -> halt: no new target, nothing unseen is approaching; stop smoothly.
 - ``heartbeat`` 0.50 s -> protective_stop: a node may be dead.
-An input never fed, or whose liveliness was lost (:meth:`Watchdog.lose`), is stale. A
-timestamp more than ``max_clock_skew_s`` in the future also counts as stale (a wrong clock
+An input whose liveliness was lost (:meth:`Watchdog.lose`) is stale. An input never fed is
+``missing``: the pipeline is still starting and nothing has let the robot move yet, so it
+waits at rest with ``on_missing`` (default ``halt``: waiting for the first camera frame is no
+fault and no protective stop). A timestamp more than ``max_clock_skew_s`` in the future also counts as stale (a wrong clock
 must not keep an input fresh forever). ``check`` returns ``ok`` only when every input is
 fresh; the worst action of the stale ones wins. Times are seconds on one clock.
 """
@@ -25,12 +27,13 @@ _SEVERITY = {OK: 0, HALT: 1, PROTECTIVE_STOP: 2}
 class InputSpec:
     deadline_s: float
     on_stale: str = HALT
+    on_missing: str = HALT  # never fed yet: wait at rest
 
     def __post_init__(self):
         if not (math.isfinite(self.deadline_s) and self.deadline_s > 0):
             raise ValueError("deadline_s must be positive and finite")
-        if self.on_stale not in (HALT, PROTECTIVE_STOP):
-            raise ValueError("on_stale must be 'halt' or 'protective_stop'")
+        if self.on_stale not in (HALT, PROTECTIVE_STOP) or self.on_missing not in (HALT, PROTECTIVE_STOP):
+            raise ValueError("on_stale and on_missing must be 'halt' or 'protective_stop'")
 
 
 def _default_inputs() -> dict[str, InputSpec]:
@@ -83,11 +86,11 @@ class Watchdog:
     def check(self, t: float) -> WatchdogStatus:
         state, reasons = OK, []
         for name, spec in self.config.inputs.items():
-            last = self._last[name]
+            last, action = self._last[name], spec.on_stale
             if name in self._lost:
                 why = f"{name}_lost"
             elif last is None:
-                why = f"{name}_missing"
+                why, action = f"{name}_missing", spec.on_missing
             elif not math.isfinite(t) or t - last > spec.deadline_s:
                 why = f"{name}_stale"
             elif last - t > self.config.max_clock_skew_s:
@@ -95,6 +98,6 @@ class Watchdog:
             else:
                 continue
             reasons.append(why)
-            if _SEVERITY[spec.on_stale] > _SEVERITY[state]:
-                state = spec.on_stale
+            if _SEVERITY[action] > _SEVERITY[state]:
+                state = action
         return WatchdogStatus(state, tuple(reasons))

@@ -42,6 +42,7 @@ class Action:
     delta: np.ndarray  # (6,) [dx, dy, dz, rx, ry, rz] in the hand frame, T_new = T_cur @ delta
     close: bool = False
     T_ee_goal: np.ndarray | None = None  # predicted grasp relative to the current hand
+    grasp_score: float | None = None  # the grasp evaluator's success probability here (gated policies)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -2,7 +2,9 @@
 
 Velocities are the simulator's joint velocities at every physics step; acceleration and jerk
 are their first and second finite differences over that step, so the figures are what the
-arm did (the tracking controller and contacts included), not what was planned.
+arm did (the tracking controller and contacts included), not what was planned. The same meter
+fed the joint controller's reference velocity gives the commanded trajectory's figures; the
+two differ by the tracking transients (a wrist joint catching up, finger contacts at a grasp).
 """
 
 from __future__ import annotations
@@ -32,8 +34,8 @@ class JointMeter:
             self._acceleration = a
         self._velocity = v
 
-    def ratios(self, limits: JointLimits) -> dict[str, float]:
+    def ratios(self, limits: JointLimits, prefix: str = "max_joint") -> dict[str, float]:
         """The largest fraction of the limit any joint reached, for each quantity."""
-        return {"max_joint_velocity_ratio": float(np.max(self.peak_velocity / limits.velocity)),
-                "max_joint_acceleration_ratio": float(np.max(self.peak_acceleration / limits.acceleration)),
-                "max_joint_jerk_ratio": float(np.max(self.peak_jerk / limits.jerk))}
+        return {f"{prefix}_velocity_ratio": float(np.max(self.peak_velocity / limits.velocity)),
+                f"{prefix}_acceleration_ratio": float(np.max(self.peak_acceleration / limits.acceleration)),
+                f"{prefix}_jerk_ratio": float(np.max(self.peak_jerk / limits.jerk))}

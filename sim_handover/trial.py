@@ -136,6 +136,10 @@ class TrialResult:
     max_joint_velocity_ratio: float | None = None
     max_joint_acceleration_ratio: float | None = None
     max_joint_jerk_ratio: float | None = None
+    # the same for the joint controller's reference (the commanded trajectory, no tracking or contacts)
+    max_commanded_joint_velocity_ratio: float | None = None
+    max_commanded_joint_acceleration_ratio: float | None = None
+    max_commanded_joint_jerk_ratio: float | None = None
     # timeline for study fluency metrics: {"t_s", "kind", "detail"}; not part of the Trials JSON
     events: list[dict] = dataclasses.field(default_factory=list)
 
@@ -149,6 +153,9 @@ class TrialResult:
             "max_joint_velocity_ratio": self.max_joint_velocity_ratio,
             "max_joint_acceleration_ratio": self.max_joint_acceleration_ratio,
             "max_joint_jerk_ratio": self.max_joint_jerk_ratio,
+            "max_commanded_joint_velocity_ratio": self.max_commanded_joint_velocity_ratio,
+            "max_commanded_joint_acceleration_ratio": self.max_commanded_joint_acceleration_ratio,
+            "max_commanded_joint_jerk_ratio": self.max_commanded_joint_jerk_ratio,
         }
 
 
@@ -213,6 +220,7 @@ class TrialRunner:
         self.protective_stops = 0
         self._stopped = False
         self.joint_meter = JointMeter(w.dt)
+        self.command_meter = JointMeter(w.dt)  # the controller's reference
         self.rated_limits: JointLimits | None = None  # from the commands, for the joint figures
         self.frames = []
         self.step_frames = []  # the camera frames of the current policy step (the safety layer's view)
@@ -288,6 +296,7 @@ class TrialRunner:
         contacts = w.step()
         self.judge.update(contacts)
         self.joint_meter.update(w.joint_velocities())
+        self.command_meter.update(w.follower.dq)
         if self.first_contact_time is None and (any(contacts.finger_contacts) or contacts.robot_pushes_object):
             self.first_contact_time = w.time
         if self.camera is not None and w.time >= self.next_frame_time - 1e-9:
@@ -346,6 +355,7 @@ class TrialRunner:
             grip=f"axis{self.world.grip.held_axis}{'+' if self.world.grip.held_sign > 0 else '-'}",
             events=self.timeline(),
             **(self.joint_meter.ratios(self.rated_limits) if self.rated_limits is not None else {}),
+            **(self.command_meter.ratios(self.rated_limits, "max_commanded_joint") if self.rated_limits is not None else {}),
         )
 
     def run(self, before_step: Callable[[HandoverWorld], None] | None = None) -> TrialResult:

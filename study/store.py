@@ -116,6 +116,24 @@ def validate_trial(trial: Mapping) -> tuple[dict, dict]:
     return cols, extra
 
 
+def validate_answers(answers: Mapping[str, int] | Iterable[tuple[str, int]], scale: int) -> list[tuple[str, int]]:
+    """(statement id, value) rows of questionnaire answers on a ``scale``-point scale; StudyDataError if bad."""
+    if isinstance(scale, bool) or not isinstance(scale, numbers.Integral) or scale < 2:
+        raise StudyDataError(f"answers: 'scale' must be an integer >= 2 (number of points), got {scale!r}")
+    items = list(answers.items() if isinstance(answers, Mapping) else answers)
+    if not items:
+        raise StudyDataError("answers: no answers given")
+    rows = []
+    for statement, value in items:
+        if not isinstance(statement, str) or not statement:
+            raise StudyDataError(f"answers: statement id must be a non-empty string, got {statement!r}")
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 1 <= value <= scale:
+            raise StudyDataError(f"answers: statement {statement!r}: value must be an integer in 1..{scale}, "
+                                 f"got {value!r}")
+        rows.append((statement, int(value)))
+    return rows
+
+
 def validate_event(index: int, event) -> tuple[float, str, str]:
     """(t_s, kind, detail JSON) of one event dict ``{"t_s", "kind", "detail"?}``."""
     where = f"event {index}"
@@ -380,19 +398,7 @@ class StudyStore:
                     scale: int, session_id: int | None = None) -> list[int]:
         """Questionnaire answers of one participant (statement id -> value on a ``scale``-point
         scale, 1..scale; e.g. 7 for a 7-point Likert item), all or none; returns their ids."""
-        if isinstance(scale, bool) or not isinstance(scale, numbers.Integral) or scale < 2:
-            raise StudyDataError(f"answers: 'scale' must be an integer >= 2 (number of points), got {scale!r}")
-        items = list(answers.items() if isinstance(answers, Mapping) else answers)
-        if not items:
-            raise StudyDataError("answers: no answers given")
-        rows = []
-        for statement, value in items:
-            if not isinstance(statement, str) or not statement:
-                raise StudyDataError(f"answers: statement id must be a non-empty string, got {statement!r}")
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 1 <= value <= scale:
-                raise StudyDataError(f"answers: statement {statement!r}: value must be an integer in 1..{scale}, "
-                                     f"got {value!r}")
-            rows.append((statement, int(value)))
+        rows = validate_answers(answers, scale)
         ts = now_iso()
         with self._write() as c:
             self._require(c, "participants", participant_id, "answers: participant_id")

@@ -96,6 +96,9 @@ def test_paper_config_has_the_paper_sizes_and_default_differs_only_in_nsample():
         paper, default = getattr(c, name), getattr(d, name)
         assert dataclasses.replace(default, nsample=paper.nsample) == paper
     assert d.fc == c.fc and d.sa1.nsample <= 64 and d.sa2.nsample <= 32
+    assert TrunkConfig.named("cpu") == d and TrunkConfig.named("paper") == c
+    with pytest.raises(ValueError, match="paper"):
+        TrunkConfig.named("large")
     with pytest.raises(dataclasses.FrozenInstanceError):
         c.norm = "layer"  # type: ignore[misc]
 
@@ -273,9 +276,10 @@ def test_every_head_sends_gradient_to_its_trunk(head):
 # ----------------------------------------------------------------------------- overfit
 
 
-def test_actor_bc_overfits_fixed_batch():
+@pytest.mark.parametrize("trunk", [TrunkConfig(), TrunkConfig.cpu_small()], ids=["default", "cpu_small_bn"])
+def test_actor_bc_overfits_fixed_batch(trunk):
     torch.manual_seed(0)
-    actor = Actor(trunk=TrunkConfig.cpu_small())
+    actor = Actor(trunk=trunk)
     pts, feats = _cloud(batch=8, n=1024, seed=3)
     remaining = torch.arange(8, dtype=torch.float32)
     g = torch.Generator().manual_seed(4)

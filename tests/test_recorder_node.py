@@ -1,5 +1,6 @@
-"""The study recorder: the trial-event stream into the store, bad events dropped, and over
-real Zenoh in separate processes a recorder SIGKILLed mid-trial that loses no finished trial."""
+"""The study recorder: the trial-event stream into the store, bad events dropped, the
+dashboard's questionnaire answers kept with participant and session, and over real Zenoh in
+separate processes a recorder SIGKILLed mid-trial that loses no finished trial."""
 
 from __future__ import annotations
 
@@ -14,8 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from app.messages import Codec, Decoder, Header, TrialEvent, topics
-from app.nodes.recorder_node import RecorderNode, recorder_step
+from app.dashboard_controls import questionnaire_params, session_message
+from app.messages import Codec, Decoder, Header, SessionControl, TrialEvent, topics
+from app.nodes.recorder_node import RecorderNode, questionnaire_step, recorder_step
 from app.trial_events import TrialEventError, trial_end_detail, trial_start_detail, trial_stream
 from app.transport import TransportConfig, open_session
 from study.store import StudyStore, to_trial_json
@@ -64,6 +66,19 @@ def messages(stream, source: str = "sim") -> list[TrialEvent]:
 
 def event(kind: str, **detail) -> TrialEvent:
     return TrialEvent(header=Header(source="test", seq=0, capture_time_s=0.0), kind=kind, detail=detail)
+
+
+def questionnaire(participant: str, answers: dict, scale: int = 7) -> SessionControl:
+    """What the dashboard's Submit sends, as it travels."""
+    msg = session_message("questionnaire", questionnaire_params(participant, scale, answers), source="dashboard",
+                          seq=0, now_s=0.0)
+    return Decoder(SessionControl).decode(Codec().encode(msg))
+
+
+def stored_answers(store: StudyStore) -> list[tuple]:
+    codes = {p["id"]: p["code"] for p in store.participants()}
+    return [(codes[a["participant_id"]], a["session_id"], a["statement_id"], a["value"], a["scale"])
+            for a in store.answers()]
 
 
 def comparable(store: StudyStore, trial: dict) -> tuple[dict, list]:
@@ -153,6 +168,32 @@ def test_a_new_start_marks_the_trial_left_in_flight_incomplete(store):
     assert store.trial(second.trial_id)["status"] == "in_flight"
 
 
+def test_questionnaire_answers_are_stored_with_participant_and_session(store):
+    began = recorder_step(store, event("trial_start", **start(participant="P03")), version=VERSION)
+    (participant,) = store.participants()
+    done = questionnaire_step(store, questionnaire("P03", {"fluency": 6, "trust": 2}), session_id=began.session_id)
+    assert (done.action, done.session_id) == ("answered", began.session_id)
+    sid = began.session_id
+    assert stored_answers(store) == [("P03", sid, "fluency", 6, 7), ("P03", sid, "trust", 2, 7)]
+    assert store.answers(participant_id=participant["id"], session_id=began.session_id) == store.answers()
+    # a participant the store has not met yet is added; no session known keeps the answers all the same
+    questionnaire_step(store, questionnaire("P09", {"fluency": 1}, scale=5), session_id=None)
+    assert stored_answers(store)[-1] == ("P09", None, "fluency", 1, 5)
+
+
+def test_a_bad_questionnaire_is_dropped_whole(store):
+    good = questionnaire("P04", {"fluency": 3})
+    too_high = SessionControl(header=good.header, command="questionnaire",
+                              params={**good.params, "answer.trust": 8})
+    got = questionnaire_step(store, too_high, session_id=None)
+    assert got.reason == "invalid" and "'trust'" in got.message and "1..7" in got.message
+    no_code = SessionControl(header=good.header, command="questionnaire", params={**good.params, "participant": ""})
+    assert "'participant'" in questionnaire_step(store, no_code, session_id=None).message
+    assert store.answers() == [] and store.participants() == []  # nothing half-written
+    with pytest.raises(ValueError, match="'questionnaire' command"):
+        questionnaire_step(store, SessionControl(header=good.header, command="start"), session_id=None)
+
+
 def test_stream_contract_errors_name_the_field():
     with pytest.raises(TrialEventError, match="'repeat' must be an integer"):
         start(repeat="0")
@@ -174,7 +215,7 @@ def _free_port() -> int:
     return free_loopback_port()
 
 
-def test_node_records_a_trial_and_counts_bad_payloads(tmp_path):
+def test_node_records_a_trial_its_questionnaire_and_counts_bad_payloads(tmp_path):
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     ns = "rectest"
     node_session = open_session(TransportConfig(listen=(endpoint,), namespace=ns))
@@ -193,17 +234,25 @@ def test_node_records_a_trial_and_counts_bad_payloads(tmp_path):
                 pub_session.put(key, codec.encode(m))
             while node.stats()["recorded"].get("finished", 0) == 0 and time.monotonic() < deadline:
                 time.sleep(0.05)
+            # after the trial, as the dashboard sends them: a session command (not the study's record) and answers
+            control_key = topics.key(ns, topics.CONTROL_SESSION)
+            next_trial = session_message("next", {}, source="dashboard", seq=0, now_s=0.0)
+            pub_session.put(control_key, codec.encode(next_trial))
+            pub_session.put(control_key, codec.encode(questionnaire("P05", {"fluency": 5, "trust": 4})))
+            while node.stats()["recorded"].get("answered", 0) == 0 and time.monotonic() < deadline:
+                time.sleep(0.05)
         finally:
             pub_session.close()
         node.close()
     finally:
         node_session.close()
     stats = node.stats()
-    assert stats["recorded"] == {"began": 1, "appended": len(TIMELINE) - 2, "finished": 1, "dropped": 1}
+    assert stats["recorded"] == {"began": 1, "appended": len(TIMELINE) - 2, "finished": 1, "answered": 1, "dropped": 1}
     assert stats["dropped"] == {"unknown_kind": 1} and stats["decoder"]["malformed"] >= 1 and stats["errors"] == 0
     with StudyStore(tmp_path / "study.db") as s:
         (t,) = s.trials()
         assert to_trial_json(t) == result()
+        assert stored_answers(s) == [("P05", t["session_id"], "fluency", 5, 7), ("P05", t["session_id"], "trust", 4, 7)]
 
 
 PUBLISHER = textwrap.dedent("""

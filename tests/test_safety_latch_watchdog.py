@@ -27,12 +27,17 @@ def feed_all(w, t):
         w.feed(name, t)
 
 
-def test_not_ok_until_everything_was_fed():
+def test_not_ok_until_everything_was_fed_and_waiting_for_it_is_no_stop():
     w = Watchdog()
     s = w.check(0.0)
-    assert s.state == "protective_stop" and "perception_missing" in s.reasons
+    assert s.state == "halt" and set(s.reasons) == {"perception_missing", "command_missing", "heartbeat_missing"}
+    w.feed("perception", 0.0)
+    w.feed("command", 0.0)
+    assert w.check(0.05).reasons == ("heartbeat_missing",)
     feed_all(w, 0.0)
     assert w.check(0.05).ok
+    strict = Watchdog(WatchdogConfig(inputs={"perception": InputSpec(0.15, "protective_stop", on_missing="protective_stop")}))
+    assert strict.check(0.0).state == "protective_stop"
 
 
 def test_command_stale_halts_and_resumes():

@@ -35,16 +35,17 @@ def test_golden_near_branch_and_fixed_terms():
 
 def test_golden_speed_scale():
     s_p = 0.5475
-    assert speed_scale(s_p + 0.30, 0.5, CFG) == 1.0
+    # ramp 0.15 m from min_scale 0.5 at S_p up to 1
+    assert speed_scale(s_p + 0.15, 0.5, CFG) == 1.0
     assert speed_scale(5.0, 0.5, CFG) == 1.0
-    assert speed_scale(s_p + 0.15, 0.5, CFG) == pytest.approx(0.2 + 0.8 * 0.5)
-    assert speed_scale(s_p, 0.5, CFG) == pytest.approx(0.2)
+    assert speed_scale(s_p + 0.075, 0.5, CFG) == pytest.approx(0.5 + 0.5 * 0.5)
+    assert speed_scale(s_p, 0.5, CFG) == pytest.approx(0.5)
     assert speed_scale(s_p - 0.01, 0.5, CFG) == 0.0
     d = separation_decision(s_p - 0.01, 0.5, CFG)
     assert d.protective_stop and d.reason == "protective_stop"
     # final approach: slowed, not stopped, until contact distance
     f = separation_decision(0.1, 0.5, CFG, final_approach=True)
-    assert f.scale == 0.1 and not f.protective_stop
+    assert f.scale == 0.5 and not f.protective_stop
     c = separation_decision(0.01, 0.5, CFG, final_approach=True)
     assert c.scale == 0.0 and c.protective_stop and c.reason == "contact"
     assert speed_scale(math.nan, 0.5, CFG) == 0.0

@@ -1,7 +1,9 @@
-"""Study recorder node: ``trial/event`` in, study store rows out (DESIGN.md, "Trial events").
+"""Study recorder node: ``trial/event`` in, study store rows out (DESIGN.md, "Trial events");
+also the questionnaire answers the dashboard sends on ``control/session``.
 
-The work is the pure :func:`recorder_step` (one event into the store, no transport), which
-tests and lock-step code call directly; :class:`RecorderNode` wires it to a session. Every
+The work is the pure :func:`recorder_step` (one event into the store, no transport) and
+:func:`questionnaire_step` (one questionnaire into the store), which tests and lock-step code
+call directly; :class:`RecorderNode` wires them to a session. Every
 event is committed as it arrives (WAL, ``synchronous = FULL``), so a killed recorder loses at
 most the trial in flight, which the next recorder's start marks ``incomplete``. A bad event
 (malformed payload, unknown kind, a trial it never saw start, a field the contract refuses)
@@ -18,13 +20,14 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from app.messages import Decoder, TrialEvent, topics
+from app.dashboard_controls import answers_from_params
+from app.messages import Decoder, SessionControl, TrialEvent, topics
 from app.nodes.shell import run_node, undeclare_all
 from app.transport import TransportConfig
 from app.trial_events import (TIMELINE_KINDS, TrialEventError, parse_trial_start, result_from_end_detail, stamp,
                               stored_event)
 from app.version import software_version
-from study.store import KEY_FIELDS, StudyDataError, StudyStore
+from study.store import KEY_FIELDS, StudyDataError, StudyStore, validate_answers
 
 _log = logging.getLogger(__name__)
 
@@ -32,14 +35,16 @@ NODE_NAME = "recorder"
 
 @dataclasses.dataclass(frozen=True)
 class Recorded:
-    """What one event did: ``action`` is ``began``, ``appended``, ``finished`` or ``dropped``
-    (then ``reason`` is ``unknown_kind``, ``invalid`` (the contract or the store refused a
-    field), ``unknown_trial`` (it never began), ``not_in_flight`` (it already ended or was
-    marked incomplete) or ``duplicate_start``, and ``message`` says why); ``abandoned``:
-    trials of the session a new start found still in flight, now ``incomplete``."""
+    """What one event did: ``action`` is ``began``, ``appended``, ``finished``, ``answered``
+    (a questionnaire) or ``dropped`` (then ``reason`` is ``unknown_kind``, ``invalid`` (the
+    contract or the store refused a field), ``unknown_trial`` (it never began),
+    ``not_in_flight`` (it already ended or was marked incomplete) or ``duplicate_start``, and
+    ``message`` says why); ``session_id``: the session a trial began in or answers went to;
+    ``abandoned``: trials of the session a new start found still in flight, now ``incomplete``."""
 
     action: str
     trial_id: int | None = None
+    session_id: int | None = None
     reason: str = ""
     message: str = ""
     abandoned: tuple[int, ...] = ()
@@ -70,7 +75,7 @@ def _begin(store: StudyStore, kind: str, detail: dict, version: str) -> Recorded
     key = {**{f: start[f] for f in KEY_FIELDS}, "seed": start["trial_seed"]}
     trial_id = store.begin_trial(session_id, key, [stored_event(kind, detail)], trial_uid=uid,
                                  participant_id=participant_id)
-    return Recorded("began", trial_id, abandoned=abandoned)
+    return Recorded("began", trial_id, session_id=session_id, abandoned=abandoned)
 
 
 def recorder_step(store: StudyStore, event: TrialEvent, *, version: str | None = None) -> Recorded:
@@ -100,19 +105,40 @@ def recorder_step(store: StudyStore, event: TrialEvent, *, version: str | None =
         return _dropped("invalid", str(e))
 
 
+def questionnaire_step(store: StudyStore, control: SessionControl, *, session_id: int | None) -> Recorded:
+    """Store the answers of a ``questionnaire`` command (app/dashboard_controls.py) for its
+    participant (by code, added if new) and ``session_id`` (None: no session known). Nothing
+    is written unless every answer is valid; bad params come back as ``dropped`` (``invalid``)."""
+    if control.command != "questionnaire":
+        raise ValueError(f"questionnaire_step takes the 'questionnaire' command, got {control.command!r}")
+    try:
+        participant, scale, answers = answers_from_params(control.params)
+        validate_answers(answers, scale)  # before the participant row: all or nothing
+        participant_id = store.ensure_participant(participant)
+        store.add_answers(participant_id, answers, scale=scale, session_id=session_id)
+    except ValueError as e:  # from answers_from_params, and the store's StudyDataError
+        return _dropped("invalid", f"questionnaire: {e}")
+    return Recorded("answered", session_id=session_id)
+
+
 _STOP = object()
 
 
 class RecorderNode:
-    """Records every event of ``handover/<namespace>/trial/event`` into the study store at ``db``.
+    """Records every event of ``handover/<namespace>/trial/event`` into the study store at ``db``,
+    and every ``questionnaire`` command on ``control/session`` with the session of the last
+    trial this recorder saw begin (None before the first: the participant's answers are kept
+    all the same).
 
     A worker thread owns the store (SQLite connections stay in their thread) and calls
-    :meth:`StudyStore.recover` before the subscription opens; Zenoh's callback thread only
-    decodes and queues. The queue is unbounded: events are few, and none may be dropped.
+    :meth:`StudyStore.recover` before the subscriptions open; Zenoh's callback threads only
+    decode and queue, onto one queue, so answers and trials are stored in arrival order. The
+    queue is unbounded: messages are few, and none may be dropped.
     """
 
     def __init__(self, session, namespace: str, db: str | Path, *, log_interval_s: float = 5.0):
         self.decoder = Decoder(TrialEvent, log_interval_s)
+        self.control_decoder = Decoder(SessionControl, log_interval_s)
         self.actions: Counter = Counter()
         self.dropped: Counter = Counter()
         self.errors = 0  # events whose write failed in the store itself (logged, dropped)
@@ -129,12 +155,19 @@ class RecorderNode:
         if self._open_error is not None:
             self._worker.join()
             raise self._open_error
-        self._subscriber = session.declare_subscriber(topics.key(namespace, topics.TRIAL_EVENT), self._on_event)
+        self._subscribers = (
+            session.declare_subscriber(topics.key(namespace, topics.TRIAL_EVENT), self._on_event),
+            session.declare_subscriber(topics.key(namespace, topics.CONTROL_SESSION), self._on_control))
         self._closed = False
 
     def _on_event(self, sample) -> None:  # Zenoh callback thread
         msg = self.decoder.decode(sample.payload)
         if msg is not None:
+            self._queue.put(msg)
+
+    def _on_control(self, sample) -> None:  # Zenoh callback thread; start/next/abort are not the study's record
+        msg = self.control_decoder.decode(sample.payload)
+        if msg is not None and msg.command == "questionnaire":
             self._queue.put(msg)
 
     def _run(self, db: str) -> None:
@@ -149,20 +182,28 @@ class RecorderNode:
             _log.warning("trials %s were left in flight by a previous recorder: marked incomplete", self.recovered)
         self._opened.set()
         version = software_version()
+        session_id = None  # of the last trial begun: where questionnaire answers go
         try:
-            while (event := self._queue.get()) is not _STOP:
-                self._record(store, event, version)
+            while (msg := self._queue.get()) is not _STOP:
+                done = self._record(store, msg, version, session_id)
+                if done is not None and done.action == "began":
+                    session_id = done.session_id
         finally:
             store.close()
 
-    def _record(self, store: StudyStore, event: TrialEvent, version: str) -> None:
+    def _record(self, store: StudyStore, msg: TrialEvent | SessionControl, version: str,
+                session_id: int | None) -> Recorded | None:
+        what = msg.kind if isinstance(msg, TrialEvent) else msg.command
         try:
-            done = recorder_step(store, event, version=version)
-        except Exception:  # a store failure must not kill the recorder; the event is lost
+            if isinstance(msg, TrialEvent):
+                done = recorder_step(store, msg, version=version)
+            else:
+                done = questionnaire_step(store, msg, session_id=session_id)
+        except Exception:  # a store failure must not kill the recorder; the message is lost
             with self._lock:
                 self.errors += 1
-            _log.exception("recording %s event failed", event.kind)
-            return
+            _log.exception("recording %s failed", what)
+            return None
         with self._lock:
             self.actions[done.action] += 1
             if done.action == "dropped":
@@ -173,21 +214,23 @@ class RecorderNode:
             now = time.monotonic()
             if now - self._last_log.get(done.reason, -float("inf")) >= self._log_interval_s:
                 self._last_log[done.reason] = now
-                _log.warning("dropped trial event (%s): %s; %d so far", done.reason, done.message,
+                _log.warning("dropped %s (%s): %s; %d so far", what, done.reason, done.message,
                              self.dropped[done.reason])
+        return done
 
     def stats(self) -> dict:
         """Counters so far (plain types, picklable)."""
         with self._lock:
             return {"recorded": dict(self.actions), "dropped": dict(self.dropped),
-                    "decoder": dict(self.decoder.counters), "errors": self.errors, "recovered": list(self.recovered)}
+                    "decoder": dict(self.decoder.counters), "control_decoder": dict(self.control_decoder.counters),
+                    "errors": self.errors, "recovered": list(self.recovered)}
 
     def close(self) -> None:
         """Stop listening, write what is queued, close the store."""
         if self._closed:
             return
         self._closed = True
-        undeclare_all(self._subscriber)
+        undeclare_all(*self._subscribers)
         self._queue.put(_STOP)
         self._worker.join()
 

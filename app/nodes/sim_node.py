@@ -11,7 +11,13 @@ here through the same :class:`app.nodes.policy_node.PolicyStage`, and its action
 on ``policy/action`` like any policy node's, through the safety node to the robot.
 
 Every message arriving at the robot is timed against the capture time it carries, per
-stage (``latency_s``), for ``handover bench pipeline``.
+stage (``latency_s``, keep-alives left out), for ``handover bench pipeline``.
+
+The robot's own command watchdog: once a trial has had a command, no command for
+``command_timeout_s`` (100 ms; the safety node sends at 50 Hz) halts the arm smoothly,
+within the last command's acceleration and jerk fractions, as a real arm's controller
+stops when its command stream breaks off (the safety node died, the session to it was
+lost); the next command that arrives moves it again.
 """
 
 from __future__ import annotations
@@ -49,6 +55,7 @@ from app.messages import (
 from app.nodes.policy_node import PolicyStage, action_message
 from app.nodes.shell import Inbox, run_node, undeclare_all
 from app.policies import PRIVILEGED_POLICIES
+from app.robot_model import PANDA_JOINT_LIMITS
 from app.transport import TransportConfig
 from sim_handover.camera import frame_to_points
 from sim_handover.interface import JointCommand, Policy
@@ -65,6 +72,7 @@ _OWN_KINDS = ("trial_start", "trial_end")
 class SimNodeConfig:
     speed: float = 1.0  # simulated seconds per wall-clock second
     max_lag_s: float = 0.25  # behind wall-clock by more than this: counted as an overrun
+    command_timeout_s: float = 0.10  # the robot's command watchdog (wall clock)
 
 
 class SimNode:
@@ -82,6 +90,7 @@ class SimNode:
         self.trials_run = 0
         self.overruns = 0
         self.stale_commands = 0  # for another trial: dropped
+        self.watchdog_halts = 0  # the command stream broke off mid-trial: halted at the robot
         self.latency_s = {name: collections.deque(maxlen=100_000) for name in ("track", "action", "command")}
         self._track_decoder, self._action_decoder = Decoder(PerceptionTrack), Decoder(PolicyAction)
         key = lambda name: topics.key(namespace, name)  # noqa: E731
@@ -101,7 +110,8 @@ class SimNode:
     def _on_command(self, sample) -> None:
         msg = self.commands.decoder.decode(sample.payload)
         if msg is not None:
-            self.latency_s["command"].append(time.time() - msg.header.capture_time_s)
+            if not msg.keepalive:
+                self.latency_s["command"].append(time.time() - msg.header.capture_time_s)
             self.commands.put(msg)
 
     def _on_track(self, sample) -> None:
@@ -149,13 +159,20 @@ class SimNode:
 
     # --- one trial ---------------------------------------------------------------------------
 
-    def _apply_commands(self, runner: TrialRunner, uid: str) -> None:
+    def _apply_commands(self, runner: TrialRunner, uid: str, watch: "CommandWatch") -> None:
         while (cmd := self.commands.get_nowait()) is not None:
             if cmd.trial_uid != uid:
                 self.stale_commands += 1
                 continue
+            watch.arrived(time.monotonic(), cmd)
             runner.apply(JointCommand(np.array(cmd.joint_targets_rad) if cmd.move else None, cmd.duration_s,
-                                      cmd.gripper_closed, cmd.protective_stop))
+                                      cmd.gripper_closed, cmd.protective_stop, halt=cmd.halt,
+                                      limits=PANDA_JOINT_LIMITS, speed_scale=cmd.speed_scale,
+                                      acceleration_scale=cmd.acceleration_scale, jerk_scale=cmd.jerk_scale))
+        halt = watch.expired(time.monotonic(), runner.gripper_closed)
+        if halt is not None:
+            self.watchdog_halts += 1
+            runner.apply(halt)
 
     def _privileged_step(self, runner: TrialRunner, state: RobotState, uid: str) -> None:
         robot = runner.robot_snapshot()
@@ -182,6 +199,7 @@ class SimNode:
             while self.commands.get_nowait() is not None:  # leftovers of the previous trial
                 self.stale_commands += 1
             published = 1  # trial_start went out above, with the trial's key
+            watch = CommandWatch(self.config.command_timeout_s)
             wall0 = time.perf_counter()
             physics_steps, aborted = 0, False
             while True:
@@ -191,7 +209,7 @@ class SimNode:
                 elif -ahead > self.config.max_lag_s:
                     self.overruns += 1
                     wall0 = time.perf_counter() - runner.world.time / self.config.speed  # catch up, don't burst
-                self._apply_commands(runner, uid)
+                self._apply_commands(runner, uid, watch)
                 if physics_steps % runner.substeps == 0:
                     state = self._publish_state(runner, uid)
                     if self.stage is not None:
@@ -237,11 +255,36 @@ class SimNode:
 
     def stats(self) -> dict:
         return {"trials": self.trials_run, "published": dict(self.seq), "overruns": self.overruns,
-                "stale_commands": self.stale_commands, "commands": self.commands.counters(),
+                "stale_commands": self.stale_commands, "watchdog_halts": self.watchdog_halts,
+                "commands": self.commands.counters(),
                 "latency_s": {k: list(v) for k, v in self.latency_s.items()}}
 
     def close(self) -> None:
         undeclare_all(*self._subscribers, *self._pub.values())
+
+
+class CommandWatch:
+    """The robot's command watchdog for one trial (times: ``time.monotonic()``): armed by the
+    first command; :meth:`expired` gives the halt once per break in the stream (a stop stays
+    flagged as one: the break does not end it)."""
+
+    def __init__(self, timeout_s: float):
+        self.timeout_s = timeout_s
+        self.last_s: float | None = None
+        self.last: SafetyCommand | None = None
+        self.halted = False
+
+    def arrived(self, now_s: float, command: SafetyCommand) -> None:
+        self.last_s, self.last, self.halted = now_s, command, False
+
+    def expired(self, now_s: float, gripper_closed: bool) -> JointCommand | None:
+        if self.last_s is None or self.halted or now_s - self.last_s <= self.timeout_s:
+            return None
+        self.halted = True
+        return JointCommand(None, self.last.duration_s, gripper_closed, self.last.protective_stop, halt=True,
+                            limits=PANDA_JOINT_LIMITS,
+                            speed_scale=0.0, acceleration_scale=self.last.acceleration_scale,
+                            jerk_scale=self.last.jerk_scale)
 
 
 def endless_keys(objects: list[str], settings: list[str], seed: int) -> Iterator[TrialKey]:

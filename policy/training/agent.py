@@ -50,16 +50,15 @@ class Agent:
             return contextlib.nullcontext()
         return torch.autocast(self.device.type, dtype=torch.bfloat16)
 
-    def tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    def tensors(self, batch: dict[str, np.ndarray], with_next: bool) -> dict[str, torch.Tensor]:
         f = self.policy.features
         out = {}
-        out["points"], out["channels"], out["remaining"] = network_inputs(
-            batch["points"], batch["labels"], batch["remaining"], f, self.device)
-        out["next_points"], out["next_channels"], out["next_remaining"] = network_inputs(
-            batch["next_points"], batch["next_labels"], batch["next_remaining"], f, self.device)
-        # sampling and grouping depend on the points only: once per batch for every network
-        out["groups"] = sample_groups(out["points"], self.policy.network.trunk)
-        out["next_groups"] = sample_groups(out["next_points"], self.policy.network.trunk)
+        for prefix in ("", "next_") if with_next else ("",):
+            points, channels, remaining = network_inputs(
+                batch[prefix + "points"], batch[prefix + "labels"], batch[prefix + "remaining"], f, self.device)
+            out[prefix + "points"], out[prefix + "channels"], out[prefix + "remaining"] = points, channels, remaining
+            # sampling and grouping depend on the points only: once per batch for every network
+            out[prefix + "groups"] = sample_groups(points, self.policy.network.trunk)
         for k in ("action", "expert_action", "goal", "reward"):
             out[k] = torch.as_tensor(batch[k], dtype=torch.float32, device=self.device)
         for k in ("has_expert", "has_goal", "done"):
@@ -96,7 +95,7 @@ class Agent:
     def bc_update(self, batch: dict[str, np.ndarray]) -> dict[str, float]:
         """Behaviour cloning on expert labels, plus the actor's goal auxiliary loss if enabled."""
         lr = self._set_lr()
-        b = self.tensors(batch)
+        b = self.tensors(batch, with_next=False)
         self.actor.train()
         action, goal = self._act(self.actor, b)
         bc = bc_loss(action, b["expert_action"], b["has_expert"])
@@ -110,7 +109,7 @@ class Agent:
         ``use_q``: while the critic warms up the actor keeps to BC) and the target updates."""
         o = self.optim
         lr = self._set_lr()
-        b = self.tensors(batch)
+        b = self.tensors(batch, with_next=True)
         self.actor.train()
         self.critic.train()
         with torch.no_grad():
@@ -134,7 +133,8 @@ class Agent:
             self._step(self.actor_opt, la)
             self.critic_opt.zero_grad(set_to_none=True)  # -Q reached the critic's weights: drop it
             with torch.no_grad():
-                metrics.update(actor_loss=la.item(), bc_loss=bc_loss(action, b["expert_action"], b["has_expert"]).item(),
+                metrics.update(actor_loss=la.item(),
+                               bc_loss=bc_loss(action, b["expert_action"], b["has_expert"]).item(),
                                goal_loss=goal_aux_loss(goal, b["goal"], b["has_goal"]).item())
             _polyak(self.actor_target, self.actor, o.tau)
             _polyak(self.critic_target.twin1, self.critic.twin1, o.tau)

@@ -123,6 +123,7 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.seed < 0 or self.workers < 1 or self.threads < 0:
-            raise ValueError(f"seed and threads must be >= 0 and workers >= 1, got {self.seed}, {self.threads}, {self.workers}")
+            raise ValueError(f"seed and threads must be >= 0 and workers >= 1, "
+                             f"got {self.seed}, {self.threads}, {self.workers}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")

@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import multiprocessing as mp
 import os
+import signal
+import sys
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -30,7 +33,7 @@ from policy.replay import ReplayBuffer
 from policy.training.agent import Agent
 from policy.training.config import SceneConfig, TrainConfig
 from policy.training.plot import plot_training
-from policy.training.rollout import RolloutJob, RolloutResult, run_rollout, worker_init
+from policy.training.rollout import RolloutJob, RolloutResult, holdable, run_rollout, worker_init
 from sim_handover.objects import HOUSEHOLD_OBJECTS, pool_split
 from sim_handover.trial import TrialKey
 
@@ -62,12 +65,14 @@ def scene_objects(scenes: SceneConfig, seed: int) -> tuple[list[str], list[str]]
     return library, pool
 
 
-def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None) -> list[RolloutJob]:
-    """The rollouts of one iteration (seeded by the config's seed and the iteration)."""
+def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
+                   objects: tuple[list[str], list[str]]) -> list[RolloutJob]:
+    """The rollouts of one iteration (seeded by the config's seed and the iteration) on the
+    (library, pool) training objects."""
     s, e = config.schedule, config.exploration
     phase = s.phase(iteration)
     rng = np.random.default_rng([config.seed, iteration, 0])
-    library, pool = scene_objects(config.scenes, config.seed)
+    library, pool = objects
     count = s.demos_per_iteration if phase == "bc" else s.rollouts_per_iteration
     if count > MAX_ROLLOUTS_PER_ITERATION:
         raise ValueError(f"schedule: at most {MAX_ROLLOUTS_PER_ITERATION} rollouts per iteration, got {count}")
@@ -75,7 +80,8 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None)
     for j in range(count):
         from_library = bool(library) and (not pool or rng.random() < config.scenes.library_fraction)
         names = library if from_library else pool
-        key = TrialKey(str(names[rng.integers(len(names))]), str(config.scenes.settings[rng.integers(len(config.scenes.settings))]),
+        settings = config.scenes.settings
+        key = TrialKey(str(names[rng.integers(len(names))]), str(settings[rng.integers(len(settings))]),
                        iteration * MAX_ROLLOUTS_PER_ITERATION + j, config.seed)
         if phase == "bc":
             jobs.append(RolloutJob(key, "expert", config.policy, config.trial,
@@ -124,17 +130,38 @@ class RolloutPool:
     """Worker processes for the rollouts (forked before any network is built), or this process."""
 
     def __init__(self, workers: int):
-        self.workers = workers
         self.pool = mp.get_context("fork").Pool(workers, initializer=worker_init, maxtasksperchild=100) \
             if workers > 1 else None
 
-    def run(self, jobs: list[RolloutJob]) -> list[RolloutResult]:
-        return list(self.pool.imap(run_rollout, jobs)) if self.pool else [run_rollout(j) for j in jobs]
+    def map(self, fn, items: list) -> list:
+        return list(self.pool.imap(fn, items)) if self.pool else [fn(x) for x in items]
 
-    def close(self) -> None:
-        if self.pool:
+    def __enter__(self) -> "RolloutPool":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self.pool is None:
+            return
+        if exc_type is None:
             self.pool.close()
-            self.pool.join()
+        else:  # interrupted or failed: do not wait for the rollouts in flight
+            self.pool.terminate()
+        self.pool.join()
+
+
+def training_objects(config: TrainConfig, pool: RolloutPool) -> tuple[list[str], list[str]]:
+    """The (library, pool) objects of the scenes that a person can hold out at all."""
+    library, pooled = scene_objects(config.scenes, config.seed)
+    names = library + pooled
+    ok = dict(zip(names, pool.map(functools.partial(holdable, trial=config.trial), names)))
+    library, pooled = [n for n in library if ok[n]], [n for n in pooled if ok[n]]
+    if not library and not pooled:
+        raise ValueError(f"scenes.objects: none of {', '.join(names[:5])}... can be held out with a grasp left free")
+    return library, pooled
+
+
+def _exit_on_sigterm(signum, frame):
+    sys.exit(128 + signum)  # unwinds: the pool is terminated, the last checkpoint stays whole
 
 
 @dataclasses.dataclass
@@ -172,8 +199,9 @@ def _check_resumable(stored: dict, config: TrainConfig, path: Path) -> None:
         old = stored[section] if field is None else stored[section][field]
         new = current[section] if field is None else current[section][field]
         if old != new:
-            raise ValueError(f"{path}: the checkpoint's [{section}]{'.' + field if field else ''} differs from the config's; "
-                             "resume with the config it was trained with (only schedules may change)")
+            name = f"[{section}]{'.' + field if field else ''}"
+            raise ValueError(f"{path}: the checkpoint's {name} differs from the config's; resume with the config "
+                             "it was trained with (only schedules may change)")
 
 
 def _plain(config: TrainConfig) -> dict:
@@ -199,8 +227,11 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
     files.out.mkdir(parents=True, exist_ok=True)
     total = config.schedule.iterations
     with contextlib.ExitStack() as stack:
-        pool = RolloutPool(config.workers)  # forked first, before torch spins up its threads
-        stack.callback(pool.close)
+        previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+        stack.callback(signal.signal, signal.SIGTERM, previous)
+        # forked first, before torch spins up its threads
+        pool = stack.enter_context(RolloutPool(config.workers))
+        objects = training_objects(config, pool)
         if config.threads:
             torch.set_num_threads(config.threads)
         device = _device(config.device)
@@ -216,8 +247,9 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
                 raise ValueError(f"{files.state}: not a {STATE_SCHEMA} checkpoint")
             _check_resumable(state["config"], config, files.state)
             agent.load_state_dict(state["agent"])
-            expert = ReplayBuffer.load(files.out / state["replay"]["expert"], config.optim.expert_capacity, n_points)
-            onpolicy = ReplayBuffer.load(files.out / state["replay"]["onpolicy"], config.optim.onpolicy_capacity, n_points)
+            o = config.optim
+            expert = ReplayBuffer.load(files.out / state["replay"]["expert"], o.expert_capacity, n_points)
+            onpolicy = ReplayBuffer.load(files.out / state["replay"]["onpolicy"], o.onpolicy_capacity, n_points)
             start = int(state["iteration"]) + 1
             # iterations after the checkpoint are run again: drop their metrics
             kept = [line for line in (files.metrics.read_text().splitlines() if files.metrics.exists() else [])
@@ -226,11 +258,12 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         elif files.metrics.exists():
             files.metrics.unlink()  # a fresh run in a directory without a checkpoint
         _atomic_write_text(files.out / "config.json", json.dumps(_plain(config), indent=1))
+        _atomic_write_text(files.out / "objects.json", json.dumps({"library": objects[0], "pool": objects[1]}))
         bar = stack.enter_context(tqdm(total=total, initial=start, desc="train", unit="it", disable=not progress,
                                        dynamic_ncols=True))
         rows = []
         for iteration in range(start, total):
-            row = _iteration(config, iteration, agent, pool, expert, onpolicy, files)
+            row = _iteration(config, iteration, agent, pool, objects, expert, onpolicy, files)
             rows.append(row)
             with files.metrics.open("a") as f:
                 f.write(json.dumps(row) + "\n")
@@ -241,8 +274,9 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
     return rows
 
 
-def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutPool, expert: ReplayBuffer,
-               onpolicy: ReplayBuffer, files: RunFiles) -> dict:
+def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutPool,
+               objects: tuple[list[str], list[str]], expert: ReplayBuffer, onpolicy: ReplayBuffer,
+               files: RunFiles) -> dict:
     s = config.schedule
     phase = s.phase(iteration)
     torch.manual_seed(int(np.random.SeedSequence([config.seed, iteration, 2]).generate_state(1)[0]))
@@ -251,7 +285,7 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
     if phase != "bc":
         agent.actor.eval()
         save_policy(files.rollout_actor, agent.actor, config.policy)
-    results = pool.run(iteration_jobs(config, iteration, files.rollout_actor))
+    results = pool.map(run_rollout, iteration_jobs(config, iteration, files.rollout_actor, objects))
     for r in results:
         if r.outcome == "error" or not len(r.episode.get("reward", ())):
             continue
@@ -260,7 +294,7 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
         else:
             episode = dict(r.episode, has_expert=r.episode["has_expert"] & config.exploration.dagger_labels)
             onpolicy.add_episode(episode)
-    t1 = time.perf_counter()
+    t1, cpu1 = time.perf_counter(), time.process_time()
     sums: dict[str, list[float]] = defaultdict(list)
     if len(expert) or len(onpolicy):
         use_q = phase == "td3" and s.td3_index(iteration) >= s.critic_warmup_iterations
@@ -269,12 +303,13 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
             metrics = agent.td3_update(batch, use_q) if phase == "td3" else agent.bc_update(batch)
             for k, v in metrics.items():
                 sums[k].append(v)
-    t2 = time.perf_counter()
+    t2, cpu2 = time.perf_counter(), time.process_time()
     errors = [r.error for r in results if r.error]
     return {"iteration": iteration, "phase": phase, **_summarise_rollouts(results),
             **{k: float(np.mean(v)) for k, v in sums.items()}, "updates": agent.updates,
             "expert_buffer": len(expert), "onpolicy_buffer": len(onpolicy), "rollout_s": t1 - t0,
-            "update_s": t2 - t1, "errors": errors[:2]}
+            "update_s": t2 - t1, "rollout_cpu_s": float(sum(r.cpu_s for r in results)), "update_cpu_s": cpu2 - cpu1,
+            "errors": errors[:2]}
 
 
 def _checkpoint(config: TrainConfig, iteration: int, agent: Agent, expert: ReplayBuffer, onpolicy: ReplayBuffer,
@@ -288,5 +323,5 @@ def _checkpoint(config: TrainConfig, iteration: int, agent: Agent, expert: Repla
         if old.name not in replay.values():
             old.unlink()
     save_policy(files.policy, agent.actor, config.policy,
-                extra={"iteration": iteration, "seed": config.seed, "updates": agent.updates})
+                meta={"iteration": iteration, "seed": config.seed, "updates": agent.updates})
     plot_training(files.metrics, files.figure)

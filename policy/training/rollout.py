@@ -17,6 +17,7 @@ An episode is one grasp attempt: it ends when the gripper closes or the trial en
 from __future__ import annotations
 
 import dataclasses
+import time
 import traceback
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from sim_handover.expert import ExpertPlanner
 from sim_handover.interface import Action, Observation
 from sim_handover.objects import resolve_object
 from sim_handover.transforms import point_matching_distance, quat_from_rotation
-from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
+from sim_handover.trial import TrialConfig, TrialKey, TrialRunner, build_world
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +59,7 @@ class RolloutResult:
     outcome: str  # the judge's outcome, or "error"
     episode: dict[str, np.ndarray]  # replay fields (policy.replay), one row per recorded step
     goal_error_m: float | None  # learner goal head vs the expert's goal, mean point-matching distance
+    cpu_s: float  # CPU time of the rollout in its worker (load-independent cost)
     error: str | None = None
 
 
@@ -96,11 +98,9 @@ class RecordingPolicy:
         # the expert plans with the same step budget the learner sees
         label = self.expert.act(dataclasses.replace(obs, remaining_steps=seen.remaining))
         if obs.gripper_closed or seen.input is None:
-            # fingers closing, or perception not ready: not a learned step, nobody records it
-            if self.learner is not None and seen.input is not None and self.job.behaviour == "learner":
-                delta, goal = self.learner.predict(seen.input)
-                return self.learner.decide(seen, obs, delta, goal)
-            return label
+            # fingers closing, or perception not ready: not a learned step, not recorded; the
+            # learner does what it would do at inference
+            return label if self.learner is None else self.learner.respond(seen, obs)
         expert_turn = self.job.behaviour == "expert" or self.approach_steps < self.job.expert_steps
         self.approach_steps += 1
         if expert_turn:
@@ -140,13 +140,13 @@ class RecordingPolicy:
         return episode
 
 
-_ACTOR_CACHE: dict[tuple[str, float], GADDPGPolicy] = {}
+_ACTOR_CACHE: dict[tuple[str, int], GADDPGPolicy] = {}
 
 
 def _learner(job: RolloutJob) -> GADDPGPolicy:
     """The learner of this job's weights file, loaded once per worker and file version."""
     path = Path(job.actor_path)
-    key = (str(path), path.stat().st_mtime)
+    key = (str(path), path.stat().st_mtime_ns)
     if key not in _ACTOR_CACHE:
         _ACTOR_CACHE.clear()
         actor, config = load_policy(path, torch.device("cpu"))
@@ -156,15 +156,28 @@ def _learner(job: RolloutJob) -> GADDPGPolicy:
 
 def run_rollout(job: RolloutJob) -> RolloutResult:
     """One recorded trial; an exception becomes an ``error`` result instead of killing the run."""
+    start = time.process_time()
     try:
         learner = _learner(job) if job.behaviour == "learner" else None
         recorder = RecordingPolicy(job, learner)
         result = TrialRunner(job.key, recorder, job.trial, model=resolve_object(job.key.object)).run()
         errors = recorder.goal_errors
         return RolloutResult(job.key, job.behaviour, result.outcome, recorder.episode(result.outcome == "success"),
-                             float(np.mean(errors)) if errors else None)
+                             float(np.mean(errors)) if errors else None, time.process_time() - start)
     except Exception:
-        return RolloutResult(job.key, job.behaviour, "error", {}, None, traceback.format_exc())
+        return RolloutResult(job.key, job.behaviour, "error", {}, None, time.process_time() - start,
+                             traceback.format_exc())
+
+
+def holdable(name: str, trial: TrialConfig) -> bool:
+    """Whether a person can offer the object at all (some grip leaves the robot a grasp);
+    some pool objects are covered by the hand whichever way it holds them."""
+    try:
+        world, _ = build_world(TrialKey(name, "middle", 0, 0), trial, model=resolve_object(name))
+    except ValueError:
+        return False
+    world.close()
+    return True
 
 
 def worker_init() -> None:

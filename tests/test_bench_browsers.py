@@ -1,0 +1,39 @@
+"""The browser bench's plumbing (the bench itself is `handover bench pipeline --browsers 2`)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from app.bench_browsers import bench_pipeline_browsers, listening_endpoint
+from app.bench_pipeline import free_loopback_port
+from app.transport import TransportConfig, open_session
+
+
+def test_listening_endpoint_is_where_the_peers_joined():
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    hub = open_session(TransportConfig(listen=(endpoint,)))
+    peers = [open_session(TransportConfig(listen=(), connect=(endpoint,))) for _ in range(2)]
+    try:
+        deadline = time.monotonic() + 10
+        while len(list(hub.info.links())) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert listening_endpoint(hub) == endpoint
+    finally:
+        for s in (*peers, hub):
+            s.close()
+
+
+def test_no_links_is_a_clear_error():
+    session = open_session(TransportConfig())
+    try:
+        with pytest.raises(RuntimeError, match="one local endpoint, got \\[\\]"):
+            listening_endpoint(session)
+    finally:
+        session.close()
+
+
+def test_bad_counts_are_refused():
+    with pytest.raises(ValueError, match="browsers and rounds must be >= 1"):
+        bench_pipeline_browsers(browsers=0)

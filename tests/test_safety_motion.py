@@ -1,0 +1,114 @@
+"""The safety stage's motion layer: jerk-limited following within the rated limits in a trial,
+separation scaling and protective stops in a constructed scene, watchdog halt and resume."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from app.lockstep import CameraOrTrueHand, LockstepSafety
+from app.policies import make_policy
+from app.robot_model import PANDA_JOINT_LIMITS, PandaRobotModel
+from safety.stage import PersonView, SafetyStage
+from sim_handover.follower import JointFollower
+from sim_handover.kinematics import PandaKinematics
+from sim_handover.trial import TrialKey, TrialRunner
+from sim_handover.world import WorldConfig
+
+HOME = np.array(WorldConfig().home_joints)
+DT = 1.0 / 240
+
+
+@pytest.fixture(scope="module")
+def kinematics():
+    k = PandaKinematics(HOME)
+    yield k
+    k.close()
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(-0.4, 0.4), min_size=7, max_size=7), st.floats(0.05, 1.0), st.integers(1, 60))
+def test_follower_reference_stays_within_the_scaled_limits(offset, scale, switch_after):
+    f = JointFollower(HOME, DT)
+    f.move_to(HOME + np.array(offset), 0.15, PANDA_JOINT_LIMITS, scale * 0.5, 0.3, 0.05)
+    q = [f.step()[0].copy() for _ in range(switch_after)]
+    f.move_to(HOME - np.array(offset), 0.15, PANDA_JOINT_LIMITS, scale * 0.5, 0.3, 0.05)  # a new target mid-way
+    q += [f.step()[0].copy() for _ in range(240)]
+    v = np.diff(np.array(q), axis=0) / DT
+    a = np.diff(v, axis=0) / DT
+    j = np.diff(a, axis=0) / DT
+    tol = 1.02  # finite differences of the sampled reference
+    assert np.all(np.abs(v) <= PANDA_JOINT_LIMITS.velocity * scale * 0.5 * tol + 1e-9)
+    assert np.all(np.abs(a) <= PANDA_JOINT_LIMITS.acceleration * 0.3 * tol + 1e-6)
+    assert np.all(np.abs(j) <= PANDA_JOINT_LIMITS.jerk * 0.05 * tol + 1e-3)
+
+
+def test_joint_motion_measured_in_a_trial_stays_within_the_rated_limits():
+    safety = LockstepSafety()
+    result = TrialRunner(TrialKey("remote", "left_to_right", 0, 0), make_policy("expert"), to_joints=safety).run()
+    assert result.outcome == "success"
+    for ratio in (result.max_joint_velocity_ratio, result.max_joint_acceleration_ratio, result.max_joint_jerk_ratio):
+        assert 0.0 < ratio < 1.0
+    assert result.max_ee_speed_mps < 0.5 * 1.1  # the Cartesian cap (sampled at 30 Hz)
+    assert any(d.speed_scale < 0.5 for _, d in safety.decisions)  # slowed near the hand
+
+
+def _toward(kinematics, distance_m):
+    """A stage, the TCP now, and hand points ``distance_m`` ahead of the TCP along the approach."""
+    model = PandaRobotModel(kinematics)
+    T = kinematics.forward(HOME)
+    tcp = model.surface_points(HOME)[0]
+    hand = tcp + T[:3, 2] * distance_m + np.random.default_rng(0).uniform(-0.01, 0.01, (50, 3))
+    return SafetyStage(kinematics.solve_ik, robot=model), T, PersonView(hand, np.zeros(3))
+
+
+def move(phase, goal=None):
+    return {"delta_pose": [0.0, 0.0, 0.02, 0.0, 0.0, 0.0], "close": False, "duration_s": 0.15, "phase": phase,
+            **({"T_ee_goal": goal} if goal is not None else {})}
+
+
+def test_separation_slows_then_stops_when_the_robot_closes_in(kinematics):
+    scales = []
+    for d in np.arange(1.0, 0.10, -0.02):  # closing in, until the first stop
+        stage, T, person = _toward(kinematics, float(d))
+        decision = stage.step(move("retreat"), T, HOME, person)
+        if decision.protective_stop:
+            break
+        assert decision.q_target is not None
+        scales.append(decision.separation_scale)
+    assert scales[0] == 1.0 and all(a >= b for a, b in zip(scales, scales[1:]))  # never faster nearer
+    assert 0 < scales[-1] < 1.0  # slowed before the stop
+    stage, T, person = _toward(kinematics, 0.10)
+    stop = stage.step(move("retreat"), T, HOME, person)
+    assert stop.protective_stop and stop.halt and stop.reason == "protective_stop"
+    assert stop.hand_distance_m < 0.1
+
+
+def test_the_final_approach_goes_on_slowed_until_contact_is_predicted(kinematics):
+    goal = np.eye(4)
+    goal[2, 3] = 0.1
+    stage, T, person = _toward(kinematics, 0.10)
+    slowed = stage.step(move("approach", goal), T, HOME, person)
+    assert not slowed.protective_stop and slowed.reason is None and "final_approach" in slowed.reasons
+    assert slowed.separation_scale == stage.config.separation.final_approach_scale
+    stage, T, person = _toward(kinematics, 0.025)  # the target (2 cm on) touches the hand
+    contact = stage.step(move("approach", goal), T, HOME, person)
+    assert contact.protective_stop and contact.reason == "contact"
+
+
+class GapInPerception(CameraOrTrueHand):
+    def __call__(self, runner):
+        sighting = super().__call__(runner)
+        return None if 1.0 <= runner.world.time < 1.6 else sighting
+
+
+def test_stale_perception_stops_and_fresh_perception_resumes():
+    safety = LockstepSafety(hand_source=GapInPerception())
+    result = TrialRunner(TrialKey("mug", "middle", 0, 0), make_policy("expert"), to_joints=safety).run()
+    during = [d for t, d in safety.decisions if 1.2 <= t < 1.6]
+    after = [d for t, d in safety.decisions if 1.6 <= t < 2.2]
+    assert during and all(d.protective_stop and d.reason == "perception_stale" for d in during)
+    assert any(d.q_target is not None and not d.halt for d in after)  # moving again
+    assert result.protective_stops >= 1 and result.outcome == "success"

@@ -10,7 +10,8 @@ carries its frame's capture time, so each arrival here is timed against it on on
 Figures: ``stage_perception_ms`` (capture -> track here), ``stage_policy_ms`` (track here ->
 action here: robot-state transport, policy step, action transport), ``stage_safety_ms``
 (action -> command here: validation, IK, transport), ``pipeline_capture_to_command_ms`` (end
-to end) and ``pipeline_frames_lost`` (frames with no command within ``lost_after_s``).
+to end) and ``pipeline_frames_lost`` (frames with no command within ``lost_after_s``, by
+where the chain broke).
 
 ``watchers``, if given, is entered once the nodes are alive and left after the last frame:
 whatever it starts watches the same namespace while every frame is timed (app/bench_browsers.py:
@@ -29,10 +30,18 @@ import numpy as np
 from app.bench_pipeline import _stats, synthetic_cloud
 from app.messages import Array, Codec, Decoder, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand, topics
 from app.realtime import live_pipeline
+from sim_handover.kinematics import PandaKinematics
 from sim_handover.world import WorldConfig
 
-# a hand pose behind the synthetic object, as the robot has it while approaching
-T_WORLD_EE = np.array([[0.0, 0.0, 1.0, 0.35], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.35], [0.0, 0.0, 0.0, 1.0]])
+
+def home_pose() -> np.ndarray:
+    """The hand pose of the home posture: a robot state must agree with its own joints."""
+    kinematics = PandaKinematics(WorldConfig().home_joints)
+    try:
+        return kinematics.forward(np.array(WorldConfig().home_joints))
+    finally:
+        kinematics.close()
+
 TRIAL_UID = "bench-0"
 
 
@@ -42,6 +51,7 @@ def bench_pipeline_stages(frames: int = 1000, fps: float = 30.0, points: int = 1
     if frames < 1 or fps <= 0:
         raise ValueError("frames must be >= 1 and fps > 0")
     period = 1.0 / fps
+    T_world_ee = home_pose()
     arrivals: dict[str, dict[float, float]] = {"track": {}, "action": {}, "command": {}}
     lock = threading.Lock()
     with contextlib.ExitStack() as stack:
@@ -66,7 +76,7 @@ def bench_pipeline_stages(frames: int = 1000, fps: float = 30.0, points: int = 1
                 if stage == "track":  # the robot's tick for this frame
                     state = RobotState(header=Header(source="bench", seq=state_seq[0], capture_time_s=time.time()),
                                        joint_positions_rad=tuple(WorldConfig().home_joints), finger_width_m=0.08,
-                                       T_world_ee=Array.from_numpy(T_WORLD_EE), trial_uid=TRIAL_UID,
+                                       T_world_ee=Array.from_numpy(T_world_ee), trial_uid=TRIAL_UID,
                                        trial_time_s=msg.header.capture_time_s - t0)
                     state_seq[0] += 1
                     state_pub.put(codec_state.encode(state))
@@ -103,13 +113,21 @@ def bench_pipeline_stages(frames: int = 1000, fps: float = 30.0, points: int = 1
     common = {"frames": frames, "fps": fps, "object_points": points, "policy": policy,
               "nodes": "perception, policy, safety: supervised processes, Zenoh peers on 127.0.0.1"}
     lost = frames - len(done)
+    missing = [c for c in captures if c not in done]
+    # where each lost frame's chain broke: no track, or no action answered that track, or no command
+    broke = {"no_track": sum(c not in track for c in missing),
+             "no_action": sum(c in track and c not in action for c in missing),
+             "no_command": sum(c in action for c in missing)}
     return {
         "stage_perception_ms": _stats([(track[c] - c) * 1e3 for c in chained], "ms", **common),
         "stage_policy_ms": _stats(ms(track, action), "ms", **common),
         "stage_safety_ms": _stats(ms(action, command), "ms", **common),
         "pipeline_capture_to_command_ms": _stats([(command[c] - c) * 1e3 for c in done], "ms", **common),
         "pipeline_frames_lost": {"median": lost, "p95": lost, "p99": lost, "unit": "frames", "n": frames,
-                                 "lost_after_s": lost_after_s},
+                                 "lost_after_s": lost_after_s, **broke,
+                                 "note": "no_action: the robot-state tick sent on a track's arrival here reached "
+                                         "the policy node before that track did, so it acted on the previous "
+                                         "frame (live, ticks are independent of frames)"},
     }
 
 

@@ -10,13 +10,18 @@ from __future__ import annotations
 
 import logging
 import sys
+import threading
+import time
 import uuid
 from pathlib import Path
+
+import zenoh
 
 from app.bench_pipeline import free_loopback_port
 from app.policies import PRIVILEGED_POLICIES
 from app.supervisor import NodeSpec, SupervisorConfig, run_supervised
-from app.transport import TransportConfig
+from app.messages import Codec, EStop, Header, topics
+from app.transport import TransportConfig, open_session
 
 
 def node_argv(name: str, connect: str, namespace: str, *extra: str) -> tuple[str, ...]:
@@ -61,4 +66,40 @@ def run_live_session(*, host: str, port: int, policy: str, seed: int, db: Path |
                           config_file=config_file, gui=gui, mcap=mcap)
     print(f"live session: policy {policy}, nodes {', '.join(s.name for s in specs)}; "
           f"dashboard on http://{host}:{port} (Ctrl-C to stop)", flush=True)
+    if sys.stdin is not None and sys.stdin.isatty():
+        start_keyboard_estop(TransportConfig(listen=(), connect=(connect,), namespace=namespace))
     return run_supervised(specs, supervisor, TransportConfig(listen=(connect,), namespace=namespace))
+
+
+def keyboard_command(line: str) -> bool | None:
+    """A typed line as an e-stop command: True engages (``e``, ``s``, ``stop``, or just Enter),
+    False releases (``reset``: an explicit word, never a stray key), None ignores it."""
+    word = line.strip().lower()
+    if word in ("", "e", "s", "stop", "estop"):
+        return True
+    if word == "reset":
+        return False
+    return None
+
+
+def start_keyboard_estop(transport: TransportConfig) -> None:
+    """The terminal's e-stop: Enter (or ``e``) latches a stop through ``control/estop``, as the
+    dashboard's button does; ``reset`` releases it. A daemon thread with a session of its own."""
+    session = open_session(transport)
+    publisher = session.declare_publisher(topics.key(transport.namespace, topics.CONTROL_ESTOP),
+                                          congestion_control=zenoh.CongestionControl.BLOCK)
+    codec = Codec()
+    print("keyboard e-stop: press Enter to stop the robot, type 'reset' and Enter to release", flush=True)
+
+    def read() -> None:
+        seq = 0
+        for line in sys.stdin:
+            engaged = keyboard_command(line)
+            if engaged is None:
+                continue
+            publisher.put(codec.encode(EStop(header=Header(source="keyboard", seq=seq, capture_time_s=time.time()),
+                                             engaged=engaged, reason="keyboard" if engaged else "")))
+            seq += 1
+            print("E-STOP ENGAGED (type 'reset' to release)" if engaged else "e-stop reset", flush=True)
+
+    threading.Thread(target=read, name="keyboard-estop", daemon=True).start()

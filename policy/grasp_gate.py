@@ -86,14 +86,9 @@ class ScoreGate:
         self.scorer.reset(seed)
         self.gate.reset()
 
-    def decide(self, track, T_world_ee: np.ndarray, cage: bool, remaining_steps: int | None,
-               gripper_closed: bool = False) -> GateDecision:
+    def decide(self, track, T_world_ee: np.ndarray, cage: bool, remaining_steps: int | None) -> GateDecision:
         """Close now? ``track``: the policy's perception track (world-frame object and hand
-        points); ``cage``: the policy's own cage test. While the fingers are closing there
-        is nothing to decide (and the next attempt starts its count afresh)."""
-        if gripper_closed:
-            self.gate.reset()
-            return GateDecision(False, "", 0)
+        points); ``cage``: the policy's own cage test. Ask only while the gripper is open."""
         score = None
         if track is not None and len(track.object_points):
             score = self.scorer.score(track.object_points, T_world_ee, track.hand_points)

@@ -113,7 +113,9 @@ class ServoPolicy:
             return Action(np.zeros(6))
         T_ee = obs.T_world_ee
         caged = cage_count(track.object_points, T_ee)
-        if caged >= c.cage_points and self.close_gate is None:
+        # while the fingers close the cage test steers as without a gate (nothing to decide)
+        gated = self.close_gate is not None and not obs.gripper_closed
+        if caged >= c.cage_points and not gated:
             return Action(np.zeros(6), close=True)
         aim = track.predicted_position(obs.time_s + c.latency_s)
         grasp = grasp_pose(track, T_ee, c, aim)
@@ -121,9 +123,8 @@ class ServoPolicy:
         # at the grasp: a large object spreads its 1024 points thin, so fewer suffice
         at_grasp = e is not None and np.linalg.norm(e[:3, 3]) < c.at_grasp_m and caged >= c.cage_points_at_grasp
         score = None
-        if self.close_gate is not None:
-            decision = self.close_gate.decide(track, T_ee, caged >= c.cage_points or at_grasp, obs.remaining_steps,
-                                              obs.gripper_closed)
+        if gated:
+            decision = self.close_gate.decide(track, T_ee, caged >= c.cage_points or at_grasp, obs.remaining_steps)
             score = decision.score
             if decision.close:
                 return Action(np.zeros(6), close=True, grasp_score=score)

@@ -132,6 +132,10 @@ class SafetyStage:
         self.ik_rejected = 0
         self.plan_rejected = 0
 
+    def start_trial(self) -> None:
+        """A new trial: its robot starts with the gripper open (holds and stops keep it so)."""
+        self.gripper_closed = False
+
     def _tcp_speed(self, q: np.ndarray, dq: np.ndarray) -> float:
         return float(np.linalg.norm(self.robot.tcp_velocity(q, dq)))
 

@@ -54,6 +54,7 @@ class ArmCommand:
     duration_s: float
     gripper_closed: bool
     T_ee_goal: np.ndarray | None = None  # the policy's predicted grasp, for views and logs
+    grasp_score: float | None = None  # the policy's grasp score, if it has one
 
 
 class GraspExecutive:
@@ -102,4 +103,5 @@ class GraspExecutive:
             if self.phase == "closing":  # follow the object gently while the fingers close
                 delta = limit_delta(delta, c.closing_track_m, c.closing_track_rad)
             target = T_ee @ delta
-        return ArmCommand(target, self.dt, gripper_closed=self.gripper_closed, T_ee_goal=action.T_ee_goal)
+        return ArmCommand(target, self.dt, gripper_closed=self.gripper_closed, T_ee_goal=action.T_ee_goal,
+                          grasp_score=action.grasp_score)

@@ -24,6 +24,7 @@ import pytest
 from app.dashboard_bench import SyntheticSession
 from app.dashboard_draw import POINT_COLORS
 from app.messages import Codec, Decoder, EStop, Header, SafetyStatus, SessionControl, topics
+from app.bench_browsers import headless_chromium
 from app.nodes.dashboard_node import DashboardNode, DashboardNodeConfig
 from app.transport import TransportConfig, open_session
 from sim_handover.camera import Label
@@ -127,20 +128,8 @@ def dashboard():
 
 @pytest.fixture
 def browser():
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1400,900",
-                "--use-angle=swiftshader", "--enable-unsafe-swiftshader"):  # WebGL without a GPU
-        options.add_argument(arg)
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
-    driver.set_page_load_timeout(TIMEOUT_S)
-    try:
+    with headless_chromium(page_timeout_s=TIMEOUT_S) as driver:
         yield driver
-    finally:
-        driver.quit()
 
 
 def wait_until(condition, what: str):

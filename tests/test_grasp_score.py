@@ -24,7 +24,6 @@ from policy.grasp_score import (
 from policy.grasp_score_train import arrival_to_close_s
 from policy.features import FeatureConfig
 from sim_handover.expert import ExpertPlanner
-from sim_handover.interface import Action
 from sim_handover.transforms import invert, make_pose
 from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
 
@@ -179,17 +178,15 @@ class _Track:
     hand_points: np.ndarray
 
 
-def test_score_gate_scores_tracks_and_waits_while_the_fingers_close():
-    gate = ScoreGate(_FakeScorer([0.7, 0.8, 0.9]), GateConfig(consecutive_steps=2))
+def test_score_gate_scores_the_track_and_closes_on_a_streak():
+    gate = ScoreGate(_FakeScorer([0.7, 0.8]), GateConfig(consecutive_steps=2))
     track = _Track(np.zeros((4, 3)), np.zeros((0, 3)))
     empty = gate.decide(_Track(np.zeros((0, 3)), np.zeros((0, 3))), np.eye(4), cage=False, remaining_steps=50)
-    assert not empty.close and empty.score is None
+    assert not empty.close and empty.score is None  # nothing seen: nothing scored
     first = gate.decide(track, np.eye(4), cage=False, remaining_steps=50)
     assert not first.close and first.score == 0.7
-    closing = gate.decide(track, np.eye(4), cage=False, remaining_steps=50, gripper_closed=True)
-    assert not closing.close and closing.score is None  # no score spent while closing, and the count restarts
-    assert not gate.decide(track, np.eye(4), cage=False, remaining_steps=50).close
-    assert gate.decide(track, np.eye(4), cage=False, remaining_steps=50).close
+    second = gate.decide(track, np.eye(4), cage=False, remaining_steps=50)
+    assert second.close and second.score == 0.8 and second.reason == "score"
 
 
 def test_gate_score_can_veto_a_cage_close():
@@ -206,7 +203,7 @@ class _ScriptedGate:
     def reset(self, seed):
         pass
 
-    def decide(self, track, T_world_ee, cage, remaining_steps, gripper_closed=False):
+    def decide(self, track, T_world_ee, cage, remaining_steps):
         self.calls.append(cage)
         return self.decisions.pop(0)
 
@@ -227,6 +224,8 @@ def test_servo_with_a_gate_keeps_approaching_until_the_gate_closes(monkeypatch):
     assert closing.close and closing.grasp_score == 0.9
     assert gate.calls == [False, False]  # the hand is far: the cage test does not hold
     assert servo.name == "servo+gate" and ServoPolicy().name == "servo"
+    closing = servo.act(dataclasses.replace(obs, gripper_closed=True))
+    assert not closing.close and len(gate.calls) == 2  # the fingers are closing: the gate is not asked
 
 
 @dataclasses.dataclass

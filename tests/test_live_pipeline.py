@@ -41,6 +41,7 @@ def test_policy_step_answers_a_state_with_an_action_of_its_trial():
     action = policy_step(stage, robot_state(7, "a-0", 0.3), box_track("a-0", 0.28), seq=0)
     assert action.trial_uid == "a-0" and action.state_seq == 7 and action.phase == "approach"
     assert action.move and np.any(action.delta_pose)  # the servo heads for the box
+    assert action.grasp_score is None  # the plain servo has no grasp score
     assert action.header.capture_time_s == pytest.approx(1000.28)  # the camera frame behind the decision
     # a track of another trial is not used: nothing to act on yet
     idle = policy_step(stage, robot_state(8, "a-1", 0.0), box_track("a-0", 0.3), seq=1)
@@ -54,6 +55,8 @@ def test_realtime_trials_agree_with_lockstep_in_outcome_on_static_settings():
     lockstep = [TrialRunner(k, make_policy("expert")).run() for k in STATIC]
     realtime, stats = run_realtime_trials(STATIC, "expert", functools.partial(make_policy, "expert"))
     assert [r.outcome for r in realtime] == [r.outcome for r in lockstep]
+    # one grasp each: the second trial starts with the gripper open, whatever the first ended with
+    assert [r.grasp_attempts for r in realtime] == [r.grasp_attempts for r in lockstep] == [1, 1]
     # everything the robot did came through the safety node
     assert len(stats["latency_s"]["command"]) >= sum(r.sim_time_s for r in realtime) / 0.15 * 0.8
     for r in realtime:
@@ -97,3 +100,9 @@ def test_estop_mid_approach_stops_the_robot_until_the_trial_ends():
     after = [p for t, p in positions if t > t_press + 0.5]
     assert moving > 0.05
     assert max(np.linalg.norm(p - after[0]) for p in after) < 0.005
+
+
+def test_a_gated_policy_publishes_its_grasp_score():
+    stage = PolicyStage(functools.partial(make_policy, "servo+gate"))
+    action = policy_step(stage, robot_state(3, "g-0", 0.3), box_track("g-0", 0.28), seq=0)
+    assert action.grasp_score is not None and 0.0 <= action.grasp_score <= 1.0

@@ -44,3 +44,11 @@ def test_live_session_runs_records_serves_and_stops_cleanly(tmp_path):
     assert proc.returncode == 0, out
     time.sleep(0.5)
     assert not [c for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE], out
+
+
+def test_keyboard_estop_words():
+    from app.live_session import keyboard_command
+
+    assert keyboard_command("\n") is True and keyboard_command(" E \n") is True and keyboard_command("stop") is True
+    assert keyboard_command("reset\n") is False
+    assert keyboard_command("r") is None and keyboard_command("hello") is None  # only the explicit word releases

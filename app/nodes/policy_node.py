@@ -84,7 +84,8 @@ def action_message(command: ArmCommand, robot: RobotSnapshot, *, source: str, se
         header=Header(source=source, seq=seq, capture_time_s=capture_time_s),
         delta_pose=tuple(float(v) for v in delta), close=command.gripper_closed,
         T_ee_goal=None if command.T_ee_goal is None else Array.from_numpy(np.asarray(command.T_ee_goal, dtype=np.float64)),
-        duration_s=command.duration_s, move=move, phase=phase, state_seq=state_seq, trial_uid=trial_uid)
+        duration_s=command.duration_s, move=move, phase=phase, state_seq=state_seq, trial_uid=trial_uid,
+        grasp_score=command.grasp_score)
 
 
 def policy_step(stage: PolicyStage, state: RobotState, track: PerceptionTrack | None, seq: int) -> PolicyAction:

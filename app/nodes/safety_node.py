@@ -221,6 +221,7 @@ class SafetyNode:
         if trial_uid != self.trial_uid:
             self.trial_uid, self.watchdog = trial_uid, node_watchdog()
             self.last_command, self.last_decision, self.action_source = None, None, None
+            self.stage.start_trial()
 
     def _watch(self, now_s: float) -> WatchdogStatus:
         source = self.action_source

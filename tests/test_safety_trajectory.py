@@ -16,6 +16,12 @@ def unit7():
     return st.lists(st.floats(0, 1), min_size=7, max_size=7).map(np.array)
 
 
+def inside(u):
+    """Joints at fractions ``u`` of the range inside the margins, also after rounding at the
+    bounds (u = 1 lands a hair past HI)."""
+    return np.clip(LO + u * (HI - LO), LO, HI)
+
+
 def check_dense(traj, n=400, tol=1e-6):
     ts = np.linspace(0, traj.duration, n)
     q, dq, ddq = traj.sample_many(ts)
@@ -32,7 +38,7 @@ def check_dense(traj, n=400, tol=1e-6):
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(unit7(), unit7(), st.floats(0.05, 1.0))
 def test_rest_to_rest_within_scaled_limits(a, b, scale):
-    q0, qt = LO + a * (HI - LO), LO + b * (HI - LO)
+    q0, qt = inside(a), inside(b)
     traj = plan_joint_trajectory(q0, REST, REST, qt, L, P, scale)
     np.testing.assert_allclose(traj.max_velocity, L.velocity * P.velocity_fraction * scale)
     q, dq, ddq = check_dense(traj)
@@ -105,7 +111,7 @@ def test_cartesian_cap():
 @given(unit7(), unit7(), st.lists(st.floats(-1, 1), min_size=7, max_size=7).map(np.array))
 def test_exact_position_extrema_bound_dense_samples(a, b, v):
     # ruckig 0.19.4's own position_extrema misses interior extrema; ours must not
-    q0, qt = LO + a * (HI - LO), LO + b * (HI - LO)
+    q0, qt = inside(a), inside(b)
     dq0 = v * L.velocity * P.velocity_fraction * 0.9
     try:
         traj = plan_joint_trajectory(q0, dq0, REST, qt)

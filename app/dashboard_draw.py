@@ -54,19 +54,6 @@ def pose_to_viser(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return quat_from_rotation(T[:3, :3]), np.asarray(T[:3, 3], dtype=float)
 
 
-def sphere_mesh(radius: float, n: int = 12) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices float32, faces uint32) of a UV sphere around the origin."""
-    theta, phi = np.meshgrid(np.linspace(0, np.pi, n + 1), np.linspace(0, 2 * np.pi, 2 * n, endpoint=False), indexing="ij")
-    v = radius * np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1).reshape(-1, 3)
-    m = 2 * n
-    faces = []
-    for i in range(n):
-        for j in range(m):
-            a, b, c, d = i * m + j, i * m + (j + 1) % m, (i + 1) * m + j, (i + 1) * m + (j + 1) % m
-            faces += [[a, c, b], [b, c, d]]
-    return v.astype(np.float32), np.array(faces, np.uint32)
-
-
 def gripper_outline_segments(keypoints: np.ndarray = GRIPPER_KEYPOINTS) -> np.ndarray:
     """(4, 2, 3) line segments of the gripper outline in the hand frame, from the six
     keypoints of REFERENCE.md: the stem from the palm to the finger base, the finger base

@@ -14,7 +14,7 @@ import dataclasses
 import numpy as np
 
 from perception.pipeline import PerceptionConfig, Track
-from policy.cage import CAGE_MAX, CAGE_MIN, cage_count  # noqa: F401  (CAGE_*: part of this module's API)
+from policy.cage import cage_count
 from policy.perceive import PerceptionFeed
 from sim_handover.expert import limit_delta
 from sim_handover.interface import Action, Observation

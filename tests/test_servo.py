@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from perception.pipeline import Track
-from policy.servo import CAGE_MAX, CAGE_MIN, PALM_FRONT_M, ServoConfig, ServoPolicy, cage_count, grasp_pose
+from policy.cage import CAGE_MAX, CAGE_MIN, cage_count
+from policy.servo import PALM_FRONT_M, ServoConfig, ServoPolicy, grasp_pose
 from sim_handover.trial import TrialKey, TrialRunner
 from sim_handover.transforms import invert, make_pose, transform_points
 

@@ -79,11 +79,12 @@ def test_estop_mid_approach_stops_the_robot_until_the_trial_ends():
         sim = SimNode(session, namespace, TrialConfig(judge=short), policy_name="expert", session_uid=uuid.uuid4().hex[:8],
                       privileged_policy=functools.partial(make_policy, "expert"))
         estop = session.declare_publisher(topics.key(namespace, topics.CONTROL_ESTOP))
-        positions = []
+        positions, pressed = [], []
 
         def press_at_step_5(runner):
             positions.append((runner.world.time, runner.world.T_world_ee()[:3, 3].copy()))
             if runner.step_index == 5:
+                pressed.append(runner.world.time)
                 estop.put(Codec().encode(EStop(header=Header(source="test", seq=0, capture_time_s=0.0),
                                                engaged=True, reason="test")))
 
@@ -92,10 +93,14 @@ def test_estop_mid_approach_stops_the_robot_until_the_trial_ends():
         finally:
             estop.undeclare()
             sim.close()
-    assert result.protective_stops == 1
     assert result.outcome == "timeout" and result.grasp_attempts == 0
     # moving before the press; still from 0.5 s after it (the hold settles within that)
-    t_press = positions[5][0]
+    t_press = pressed[0]
+    # the press starts a protective stop that is never lifted (a loaded machine may add an
+    # earlier, lifted stop for stale perception: counted, and not the one tested here)
+    stops = [e["t_s"] for e in result.events if e["kind"] == "protective_stop"]
+    assert len(stops) == result.protective_stops >= 1
+    assert t_press <= stops[-1] <= t_press + 0.3
     moving = np.linalg.norm(positions[5][1] - positions[1][1])
     after = [p for t, p in positions if t > t_press + 0.5]
     assert moving > 0.05

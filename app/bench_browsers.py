@@ -31,6 +31,11 @@ from app.supervisor import SupervisorConfig
 
 #: The issue's bound on p99(with browsers) / p99(without).
 P99_RATIO_LIMIT = 1.10
+#: The browsers stand for researchers' screens, which in a study run on their own machines:
+#: on this one they get the lowest CPU priority, so the bench measures what the dashboard
+#: node (itself at nice 10, app/nodes/dashboard_node.py) costs the loop, not what two
+#: software-WebGL renderers cost two shared cores. ``--browser-nice 0`` measures that too.
+BROWSER_NICE = 19
 PAGE_TIMEOUT_S = 90.0  # software WebGL on a loaded 2-core machine takes a while to show a page
 LATENCY = "pipeline_capture_to_command_ms"
 
@@ -92,10 +97,12 @@ def _cpu_s(processes: list[psutil.Process]) -> float:
 
 
 @contextlib.contextmanager
-def watched_by_browsers(session, namespace: str, browsers: int, record: dict) -> Iterator[None]:
+def watched_by_browsers(session, namespace: str, browsers: int, record: dict,
+                        browser_nice: int = BROWSER_NICE) -> Iterator[None]:
     """A dashboard node process on the pipeline's namespace and ``browsers`` Chromium pages on
     it, live before this yields; ``record["watch_cpu_cores"]``: the CPU the dashboard and the
-    browsers took while it was held, in cores."""
+    browsers took while it was held, in cores. The browsers' processes run at CPU priority
+    ``browser_nice`` (0: as started)."""
     port = free_loopback_port()
     argv = node_argv("dashboard", listening_endpoint(session), namespace, "--host", "127.0.0.1", "--port", str(port))
     dashboard = subprocess.Popen(argv, stdout=subprocess.DEVNULL)
@@ -107,8 +114,10 @@ def watched_by_browsers(session, namespace: str, browsers: int, record: dict) ->
             for driver in drivers:
                 open_dashboard(driver, f"http://127.0.0.1:{port}")
             time.sleep(2.0)  # the scene's first full push reaches every page before timing
-            watchers = [psutil.Process(dashboard.pid)] + [
-                p for d in drivers for p in psutil.Process(d.service.process.pid).children(recursive=True)]
+            pages = [p for d in drivers for p in psutil.Process(d.service.process.pid).children(recursive=True)]
+            for page in pages:
+                page.nice(browser_nice)
+            watchers = [psutil.Process(dashboard.pid)] + pages
             cpu0, wall0 = _cpu_s(watchers), time.perf_counter()
             yield
             record["watch_cpu_cores"] = (_cpu_s(watchers) - cpu0) / (time.perf_counter() - wall0)
@@ -137,7 +146,8 @@ def _condition(runs: list[dict], label: str, **extra) -> dict:
                     "medians over rounds", **extra}
 
 
-def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int = 2, rounds: int = 2) -> dict:
+def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int = 2, rounds: int = 2,
+                            browser_nice: int = BROWSER_NICE) -> dict:
     """Bench JSON entries: ``pipeline_no_dashboard_ms`` and ``pipeline_<N>_browsers_ms`` (capture to
     command, medians over ``rounds`` alternated rounds of ``frames`` frames each) and
     ``pipeline_browsers_p99_ratio`` (with / without, against :data:`P99_RATIO_LIMIT`)."""
@@ -150,11 +160,11 @@ def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int
         without.append(bench_pipeline_stages(frames=frames, fps=fps))
         record: dict = {}
         with_browsers.append(bench_pipeline_stages(
-            frames=frames, fps=fps, watchers=lambda s, ns: watched_by_browsers(s, ns, browsers, record)))
+            frames=frames, fps=fps, watchers=lambda s, ns: watched_by_browsers(s, ns, browsers, record, browser_nice)))
         cpu.append(record["watch_cpu_cores"])
     base, watched = _condition(without, "no dashboard"), _condition(
-        with_browsers, f"dashboard node + {browsers} headless Chromium (software WebGL)",
-        watch_cpu_cores=float(np.median(cpu)))
+        with_browsers, f"dashboard node (nice 10) + {browsers} headless Chromium (software WebGL, nice {browser_nice})",
+        watch_cpu_cores=float(np.median(cpu)), browser_nice=browser_nice)
     ratio = watched["p99"] / base["p99"]
     pair_ratios = [w[LATENCY]["p99"] / b[LATENCY]["p99"] for b, w in zip(without, with_browsers)]
     return {

@@ -36,7 +36,8 @@ LIVE_FAULT_STEP = 6  # policy steps into a live trial (0.9 s): mid-approach
 AT_REST_RADPS = 0.01
 SHORT = TrialConfig(judge=dataclasses.replace(TrialConfig().judge, timeout_s=4.0))
 LOCKSTEP_CASES = ("dropped_frames", "delayed_frames", "nan_points", "nan_action")
-LIVE_CASES = ("policy_killed", "safety_killed", "estop")
+LIVE_CASES = ("policy_killed", "safety_killed", "estop", "estop_safety_killed")
+KILL_AFTER_ESTOP_STEPS = 3  # estop_safety_killed: the safety node dies this many steps after the press
 
 
 class FaultyHand:
@@ -168,6 +169,7 @@ def live_case(case: str, session, namespace: str, monitor: HeartbeatMonitor) -> 
     """One live fault case, on a pipeline from :func:`live_servo_pipeline`."""
     from app.nodes.sim_node import SimNode
 
+    pressed = case in ("estop", "estop_safety_killed")
     config = SHORT if case == "estop" else TrialConfig(judge=dataclasses.replace(TrialConfig().judge, timeout_s=10.0))
     sim = SimNode(session, namespace, config, policy_name="servo", session_uid=uuid.uuid4().hex[:8])
     codec, probe, fault = Codec(), MotionProbe(), {}
@@ -176,13 +178,13 @@ def live_case(case: str, session, namespace: str, monitor: HeartbeatMonitor) -> 
     def inject(runner: TrialRunner) -> None:
         if runner.step_index == 1:
             probe.attach(runner)
-        if runner.step_index != LIVE_FAULT_STEP:
-            return
-        fault["t"], fault["wall"] = runner.world.time, time.monotonic()
-        if case == "estop":
-            estop.put(codec.encode(EStop(header=Header(source="bench", seq=0, capture_time_s=time.time()),
-                                         engaged=True, reason="bench")))
-        else:
+        if runner.step_index == LIVE_FAULT_STEP:
+            fault["t"], fault["wall"] = runner.world.time, time.monotonic()
+            if pressed:
+                estop.put(codec.encode(EStop(header=Header(source="bench", seq=0, capture_time_s=time.time()),
+                                             engaged=True, reason="bench")))
+        kill_at = LIVE_FAULT_STEP + (KILL_AFTER_ESTOP_STEPS if case == "estop_safety_killed" else 0)
+        if case != "estop" and runner.step_index == kill_at:
             node = "policy" if case == "policy_killed" else "safety"
             pid = monitor.seen(node).beat.pid
             os.kill(pid, signal.SIGKILL)
@@ -196,7 +198,9 @@ def live_case(case: str, session, namespace: str, monitor: HeartbeatMonitor) -> 
         result = sim.run_trial(KEY, on_step=inject)
         stats = sim.stats()
     finally:
-        if case == "estop":  # the dashboard's Reset: the latch is released only explicitly
+        if "waiter" in fault:  # a restarted safety node must be up to hear the reset below
+            fault["waiter"].join(timeout=30.0)
+        if pressed:  # the dashboard's Reset: the latch is released only explicitly
             estop.put(codec.encode(EStop(header=Header(source="bench", seq=1, capture_time_s=time.time()), engaged=False)))
         estop.undeclare()
         sim.close()
@@ -208,6 +212,12 @@ def live_case(case: str, session, namespace: str, monitor: HeartbeatMonitor) -> 
     fault["waiter"].join(timeout=30.0)
     back_s = fault.get("back_s")
     _, resumed = probe.rest_and_resume(t_fault)
+    if case == "estop_safety_killed":
+        what = (f"e-stop pressed, then the safety node SIGKILLed {KILL_AFTER_ESTOP_STEPS} steps later; restarted "
+                f"{'%.1f s after the kill' % back_s if back_s is not None else 'not within 30 s'} with the latch "
+                f"from its file; motion {'resumed at t=%.2f s: the latch was lost' % resumed if resumed else 'never resumed'}")
+        return _report(case, what, result, probe, t_fault, "protective_stop", node_back_after_s=back_s,
+                       resumed_at_s=resumed)
     halt_by = "the safety node's policy watchdog (liveliness lost)" if node == "policy" else \
         "the robot's command watchdog (no command for 100 ms)"
     what = (f"{node} node SIGKILLed; halted by {halt_by}; supervisor restarted it "

@@ -133,7 +133,9 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
                  batch: int = TRAIN_BATCH, threads: int = 2, seed: int = 0) -> dict:
     from app.bench import stats
 
-    trunk = TrunkConfig() if trunk is None else trunk
+    from policy.gaddpg import NetworkConfig
+
+    trunk = NetworkConfig().trunk if trunk is None else trunk  # the shipped policy's trunk
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -143,7 +145,8 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
         train = time_updates(step, batch, updates)
     finally:
         torch.set_num_threads(previous_threads)
-    sizes = {"trunk": f"sa1 nsample {trunk.sa1.nsample}, sa2 nsample {trunk.sa2.nsample}, norm {trunk.norm}",
+    sizes = {"trunk": f"sa1 nsample {trunk.sa1.nsample} mlp {trunk.sa1.mlp}, sa2 nsample {trunk.sa2.nsample} "
+                      f"mlp {trunk.sa2.mlp}, sa3 mlp {trunk.sa3.mlp}, fc {trunk.fc}, norm {trunk.norm}",
              "threads": threads}
     return {
         "policy_actor_inference_ms": stats(inference, "ms", batch=1, points=POINTS, **sizes,

@@ -80,7 +80,7 @@ def trials(
         config: TOML overriding the trial configuration ([world], [camera], [judge], ...).
         progress: show the progress bar.
     """
-    from sim_handover.batch import BatchJob, expand_trials, format_table, run_batch, trials_document
+    from sim_handover.batch import expand_trials, format_table, trials_document
 
     if seed < 0 or repeats < 1 or workers < 1:
         raise SystemExit(f"--seed must be >= 0, --repeats and --workers >= 1 (got {seed}, {repeats}, {workers})")
@@ -101,9 +101,6 @@ def trials(
     object_names = [str(object_spec)] if object_spec else _choose(objects, HOUSEHOLD_OBJECTS, "object")
     setting_names = [spec.name] if spec else _choose(settings, SETTINGS, "setting")
     keys = expand_trials(object_names, setting_names, repeats, seed)
-    from app.lockstep import LockstepSafety
-
-    jobs = [BatchJob(k, functools.partial(make_policy, policy), trial_config, spec, video, LockstepSafety) for k in keys]
     with contextlib.ExitStack() as stack:
         record = None
         if db is not None:
@@ -118,7 +115,7 @@ def trials(
         if mode == "realtime":
             results = _realtime_trials(keys, policy, trial_config, config, progress, record)
         else:
-            results = run_batch(jobs, workers=workers, progress=progress, on_result=record)
+            results = _lockstep_trials(keys, policy, trial_config, spec, video, workers, progress, record)
     doc = trials_document(results, policy=policy, checkpoint=checkpoint_of(policy), version=software_version(), seed=seed,
                           mode=mode, config=as_dict(trial_config))
     print(format_table(doc))
@@ -129,6 +126,68 @@ def trials(
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(doc, indent=1))
         print(f"wrote {out}")
+
+
+def _lockstep_trials(keys, policy: str, trial_config: TrialConfig, spec=None, video: Path | None = None,
+                     workers: int = 1, progress: bool = True, record=None) -> list:
+    """The trials in lock-step, through the same safety stage as the live safety node."""
+    from app.lockstep import LockstepSafety
+    from sim_handover.batch import BatchJob, run_batch
+
+    jobs = [BatchJob(k, functools.partial(make_policy, policy), trial_config, spec, video, LockstepSafety) for k in keys]
+    return run_batch(jobs, workers=workers, progress=progress, on_result=record)
+
+
+def ablation(rows: tuple[str, ...] = (), objects: str = "all", settings: str = "all", repeats: int = 3,
+             seed: int = 0, workers: int = 2, out: Path = Path("docs/ablation.md"), json_dir: Path | None = None,
+             config: Path | None = None, progress: bool = True) -> None:
+    """Several policies on the very same trials (lock-step, safety layer on); one Markdown table.
+
+    Args:
+        rows: label=policy pairs (policy as for `handover trials`); default: servo, expert and
+            the BC, BC + DAgger and final snapshots of checkpoints/gaddpg.
+        objects: 'all', or comma-separated library names / pool_NNN.
+        settings: 'all', or comma-separated settings.
+        repeats: trials per object and setting.
+        seed: batch seed (the same trials for every row).
+        workers: parallel trial processes.
+        out: the Markdown table.
+        json_dir: also write each row's Trials JSON here.
+        config: TOML overriding the trial configuration.
+        progress: show the progress bars.
+    """
+    import shlex
+
+    from app.ablation import DEFAULT_ROWS, ablation_markdown, parse_rows, row_summary
+    from sim_handover.batch import expand_trials, trials_document
+
+    try:
+        parsed = parse_rows(rows or DEFAULT_ROWS)
+        trial_config = load_config(TrialConfig, config)
+    except (ValueError, SpecError) as e:
+        raise SystemExit(f"error: {e}") from None
+    for _, policy in parsed:
+        _check_policy(policy)
+        make_policy(policy)  # fail before any trial on a missing checkpoint
+    keys = expand_trials(_choose(objects, HOUSEHOLD_OBJECTS, "object"), _choose(settings, SETTINGS, "setting"),
+                         repeats, seed)
+    table = []
+    for label, policy in parsed:
+        print(f"{label} ({policy}): {len(keys)} trials", flush=True)
+        results = _lockstep_trials(keys, policy, trial_config, workers=workers, progress=progress)
+        doc = trials_document(results, policy=policy, checkpoint=checkpoint_of(policy), version=software_version(),
+                              seed=seed, mode="lockstep", config=as_dict(trial_config))
+        if json_dir is not None:
+            json_dir.mkdir(parents=True, exist_ok=True)
+            (json_dir / f"{len(table):02d}_{Path(policy).stem}.json").write_text(json.dumps(doc, indent=1))
+        table.append((label, policy, row_summary(doc)))
+    command = "handover ablation " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    note = (f"{len(keys)} trials per row: objects {objects}, settings {settings}, {repeats} repeats, seed {seed}, "
+            f"lock-step with the safety layer; software {software_version()}.")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(ablation_markdown(table, command, note))
+    print(out.read_text())
+    print(f"wrote {out}")
 
 
 def _realtime_trials(keys, policy: str, trial_config: TrialConfig, config: Path | None, progress: bool, record):
@@ -169,7 +228,8 @@ def compare(a: tyro.conf.Positional[Path], b: tyro.conf.Positional[Path]) -> Non
 
 def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "policy", "faults", "all"]] = "all",
           out: Path | None = None, trials: int = 6, frames: int = 200, objects: int = 10,
-          pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0, seed: int = 0) -> None:
+          pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0, browser_nice: int = 19,
+          seed: int = 0) -> None:
     """Benchmarks; prints a table and writes the Bench JSON.
 
     Args:
@@ -188,19 +248,21 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
         soak_s: stretch the pipeline bench to at least this long (300 for the 5-minute soak).
         browsers: with pipeline, time the stages alone and with a dashboard node and this many
             headless Chromium pages on it, in alternating rounds, and report the p99 ratio.
+        browser_nice: CPU priority of those browsers (19: lowest, as viewers on other machines
+            would cost this one nothing; 0: as started).
         seed: seed of the benchmark trials.
     """
     from app.bench import run_benchmarks
 
     doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed, objects=objects,
-                         pipeline_frames=pipeline_frames, soak_s=soak_s, browsers=browsers)
+                         pipeline_frames=pipeline_frames, soak_s=soak_s, browsers=browsers, browser_nice=browser_nice)
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(doc, indent=1))
         print(f"wrote {out}")
 
 
-def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed: int = 0,
+def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "gaddpg", seed: int = 0,
         headless: bool = True, config: Path | None = None, db: Path | None = Path("runs/study.db"),
         mcap: Path | None = None) -> None:
     """Live session: every node a supervised process over Zenoh on loopback; trials run
@@ -209,7 +271,7 @@ def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "expert", seed:
     Args:
         host: address the dashboard binds (loopback by default: its buttons can stop the robot).
         port: dashboard port.
-        policy: policy controlling the robot.
+        policy: policy controlling the robot (default: the shipped GA-DDPG checkpoint).
         seed: seed of the first trial; each next trial takes the next repeat.
         headless: no PyBullet window (pass --no-headless for the PyBullet GUI as well).
         config: TOML overriding the trial configuration.
@@ -235,7 +297,8 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
          namespace: str = "default", duration_s: float | None = None, db: Path | None = None,
          policy: str = "servo", config: Path | None = None, seed: int = 0, objects: str = "all",
          settings: str = "all", host: str = "127.0.0.1", port: int = 8080, gui: bool = False,
-         wait_for: tuple[str, ...] = (), out: Path | None = None, viewer_channels: bool = True) -> None:
+         wait_for: tuple[str, ...] = (), out: Path | None = None, viewer_channels: bool = True,
+         latch_file: Path | None = None) -> None:
     """Run one node alone (e.g. on another machine), until Ctrl-C.
 
     Args:
@@ -261,6 +324,8 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
         out: MCAP file the mcap node writes (if it exists: the next free FILE.N.mcap beside it).
         viewer_channels: the mcap node also writes Foxglove channels (clouds, track, frames as
             JSON; --no-viewer-channels: the raw streams only, less than half the file).
+        latch_file: the safety node keeps its e-stop latch in this file, so that a restarted
+            node comes back engaged if the e-stop was engaged.
     """
     import dataclasses
 
@@ -300,7 +365,7 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
     elif name == "safety":
         from app.nodes.safety_node import run_safety_node
 
-        stats = run_safety_node(transport, duration_s=duration_s)
+        stats = run_safety_node(transport, latch_file=latch_file, duration_s=duration_s)
     elif name == "dashboard":
         from app.nodes.dashboard_node import DashboardNodeConfig, run_dashboard_node
 
@@ -525,7 +590,7 @@ def main() -> None:
     tyro.extras.subcommand_cli_from_dict(
         {"trials": trials, "compare": compare, "bench": bench, "run": run, "node": node, "replay": replay,
          "export": export, "train": train, "train-plot": train_plot,
-         "train-grasp-score": train_grasp_score, "gate-trials": gate_trials},
+         "train-grasp-score": train_grasp_score, "gate-trials": gate_trials, "ablation": ablation},
         description="Human-to-robot handover: simulation, evaluation and live sessions.",
     )
 

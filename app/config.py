@@ -69,11 +69,35 @@ def override(base, table: dict, path: Path, prefix: str = ""):
 
 
 def load_config(cls, path: Path | str | None):
-    """Defaults of ``cls``, overridden by the TOML file if one is given."""
+    """Defaults of ``cls``, overridden by the TOML file if one is given. A file may start from
+    another: ``extends = "base.toml"`` (relative to the file) applies that one first."""
     if path is None:
         return cls()
     path = Path(path)
-    return override(cls(), load_toml(path), path)
+    return override(cls(), _table(path), path)
+
+
+def _table(path: Path, chain: tuple[Path, ...] = ()) -> dict:
+    table = load_toml(path)
+    base = table.pop("extends", None)
+    if base is None:
+        return table
+    if not isinstance(base, str):
+        raise SpecError(path, "extends", "the path of a TOML file (relative to this one)", base)
+    parent = (path.parent / base).resolve()
+    if parent in chain or parent == path.resolve():
+        raise SpecError(path, "extends", "a file that does not extend this one again", base)
+    if not parent.is_file():
+        raise SpecError(path, "extends", f"an existing file ({parent} is not)", base)
+    return _merged(_table(parent, chain + (path.resolve(),)), table)
+
+
+def _merged(base: dict, top: dict) -> dict:
+    """``top`` over ``base``; tables merge key by key, anything else is replaced."""
+    out = dict(base)
+    for key, value in top.items():
+        out[key] = _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
 
 
 def as_dict(config) -> dict:

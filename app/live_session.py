@@ -9,7 +9,9 @@ runs inside the simulator node, so no policy node starts for it.
 from __future__ import annotations
 
 import logging
+import shutil
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -29,20 +31,24 @@ def node_argv(name: str, connect: str, namespace: str, *extra: str) -> tuple[str
     return (sys.executable, "-m", "app.cli", "node", name, "--connect", connect, "--namespace", namespace, *extra)
 
 
-def pipeline_specs(policy: str, connect: str, namespace: str, config_file: Path | None = None) -> list[NodeSpec]:
-    """The nodes between camera and robot; no policy node for a privileged policy."""
+def pipeline_specs(policy: str, connect: str, namespace: str, config_file: Path | None = None,
+                   latch_file: Path | None = None) -> list[NodeSpec]:
+    """The nodes between camera and robot; no policy node for a privileged policy. With a
+    ``latch_file`` the safety node keeps its e-stop latch there (every restart reads it)."""
     config = ("--config", str(config_file)) if config_file else ()
+    latch = ("--latch-file", str(latch_file)) if latch_file else ()
     specs = [NodeSpec("perception", node_argv("perception", connect, namespace)),
-             NodeSpec("safety", node_argv("safety", connect, namespace))]
+             NodeSpec("safety", node_argv("safety", connect, namespace, *latch))]
     if policy not in PRIVILEGED_POLICIES:
         specs.append(NodeSpec("policy", node_argv("policy", connect, namespace, "--policy", policy, *config)))
     return specs
 
 
 def session_specs(policy: str, connect: str, namespace: str, *, host: str, port: int, seed: int,
-                  db: Path | None, config_file: Path | None, gui: bool, mcap: Path | None = None) -> list[NodeSpec]:
+                  db: Path | None, config_file: Path | None, gui: bool, mcap: Path | None = None,
+                  latch_file: Path | None = None) -> list[NodeSpec]:
     config = ("--config", str(config_file)) if config_file else ()
-    others = [*pipeline_specs(policy, connect, namespace, config_file),
+    others = [*pipeline_specs(policy, connect, namespace, config_file, latch_file),
               NodeSpec("dashboard", node_argv("dashboard", connect, namespace, "--host", host, "--port", str(port)))]
     if db is not None:
         others.append(NodeSpec("recorder", node_argv("recorder", connect, namespace, "--db", str(db))))
@@ -62,13 +68,18 @@ def run_live_session(*, host: str, port: int, policy: str, seed: int, db: Path |
     zenoh_port = free_loopback_port()
     namespace = f"live{uuid.uuid4().hex[:6]}"
     connect = f"tcp/127.0.0.1:{zenoh_port}"
+    # the e-stop latch of this session outlives a restarted safety node, not the session
+    session_dir = Path(tempfile.mkdtemp(prefix=f"handover-{namespace}-"))
     specs = session_specs(policy, connect, namespace, host=host, port=port, seed=seed, db=db,
-                          config_file=config_file, gui=gui, mcap=mcap)
+                          config_file=config_file, gui=gui, mcap=mcap, latch_file=session_dir / "estop_latch.json")
     print(f"live session: policy {policy}, nodes {', '.join(s.name for s in specs)}; "
           f"dashboard on http://{host}:{port} (Ctrl-C to stop)", flush=True)
     if sys.stdin is not None and sys.stdin.isatty():
         start_keyboard_estop(TransportConfig(listen=(), connect=(connect,), namespace=namespace))
-    return run_supervised(specs, supervisor, TransportConfig(listen=(connect,), namespace=namespace))
+    try:
+        return run_supervised(specs, supervisor, TransportConfig(listen=(connect,), namespace=namespace))
+    finally:
+        shutil.rmtree(session_dir, ignore_errors=True)
 
 
 def keyboard_command(line: str) -> bool | None:

@@ -1,6 +1,6 @@
 """Policy names usable on the command line (DESIGN.md): ``expert``, ``servo``, ``gaddpg`` (the
 shipped checkpoint), or the path of any gaddpg checkpoint (``*.pt``);
-``servo+gate`` is the servo closing by the shipped grasp-score gate (policy/grasp_gate.py)."""
+``servo+gate`` and ``gaddpg+gate`` close by the shipped grasp-score gate (policy/grasp_gate.py)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from policy.servo import ServoPolicy
 from sim_handover.expert import ExpertPlanner
 from sim_handover.interface import Policy
 
-POLICY_NAMES = ("expert", "servo", "gaddpg", "servo+gate")
+POLICY_NAMES = ("expert", "servo", "gaddpg", "servo+gate", "gaddpg+gate")
 #: Policies that read the simulator's truth, which no wire carries: live, they run inside the simulator node.
 PRIVILEGED_POLICIES = ("expert",)
 # what `handover train --out checkpoints/gaddpg` writes and `--policy gaddpg` loads
@@ -23,7 +23,7 @@ def is_policy(name: str) -> bool:
 
 def checkpoint_of(name: str) -> str | None:
     """The checkpoint file a policy name stands for (None for the non-learned policies)."""
-    if name == "gaddpg":
+    if name in ("gaddpg", "gaddpg+gate"):
         return str(DEFAULT_CHECKPOINT)
     return name if name.endswith(".pt") else None
 
@@ -41,8 +41,9 @@ def make_policy(name: str) -> Policy:
 
         from policy.gaddpg import GADDPGPolicy
 
+        gate = _shipped_gate(name) if name == "gaddpg+gate" else None
         try:  # batch-1 inference: the CPU, also in forked trial workers
-            return GADDPGPolicy.from_checkpoint(checkpoint, device=torch.device("cpu"))
+            return GADDPGPolicy.from_checkpoint(checkpoint, device=torch.device("cpu"), close_gate=gate)
         except (FileNotFoundError, ValueError) as e:
             raise SystemExit(f"policy {name!r}: {e}") from None
     raise SystemExit(f"unknown policy {name!r}; available: {', '.join(POLICY_NAMES)} or a checkpoint path (*.pt)")

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import shutil
+import tempfile
 import threading
 import time
 import uuid
@@ -47,7 +49,8 @@ def live_pipeline(policy: str, *, namespace: str | None = None, config_file: Pat
     namespace = namespace or f"rt{uuid.uuid4().hex[:8]}"
     port = free_loopback_port()
     transport = TransportConfig(listen=(f"tcp/127.0.0.1:{port}",), namespace=namespace)
-    specs = pipeline_specs(policy, f"tcp/127.0.0.1:{port}", namespace, config_file)
+    session_dir = Path(tempfile.mkdtemp(prefix=f"handover-{namespace}-"))  # the safety node's e-stop latch
+    specs = pipeline_specs(policy, f"tcp/127.0.0.1:{port}", namespace, config_file, session_dir / "estop_latch.json")
     session = open_session(transport)
     monitor = HeartbeatMonitor(session, namespace, timeout_s=supervisor.stale_after_s)
     stop = threading.Event()
@@ -63,6 +66,7 @@ def live_pipeline(policy: str, *, namespace: str | None = None, config_file: Pat
         thread.join(timeout=supervisor.stop_timeout_s * 2 + 5)
         monitor.close()
         session.close()
+        shutil.rmtree(session_dir, ignore_errors=True)
     if status and status[0] != 0:
         raise RuntimeError("a pipeline node kept failing; see the log above")
 

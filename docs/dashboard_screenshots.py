@@ -2,7 +2,7 @@
 
     .venv/bin/python docs/dashboard_screenshots.py [--out docs/]
 
-Starts ``handover run`` on a free port (expert policy, its study store in a temporary
+Starts ``handover run`` on a free port (its default policy, its study store in a temporary
 folder), opens the dashboard in Debian's headless Chromium and saves the page the first
 time the handover state reads ``approaching`` (``dashboard_approach.png``) and ``grasping``
 (``dashboard_grasp.png``) just before the shot and still does, or for the grasp has moved on

@@ -2,8 +2,9 @@
 
 Each step: perception on the new frames, the object points in the current hand frame
 (``policy.features``), the actor's delta pose (clipped to the action bounds) and grasp goal.
-Closing is not learned yet: the cage test of the original system, or the goal head saying the
-hand is at the grasp with a few points caged, or the attempt's step budget running out.
+Closing is not learned: the cage test of the original system, or the goal head saying the
+hand is at the grasp with a few points caged, or the attempt's step budget running out; with a
+grasp-score gate (``gaddpg+gate``) the gate decides, those rules its cage fallback.
 While the fingers close it steps toward the predicted grasp (the trial limits that motion).
 
 Inference only: imports no simulator internals beyond the observation types.
@@ -34,7 +35,7 @@ CHECKPOINT_SCHEMA = "handover.gaddpg/1"
 
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
-    trunk: TrunkConfig = TrunkConfig.cpu_small()
+    trunk: TrunkConfig = TrunkConfig()
     hidden: tuple[int, ...] = (256, 256)
     bounds: ActionBounds = ActionBounds()
 
@@ -139,20 +140,31 @@ class GADDPGPolicy:
     needs_camera = True
 
     def __init__(self, actor: Actor, config: GADDPGConfig = GADDPGConfig(), device: torch.device | None = None,
-                 checkpoint: str | None = None):
+                 checkpoint: str | None = None, close_gate=None):
         self.config = config
         self.device = device or default_device()
         self.actor = actor.to(self.device).eval()
         self.observer = PolicyObserver(config)
         self.checkpoint = checkpoint
+        # optional grasp-score gate (policy/grasp_gate.ScoreGate): it decides when to close, the
+        # close rules below (cage, at the goal) as its cage fallback; without it those rules close
+        self.close_gate = close_gate
+        if close_gate is not None:
+            self.name = "gaddpg+gate"
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: torch.device | None = None) -> "GADDPGPolicy":
+    def from_checkpoint(cls, path: str | Path, device: torch.device | None = None, close_gate=None) -> "GADDPGPolicy":
         actor, config = load_policy(path, device)
-        return cls(actor, config, device, checkpoint=str(path))
+        return cls(actor, config, device, checkpoint=str(path), close_gate=close_gate)
 
     def reset(self, seed: int) -> None:
         self.observer.reset(seed)
+        if self.close_gate is not None:
+            self.close_gate.reset(seed)
+
+    def observe_track(self, track: Track) -> None:
+        """A track from the live perception node in place of the policy's own perception."""
+        self.observer.feed.observe(track)
 
     @torch.no_grad()
     def predict(self, x: PolicyInput) -> tuple[np.ndarray, np.ndarray]:
@@ -169,9 +181,16 @@ class GADDPGPolicy:
             return Action(np.clip(delta_from_pose(T_ee_goal), -bound, bound), T_ee_goal=T_ee_goal)
         caged = cage_count(seen.track.object_points, obs.T_world_ee)
         at_goal = np.linalg.norm(T_ee_goal[:3, 3]) < c.at_goal_m and caged >= c.cage_points_at_goal
-        if seen.remaining == 0 or caged >= c.cage_points or at_goal:
-            return Action(np.zeros(6), close=True, T_ee_goal=T_ee_goal)
-        return Action(np.clip(delta, -bound, bound), close=False, T_ee_goal=T_ee_goal)
+        score = None
+        if self.close_gate is not None:
+            decision = self.close_gate.decide(seen.track, obs.T_world_ee, caged >= c.cage_points or at_goal,
+                                              obs.remaining_steps)
+            close, score = decision.close or seen.remaining == 0, decision.score
+        else:
+            close = seen.remaining == 0 or caged >= c.cage_points or at_goal
+        if close:
+            return Action(np.zeros(6), close=True, T_ee_goal=T_ee_goal, grasp_score=score)
+        return Action(np.clip(delta, -bound, bound), close=False, T_ee_goal=T_ee_goal, grasp_score=score)
 
     def respond(self, seen: Observed, obs: Observation) -> Action:
         """The action for an observed step: hold still until perception has a track."""

@@ -11,8 +11,8 @@ Structure (GA-DDPG, REFERENCE.md section 1; ``TrunkConfig.paper()`` has these si
     SA3  group-all,                           MLP [256+3, 256, 256, 512]
     FC   512 -> 1024 -> 512 (norm, ReLU after each)
 
-``TrunkConfig()`` (the default, "cpu") keeps every layer and width, takes fewer neighbours
-per ball; see its docstring and the README, "Policy network on CPU".
+``TrunkConfig()`` (the default, "cpu") keeps every layer, halves the widths and takes fewer
+neighbours per ball; see its docstring and the README, "Policy network on CPU".
 
 Conventions copied from the reference PointNet++ CUDA ops (``pointnet2_ops``):
 
@@ -54,6 +54,7 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple, Optional, Sequence, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -72,6 +73,8 @@ def farthest_point_sample(xyz: Tensor, npoint: int) -> Tensor:
     B, N, _ = xyz.shape
     if npoint > N:
         raise ValueError(f"npoint {npoint} > number of points {N}")
+    if B == 1 and xyz.device.type == "cpu":
+        return _farthest_point_sample_numpy(xyz, npoint)
     # few, large ops per iteration: the loop is sequential, so per-op overhead sets the
     # batch-1 cost and memory passes the batch-128 cost
     dist = torch.full((B, N), float("inf"), dtype=xyz.dtype, device=xyz.device)
@@ -83,6 +86,21 @@ def farthest_point_sample(xyz: Tensor, npoint: int) -> Tensor:
         torch.minimum(dist, (xyz - centre).square_().sum(-1), out=dist)
         farthest = dist.argmax(-1, keepdim=True)
     return torch.cat(picks, dim=1)
+
+
+def _farthest_point_sample_numpy(xyz: Tensor, npoint: int) -> Tensor:
+    """The same picks for one cloud on the CPU in numpy: a loop of small torch ops costs about
+    twice as much per iteration at batch 1 (the policy's inference), where dispatch dominates."""
+    points = xyz[0].detach().numpy()
+    dist = np.full(len(points), np.inf, dtype=points.dtype)
+    picks = np.zeros(npoint, dtype=np.int64)
+    farthest = 0
+    for i in range(npoint):
+        picks[i] = farthest
+        diff = points - points[farthest]
+        np.minimum(dist, np.einsum("ij,ij->i", diff, diff), out=dist)
+        farthest = int(dist.argmax())
+    return torch.from_numpy(picks).unsqueeze(0)
 
 
 def ball_query(radius: float, nsample: int, xyz: Tensor, new_xyz: Tensor) -> Tensor:
@@ -169,7 +187,7 @@ def shared_mlp(widths: Sequence[int], norm: str) -> nn.Sequential:
     """Linear -> norm -> ReLU for each consecutive pair in ``widths`` (channels-last)."""
     layers = []
     for c_in, c_out in zip(widths[:-1], widths[1:]):
-        layers += [nn.Linear(c_in, c_out, bias=norm == "none"), ChannelNorm(c_out, norm), nn.ReLU(inplace=True)]
+        layers += [nn.Linear(c_in, c_out, bias=norm == "none"), ChannelNorm(c_out, norm), nn.ReLU()]
     return nn.Sequential(*layers)
 
 
@@ -256,15 +274,17 @@ class SetAbstraction(nn.Module):
 class TrunkConfig:
     """Every size of the trunk. The defaults are the "cpu" sizes, ``paper()`` the paper's.
 
-    "cpu" keeps every layer, width, radius, centre count and the normalisation of the paper
-    and takes fewer neighbours per ball, chosen by measurement on 2 CPU cores (README,
-    "Policy network on CPU"):
+    "cpu" keeps every layer, radius, centre count and the normalisation of the paper, halves
+    every width and takes fewer neighbours per ball, chosen by measurement on 2 CPU cores
+    (README, "Policy network on CPU"; `handover bench policy`): at the paper's sizes one
+    batch-128 TD3 update took about 11 s, far too slow for a 2.5-hour training budget.
 
-    * nsample 16 in SA1 (paper 64) and SA2 (paper 128): the MLP rows of the two ball layers
-      are most of the cost. SA1's 2 cm balls hold about 180 of the 1024 object points, so
-      max-pooling sees a random 16 instead of a random 64; SA2's 4 cm balls over the 32 SA1
-      centres hold 12 distinct centres on average (the paper's 128 are mostly repeats) and
-      more than 16 in about a fifth of the balls (small or end-on views), which lose some.
+    * nsample 16 in SA1 (paper 64): SA1's 2 cm balls hold about 180 of the 1024 object
+      points, so max-pooling sees a random 16 instead of a random 64.
+    * nsample 8 in SA2 (paper 128): SA2's 4 cm balls over the 32 SA1 centres hold 12
+      distinct centres on average; the paper's 128 are mostly repeats of the first one.
+    * half widths: SA1 32-32-64, SA2 64-64-128, SA3 128-128-256, FC 512-256; the matmuls of
+      the grouped rows are most of the update's time, and they scale with width squared.
 
     BatchNorm stays (as the paper): without it (or with LayerNorm) the trunk measured a
     little faster but did not fit a fixed batch of 8 clouds in 30 Adam steps (loss 0.34 ->
@@ -273,10 +293,10 @@ class TrunkConfig:
     touch BatchNorm's running statistics: average or copy ``buffers()`` too.
     """
 
-    sa1: SAConfig = SAConfig(32, 0.02, 16, (64, 64, 128))
-    sa2: SAConfig = SAConfig(32, 0.04, 16, (128, 128, 256))
-    sa3: SAConfig = SAConfig(None, 0.0, 0, (256, 256, 512))
-    fc: Tuple[int, ...] = (1024, 512)
+    sa1: SAConfig = SAConfig(32, 0.02, 16, (32, 32, 64))
+    sa2: SAConfig = SAConfig(32, 0.04, 8, (64, 64, 128))
+    sa3: SAConfig = SAConfig(None, 0.0, 0, (128, 128, 256))
+    fc: Tuple[int, ...] = (512, 256)
     norm: str = "batch"
 
     @property
@@ -285,30 +305,14 @@ class TrunkConfig:
 
     @classmethod
     def paper(cls, norm: str = "batch") -> "TrunkConfig":
-        """The paper's / original code's sizes: SA1 nsample 64, SA2 nsample 128."""
-        d = cls()
-        return cls(sa1=dataclasses.replace(d.sa1, nsample=64), sa2=dataclasses.replace(d.sa2, nsample=128),
-                   sa3=d.sa3, fc=d.fc, norm=norm)
-
-    @classmethod
-    def cpu_small(cls, norm: str = "batch") -> "TrunkConfig":
-        """Same widths and radii, fewer neighbours per group: nsample 32 / 32.
-
-        SA2 groups the 32 SA1 centres, so no ball can hold more than 32 distinct points: the
-        paper's nsample 128 there is >= 96 padded repeats of the first neighbour. With
-        nsample 32 the SA2 neighbourhoods are identical and, since max-pooling ignores
-        repeats, the trunk output is identical in ``eval()`` mode (BatchNorm batch statistics
-        in ``train()`` mode weight the repeats differently, so training is not bit-identical).
-        SA1 (1024 points, nsample 64 -> 32) does drop neighbours in dense regions.
-        """
-        d = cls()
-        return cls(sa1=dataclasses.replace(d.sa1, nsample=32), sa2=dataclasses.replace(d.sa2, nsample=32),
-                   sa3=d.sa3, fc=d.fc, norm=norm)
+        """The paper's / original code's sizes: SA1 nsample 64, SA2 nsample 128, full widths."""
+        return cls(sa1=SAConfig(32, 0.02, 64, (64, 64, 128)), sa2=SAConfig(32, 0.04, 128, (128, 128, 256)),
+                   sa3=SAConfig(None, 0.0, 0, (256, 256, 512)), fc=(1024, 512), norm=norm)
 
     @classmethod
     def named(cls, name: str) -> "TrunkConfig":
-        """``"cpu"`` (the default sizes), ``"paper"`` or ``"cpu_small"``."""
-        configs = {"cpu": cls, "paper": cls.paper, "cpu_small": cls.cpu_small}
+        """``"cpu"`` (the default sizes) or ``"paper"``."""
+        configs = {"cpu": cls, "paper": cls.paper}
         if name not in configs:
             raise ValueError(f"trunk config must be one of {sorted(configs)}, got {name!r}")
         return configs[name]()

@@ -66,7 +66,9 @@ def run_batch(jobs: list[BatchJob], workers: int = 1, progress: bool = True,
         if workers <= 1:
             stream = map(run_job, jobs)
         else:
-            pool = stack.enter_context(mp.get_context("fork").Pool(workers, maxtasksperchild=20))
+            # forkserver, not fork: a parent that loaded a torch policy (to check it before the
+            # batch) has thread pools whose locks a forked child inherits held, and hangs on
+            pool = stack.enter_context(mp.get_context("forkserver").Pool(workers, maxtasksperchild=20))
             stream = pool.imap(run_job, jobs)
         for result in stream:
             results.append(result)

@@ -67,6 +67,17 @@ class JointFollower:
         inp.control_interface = ControlInterface.Velocity
         self._input = inp
 
+    def reflex(self, q, dq) -> None:
+        """Collision reflex: something holds the arm back (its tracking error grew too large).
+        Continue from where the arm really is, at its real velocity, and brake to rest within
+        the current limits, so the stored-up error is not released at once when it frees."""
+        if self._input is None:
+            return
+        self.q, self.dq, self.ddq = np.asarray(q, float).copy(), np.asarray(dq, float).copy(), np.zeros(N_JOINTS)
+        inp = self._input
+        inp.current_position, inp.current_velocity, inp.current_acceleration = self.q, self.dq, self.ddq
+        inp.control_interface = ControlInterface.Velocity
+
     def step(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Advance one control cycle; the reference (q, dq, ddq) to track."""
         if self._input is None:

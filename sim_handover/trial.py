@@ -293,7 +293,11 @@ class TrialRunner:
     def physics_step(self) -> bool:
         """One physics step with camera, judge and safety figures; True while the trial goes on."""
         w, c = self.world, self.config
+        reflexes = w.reflexes
         contacts = w.step()
+        if w.reflexes > reflexes:  # the robot's own protective stop (a contact held the arm back)
+            self.protective_stops += 1
+            self._event("protective_stop", reason="collision_reflex")
         self.judge.update(contacts)
         self.joint_meter.update(w.joint_velocities())
         self.command_meter.update(w.follower.dq)

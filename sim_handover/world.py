@@ -50,7 +50,13 @@ class WorldConfig:
     gui: bool = False
     # hand 0.5 m above the table pointing forward-down at the person, fingers opening sideways
     home_joints: tuple[float, ...] = (0.0, -0.4, 0.0, -2.6, 0.0, 3.1, 0.785)
-    arm_position_gain: float = 0.6  # PyBullet's default 0.1 lags a centimetre behind each step
+    # position-error gain of the joint controller, which also gets the reference velocity: at
+    # 0.6 a wrist joint lagging a few mrad was pulled back so hard that its measured
+    # acceleration overshot the Panda's limit for a step (1.2-2.5x; planned 0.45x)
+    arm_position_gain: float = 0.15
+    # collision reflex (as the Panda's): a joint this far behind its reference means a contact
+    # resists the arm; it re-plans from where it is and brakes to rest (0: off)
+    reflex_tracking_error_rad: float = 0.1
     gripper_force_n: float = 60.0  # per finger; the Panda gripper holds 70 N continuously
     finger_friction: float = 1.5
     grip_force_n: float = 40.0  # the person's hold on the object
@@ -147,6 +153,7 @@ class HandoverWorld:
         self._arm_t0, self._arm_t1 = 0.0, 0.0
         self.follower = JointFollower(self._arm_from, self.dt)
         self.reference_q = self._arm_from.copy()  # what the joint controller tracks now
+        self.reflexes = 0  # collision reflexes so far
 
     # --- bodies ---------------------------------------------------------------------------
 
@@ -313,13 +320,22 @@ class HandoverWorld:
                                          targetVelocities=dq.tolist(), forces=ARM_FORCES,
                                          positionGains=self._arm_gains, physicsClientId=cid)
         elif self._arm_t1 > self._arm_t0:
-            s = min(max((t_next - self._arm_t0) / (self._arm_t1 - self._arm_t0), 0.0), 1.0)
+            span = self._arm_t1 - self._arm_t0
+            s = min(max((t_next - self._arm_t0) / span, 0.0), 1.0)
             q = self._arm_from + s * (self._arm_to - self._arm_from)
+            dq = (self._arm_to - self._arm_from) / span if s < 1.0 else np.zeros(len(ARM_JOINTS))
             self.reference_q = q
             pb.setJointMotorControlArray(self.robot, ARM_JOINTS, pb.POSITION_CONTROL, targetPositions=q.tolist(),
-                                         forces=ARM_FORCES, positionGains=self._arm_gains, physicsClientId=cid)
+                                         targetVelocities=dq.tolist(), forces=ARM_FORCES,
+                                         positionGains=self._arm_gains, physicsClientId=cid)
         pb.stepSimulation(physicsClientId=cid)
         self.time = t_next
+        if self.follower.moving and self.config.reflex_tracking_error_rad > 0:
+            q = self.joint_positions()
+            if np.abs(q - self.reference_q).max() > self.config.reflex_tracking_error_rad:
+                self.follower.reflex(q, self.joint_velocities())
+                self.reference_q = q
+                self.reflexes += 1
         contacts = self.contact_state()
         self._apply_release_rule(contacts)
         return contacts

@@ -95,7 +95,7 @@ def servo_pipeline():
         yield pipeline
 
 
-@pytest.mark.parametrize("case", ["estop", "safety_killed", "policy_killed"])
+@pytest.mark.parametrize("case", ["estop", "safety_killed", "policy_killed", "estop_safety_killed"])
 def test_live_fault_reaches_the_safe_state_and_the_record_is_complete(servo_pipeline, case):
     report = live_case(case, *servo_pipeline)
     print(case, report)
@@ -108,3 +108,5 @@ def test_live_fault_reaches_the_safe_state_and_the_record_is_complete(servo_pipe
         assert report["node_back_after_s"] is not None  # the supervisor restarted it
     if case == "safety_killed":
         assert report["robot_watchdog_halts"] >= 1
+    if case == "estop_safety_killed":  # the restarted node kept the latch: the arm never moved again
+        assert report["node_back_after_s"] is not None and report["resumed_at_s"] is None

@@ -64,6 +64,39 @@ def test_close_rules_and_action_bounds(checkpoint):
     assert not closing.close and closing.delta[2] == pytest.approx(bound.translation_m)  # follows the goal
 
 
+class _ScriptedGate:
+    """A grasp-score gate that closes when told to, and records what the policy handed it."""
+
+    def __init__(self, close: bool):
+        self.close, self.calls = close, []
+
+    def reset(self, seed: int) -> None:
+        self.calls.clear()
+
+    def decide(self, track, T_world_ee, cage, remaining_steps):
+        from policy.grasp_gate import GateDecision
+
+        self.calls.append((cage, remaining_steps))
+        return GateDecision(self.close, "score" if self.close else "", 0, 0.9 if self.close else 0.1)
+
+
+def test_with_a_gate_the_gate_decides_and_the_close_rules_are_its_cage_fallback(checkpoint):
+    obs = _observation()
+    rng = np.random.default_rng(0)
+    caged = transform_points(obs.T_world_ee, rng.uniform(CAGE_MIN + 1e-3, CAGE_MAX - 1e-3, (1024, 3)))
+    far = transform_points(obs.T_world_ee, rng.uniform(-0.02, 0.02, (1024, 3)) + [0, 0, 0.3])
+    goal = make_pose((0.0, 0.0, 0.2))
+    holding = GADDPGPolicy.from_checkpoint(checkpoint, torch.device("cpu"), close_gate=_ScriptedGate(False))
+    assert holding.name == "gaddpg+gate"
+    held = holding.decide(_seen(holding, caged, obs, 10), obs, np.zeros(6), goal)
+    assert not held.close and held.grasp_score == pytest.approx(0.1)  # caged, but the gate says no
+    assert holding.close_gate.calls == [(True, obs.remaining_steps)]  # ... and it was told of the cage
+    assert holding.decide(_seen(holding, far, obs, 0), obs, np.zeros(6), goal).close  # the step budget still closes
+    closing = GADDPGPolicy.from_checkpoint(checkpoint, torch.device("cpu"), close_gate=_ScriptedGate(True))
+    shut = closing.decide(_seen(closing, far, obs, 10), obs, np.zeros(6), goal)
+    assert shut.close and shut.grasp_score == pytest.approx(0.9) and closing.close_gate.calls == [(False, 80)]
+
+
 def test_attempt_budget_restarts_when_the_gripper_reopens():
     budget = AttemptBudget(horizon_steps=3)
     remaining = [budget.tick(_observation()) for _ in range(4)]
@@ -112,3 +145,19 @@ def test_gaddpg_runs_a_trial_from_a_checkpoint_on_perception_only(checkpoint):
     bound = policy.config.network.bounds.scale().numpy()
     assert all(np.all(np.abs(a.delta) <= bound + 1e-9) for a in actions)
     assert all(np.allclose(a.T_ee_goal[:3, :3] @ a.T_ee_goal[:3, :3].T, np.eye(3), atol=1e-6) for a in acted)
+
+
+def test_parallel_trials_of_a_learned_policy_finish(checkpoint, tmp_path):
+    """The command loads the policy before the batch (to fail early); its trial workers must
+    not inherit that process's torch thread pools (forked, they hung on their locks)."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "trials.json"
+    done = subprocess.run([sys.executable, "-m", "app.cli", "trials", "--policy", str(checkpoint), "--objects", "mug",
+                           "--settings", "middle,left", "--workers", "2", "--no-progress", "--out", str(out)],
+                          cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    trials = json.loads(out.read_text())["trials"]
+    assert len(trials) == 2 and all(t["outcome"] in OUTCOMES and t["outcome"] != "error" for t in trials)

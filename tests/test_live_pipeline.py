@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import uuid
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -46,6 +47,23 @@ def test_policy_step_answers_a_state_with_an_action_of_its_trial():
     # a track of another trial is not used: nothing to act on yet
     idle = policy_step(stage, robot_state(8, "a-1", 0.0), box_track("a-0", 0.3), seq=1)
     assert stage.trial_uid == "a-1" and not idle.move
+
+
+def test_the_learned_policy_acts_on_the_perception_node_track(tmp_path):
+    import torch
+
+    from app.config import load_config
+    from policy.gaddpg import build_actor, save_policy
+    from policy.training.config import TrainConfig
+
+    config = load_config(TrainConfig, Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.toml").policy
+    torch.manual_seed(0)
+    save_policy(tmp_path / "policy.pt", build_actor(config).eval(), config)
+    stage = PolicyStage(functools.partial(make_policy, str(tmp_path / "policy.pt")))
+    assert not policy_step(stage, robot_state(1, "l-0", 0.0), None, seq=0).move  # no track yet: hold
+    action = policy_step(stage, robot_state(2, "l-0", 0.15), box_track("l-0", 0.12), seq=1)
+    assert action.move and action.T_ee_goal is not None  # the actor's delta and its grasp goal
+    assert action.header.capture_time_s == pytest.approx(1000.12)
 
 
 STATIC = [TrialKey("mug", "left", 0, 0), TrialKey("pen", "right", 0, 0)]

@@ -37,7 +37,8 @@ def test_live_session_runs_records_serves_and_stops_cleanly(tmp_path):
             assert page.status == 200
         children = psutil.Process(proc.pid).children(recursive=True)
         names = {" ".join(c.cmdline()).split(" node ")[-1].split()[0] for c in children if " node " in " ".join(c.cmdline())}
-        assert names == {"sim", "perception", "safety", "recorder", "dashboard"}  # expert: no policy node
+        # the shipped learned policy in a node of its own
+        assert names == {"sim", "perception", "policy", "safety", "recorder", "dashboard"}
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=30)

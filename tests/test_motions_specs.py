@@ -312,3 +312,17 @@ def test_config_consistency_checks_name_the_file(tmp_path):
     with pytest.raises(SpecError) as info:
         load_config(TrialConfig, odd)
     assert "odd.toml" in str(info.value) and "whole number" in str(info.value)
+
+
+def test_a_config_extends_another_table_by_table(tmp_path):
+    (tmp_path / "base").mkdir()
+    write(tmp_path / "base", "base.toml", "camera_on = true\n[judge]\ntimeout_s = 7\nsuccess_hold_s = 0.2\n")
+    top = write(tmp_path, "top.toml", 'extends = "base/base.toml"\n[judge]\ntimeout_s = 9\n')
+    cfg = load_config(TrialConfig, top)
+    assert cfg.camera_on is True and cfg.judge.timeout_s == 9.0 and cfg.judge.success_hold_s == 0.2  # merged, top wins
+    loop = write(tmp_path, "loop.toml", 'extends = "loop2.toml"\n')
+    write(tmp_path, "loop2.toml", 'extends = "loop.toml"\n')
+    with pytest.raises(SpecError, match="extends"):
+        load_config(TrialConfig, loop)
+    with pytest.raises(SpecError, match="existing file"):
+        load_config(TrialConfig, write(tmp_path, "gone.toml", 'extends = "nowhere.toml"\n'))

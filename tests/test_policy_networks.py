@@ -49,6 +49,16 @@ def test_fps_on_a_line_picks_far_apart_points_in_order():
         assert len(set(idx[b].tolist())) == 5
 
 
+def test_fps_of_one_cloud_picks_what_the_batched_loop_picks():
+    # batch 1 on the CPU runs in numpy (inference speed); a batch of two runs the torch loop
+    g = torch.Generator().manual_seed(4)
+    for _ in range(20):
+        cloud = torch.rand(1, 1024, 3, generator=g) * torch.tensor([0.1, 0.06, 0.03])
+        alone = farthest_point_sample(cloud, 32)
+        batched = farthest_point_sample(torch.cat([cloud, cloud.flip(1)]), 32)[:1]
+        assert alone.dtype == batched.dtype and torch.equal(alone, batched)
+
+
 def test_fps_distinct_on_random_cloud():
     pts, _ = _cloud()
     idx = farthest_point_sample(pts, 32)
@@ -85,17 +95,18 @@ def test_ball_query_sparse_pads_by_repeating_first():
 # ----------------------------------------------------------------------------- shapes
 
 
-def test_paper_config_has_the_paper_sizes_and_default_differs_only_in_nsample():
+def test_paper_config_has_the_paper_sizes_and_default_differs_in_widths_and_nsample():
     c = TrunkConfig.paper()
     assert (c.sa1.npoint, c.sa1.radius, c.sa1.nsample, c.sa1.mlp) == (32, 0.02, 64, (64, 64, 128))
     assert (c.sa2.npoint, c.sa2.radius, c.sa2.nsample, c.sa2.mlp) == (32, 0.04, 128, (128, 128, 256))
     assert c.sa3.npoint is None and c.sa3.mlp == (256, 256, 512)
     assert c.fc == (1024, 512) and c.out_dim == 512 and c.norm == "batch"
     d = TrunkConfig()
-    for name in ("sa1", "sa2", "sa3"):
+    for name in ("sa1", "sa2", "sa3"):  # the same layers, radii and centres; half the widths
         paper, default = getattr(c, name), getattr(d, name)
-        assert dataclasses.replace(default, nsample=paper.nsample) == paper
-    assert d.fc == c.fc and d.sa1.nsample <= 64 and d.sa2.nsample <= 32
+        assert (default.npoint, default.radius) == (paper.npoint, paper.radius)
+        assert tuple(2 * w for w in default.mlp) == paper.mlp
+    assert tuple(2 * w for w in d.fc) == c.fc and d.sa1.nsample == 16 and d.sa2.nsample == 8
     assert TrunkConfig.named("cpu") == d and TrunkConfig.named("paper") == c
     with pytest.raises(ValueError, match="paper"):
         TrunkConfig.named("large")
@@ -109,7 +120,7 @@ def test_trunk_output_shape(norm):
     trunk = PointNet2Trunk(1, dataclasses.replace(TrunkConfig(), norm=norm))
     pts, feats = _cloud()
     out = trunk(pts, feats)
-    assert out.shape == (B, 512) and torch.isfinite(out).all()
+    assert out.shape == (B, TrunkConfig().out_dim) and torch.isfinite(out).all()
     with pytest.raises(ValueError):
         trunk(pts, feats[..., :0])
 
@@ -118,7 +129,7 @@ def test_sa2_nsample_beyond_its_32_inputs_is_padding_only():
     # SA2 sees only SA1's 32 centres: nsample 128 (paper) and 32 give the same eval output.
     torch.manual_seed(0)
     paper = PointNet2Trunk(1, TrunkConfig.paper()).eval()
-    capped = PointNet2Trunk(1, dataclasses.replace(TrunkConfig.paper(), sa2=dataclasses.replace(TrunkConfig().sa2, nsample=32)))
+    capped = PointNet2Trunk(1, dataclasses.replace(TrunkConfig.paper(), sa2=dataclasses.replace(TrunkConfig.paper().sa2, nsample=32)))
     capped.load_state_dict(paper.state_dict())
     capped.eval()
     pts, feats = _cloud()
@@ -144,7 +155,7 @@ def test_actor_and_critic_shapes(trunk):
 
 def test_actor_action_within_bounds_and_unit_goal_quaternion():
     torch.manual_seed(0)
-    actor = Actor(trunk=TrunkConfig.cpu_small()).eval()
+    actor = Actor(trunk=TrunkConfig()).eval()
     scale = ActionBounds().scale()
     assert scale.tolist() == pytest.approx([0.06] * 3 + [math.radians(30)] * 3)
     with torch.no_grad():
@@ -159,7 +170,7 @@ def test_actor_action_within_bounds_and_unit_goal_quaternion():
 
 def test_critic_twins_differ_and_have_independent_trunks():
     torch.manual_seed(0)
-    critic = Critic(trunk=TrunkConfig.cpu_small()).eval()
+    critic = Critic(trunk=TrunkConfig()).eval()
     ids1 = {id(p) for p in critic.twin1.parameters()}
     ids2 = {id(p) for p in critic.twin2.parameters()}
     assert not ids1 & ids2
@@ -172,7 +183,7 @@ def test_critic_twins_differ_and_have_independent_trunks():
 
 def test_critic_depends_on_action():
     torch.manual_seed(0)
-    critic = Critic(trunk=TrunkConfig.cpu_small()).eval()
+    critic = Critic(trunk=TrunkConfig()).eval()
     pts, feats = _cloud(batch=2, n=256)
     with torch.no_grad():
         q_a = critic.q1(pts, feats, torch.zeros(2, 6), torch.ones(2))
@@ -185,7 +196,7 @@ def test_same_seed_gives_identical_output():
     outs = []
     for _ in range(2):
         torch.manual_seed(0)
-        actor = Actor(trunk=TrunkConfig.cpu_small()).eval()
+        actor = Actor(trunk=TrunkConfig()).eval()
         with torch.no_grad():
             outs.append(actor(pts, feats, torch.ones(2)))
     torch.testing.assert_close(outs[0][0], outs[1][0], rtol=0, atol=0)
@@ -194,7 +205,7 @@ def test_same_seed_gives_identical_output():
 
 def test_gradients_reach_trunk_through_critic_action():
     torch.manual_seed(0)
-    actor, critic = Actor(trunk=TrunkConfig.cpu_small()), Critic(trunk=TrunkConfig.cpu_small())
+    actor, critic = Actor(trunk=TrunkConfig()), Critic(trunk=TrunkConfig())
     pts, feats = _cloud(batch=4, n=256)
     action, goal = actor(pts, feats, torch.ones(4))
     q = critic.q1(pts, feats, action, torch.ones(4))
@@ -222,7 +233,7 @@ def test_set_abstraction_equals_grouping_then_mlp():
 
 def test_critic_action_channels_equal_tiling_them_onto_every_point():
     torch.manual_seed(0)
-    critic = Critic(trunk=TrunkConfig.cpu_small(norm="none"))
+    critic = Critic(trunk=dataclasses.replace(TrunkConfig(), norm="none"))
     explicit = PointNet2Trunk(1 + 6, critic.twin1.trunk.config)
     explicit.load_state_dict(critic.twin1.trunk.state_dict())
     pts, feats = _cloud(batch=3, n=256)
@@ -257,7 +268,7 @@ def test_shared_groups_give_the_same_outputs_and_wrong_ones_are_refused():
 @pytest.mark.parametrize("head", ["action", "actor_goal", "q1", "q2", "goal1", "goal2"])
 def test_every_head_sends_gradient_to_its_trunk(head):
     torch.manual_seed(0)
-    actor, critic = Actor(trunk=TrunkConfig.cpu_small()), Critic(trunk=TrunkConfig.cpu_small())
+    actor, critic = Actor(trunk=TrunkConfig()), Critic(trunk=TrunkConfig())
     pts, feats = _cloud(batch=4, n=256)
     remaining = torch.arange(4, dtype=torch.float32)
     if head in ("action", "actor_goal"):
@@ -276,7 +287,7 @@ def test_every_head_sends_gradient_to_its_trunk(head):
 # ----------------------------------------------------------------------------- overfit
 
 
-@pytest.mark.parametrize("trunk", [TrunkConfig(), TrunkConfig.cpu_small()], ids=["default", "cpu_small_bn"])
+@pytest.mark.parametrize("trunk", [TrunkConfig(), TrunkConfig()], ids=["default", "cpu_small_bn"])
 def test_actor_bc_overfits_fixed_batch(trunk):
     torch.manual_seed(0)
     actor = Actor(trunk=trunk)

@@ -101,7 +101,7 @@ def _bc_loss(actor, batch, config) -> float:
     return bc_loss(action, torch.as_tensor(batch["expert_action"]), torch.as_tensor(batch["has_expert"])).item()
 
 
-def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_path):
+def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_path, monkeypatch):
     full = _tiny()
     bc_only = _tiny(dagger_iterations=0, td3_iterations=0)
     rows = train(bc_only, tmp_path, progress=False)
@@ -116,6 +116,7 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     initial = build_actor(full.policy)
     trained, _ = load_policy(tmp_path / "policy.pt", torch.device("cpu"))
     assert _bc_loss(trained, batch, full) < 0.8 * _bc_loss(initial, batch, full)
+    assert (tmp_path / "policy_bc.pt").exists() and not (tmp_path / "policy_dagger.pt").exists()
 
     with pytest.raises(FileExistsError):
         train(bc_only, tmp_path, progress=False)
@@ -124,9 +125,15 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     with pytest.raises(ValueError, match=r"\[policy\]"):
         train(wider, tmp_path, resume=True, progress=False)
 
-    # the schedule grew (schedules may change on resume): dagger and td3 follow, with fewer updates
+    # the schedule grew (schedules may change on resume): dagger and td3 follow, with fewer
+    # updates; the objects found holdable are not searched again
+    def no_search(*args):
+        raise AssertionError("resume searched the training objects again")
+
+    monkeypatch.setattr("policy.training.loop.training_objects", no_search)
     full = _tiny(updates_per_iteration=10)
     rows = train(full, tmp_path, resume=True, progress=False)
+    assert (tmp_path / "policy_dagger.pt").exists() and (tmp_path / "policy_td3.pt").exists()
     assert [(r["iteration"], r["phase"]) for r in rows] == [(2, "dagger"), (3, "td3")]
     assert rows[0]["updates"] == 2 * bc_only.schedule.updates_per_iteration + 10  # the count went on
     assert all(not r["errors"] for r in rows), rows
@@ -136,3 +143,74 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     assert torch.load(tmp_path / "state.pt", weights_only=True)["iteration"] == 3
     assert len(list(tmp_path.glob("replay_*.npz"))) == 2  # only the last checkpoint's buffers
     assert (tmp_path / "training.png").stat().st_size > 0
+
+
+def test_hindsight_fine_tuning_labels_goals_from_the_closing_pose_and_keeps_the_trunks(tmp_path):
+    """bc, then a hindsight phase on an object no expert sees: goals only on successful final
+    attempts, no action labels, trunk weights untouched, heads tuned."""
+    base = _tiny(dagger_iterations=0, td3_iterations=0, rollouts_per_iteration=2)
+    base = dataclasses.replace(base, scenes=dataclasses.replace(base.scenes, hindsight_objects=("mug",)))
+    config = dataclasses.replace(base, schedule=dataclasses.replace(base.schedule, hindsight_iterations=1))
+    train(base, tmp_path, progress=False)
+    before = torch.load(tmp_path / "state.pt", weights_only=True)["agent"]
+    rows = train(config, tmp_path, resume=True, progress=False)
+    assert [r["phase"] for r in rows] == ["hindsight"] and not rows[0]["errors"], rows
+    assert set(rows[0]["outcomes"]) <= {"success", "drop", "timeout", "hand_contact"}
+    after = torch.load(tmp_path / "state.pt", weights_only=True)
+    for net in ("actor", "critic"):
+        trunk = [k for k in before[net] if ".trunk." in f".{k}"]
+        heads = [k for k in before[net] if ".trunk." not in f".{k}" and before[net][k].is_floating_point()]
+        assert trunk and all(torch.equal(before[net][k], after["agent"][net][k]) for k in trunk)
+        assert any(not torch.equal(before[net][k], after["agent"][net][k]) for k in heads)
+    onpolicy = ReplayBuffer.load(tmp_path / after["replay"]["onpolicy"], config.optim.onpolicy_capacity,
+                                 config.policy.features.n_points)
+    data = {k: v[: len(onpolicy)] for k, v in onpolicy.data.items()}
+    assert len(onpolicy) > 0 and not data["has_expert"].any()  # no expert was asked
+    success = rows[0]["outcomes"].get("success", 0)
+    assert data["has_goal"].any() == (success > 0) and (data["reward"] > 0).sum() == success
+
+
+def test_hindsight_needs_objects():
+    with pytest.raises(ValueError, match="hindsight_objects"):
+        _tiny(hindsight_iterations=1)
+
+
+def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame():
+    from policy.training.rollout import RecordingPolicy, RolloutJob
+    from sim_handover.transforms import quat_from_rotation
+    from sim_handover.trial import TrialKey
+
+    config = _tiny()
+    recorder = RecordingPolicy(RolloutJob(TrialKey("mug", "middle", 0, 0), "hindsight", config.policy, config.trial,
+                                          actor_path="unused.pt"), learner=None)
+    n = config.policy.features.n_points
+    poses = [make_pose((0.1 * i, 0.0, 0.5), rotation_from_euler_xyz(0.0, 0.0, 0.2 * i)) for i in range(5)]
+    closes = [False, True, False, False, True]  # attempt 1 (steps 0-1) failed; attempt 2 closed at step 4
+    recorder.steps = [{"points": np.zeros((n, 3), np.float32), "labels": np.zeros(n, np.uint8), "remaining": 1.0,
+                       "action": np.zeros(6, np.float32), "expert_action": np.zeros(6, np.float32), "has_expert": False,
+                       "goal": np.zeros(7), "has_goal": False, "close": c, "T_world_ee": T} for T, c in zip(poses, closes)]
+    failed = recorder.episode(success=False)
+    assert not failed["has_goal"].any()
+    episode = recorder.episode(success=True)
+    assert episode["has_goal"].tolist() == [False, False, True, True, True]
+    for t in (2, 3, 4):
+        relative = np.linalg.inv(poses[t]) @ poses[4]  # where the final grasp is, seen from state t
+        np.testing.assert_allclose(episode["goal"][t][4:], relative[:3, 3], atol=1e-9)
+        q = quat_from_rotation(relative[:3, :3])
+        assert min(np.abs(episode["goal"][t][:4] - q).max(), np.abs(episode["goal"][t][:4] + q).max()) < 1e-9
+    assert episode["reward"].tolist() == [0, 0, 0, 0, 1] and not episode["has_expert"].any()
+
+
+def test_a_run_with_parallel_workers_finishes_and_exits(tmp_path):
+    """Forked rollout workers: the command returns once the run is done."""
+    import subprocess
+    import sys
+
+    config = tmp_path / "two_workers.toml"
+    config.write_text(f'extends = "{TINY}"\nworkers = 2\n[schedule]\nbc_iterations = 1\ndagger_iterations = 0\n'
+                      'td3_iterations = 0\ndemos_per_iteration = 2\nupdates_per_iteration = 5\n')
+    done = subprocess.run([sys.executable, "-m", "app.cli", "train", "--config", str(config), "--out", str(tmp_path / "run"),
+                           "--no-progress"], cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True,
+                          timeout=240)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert [r["rollouts"] for r in _rows(tmp_path / "run")] == [2]

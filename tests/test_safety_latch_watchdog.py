@@ -22,6 +22,19 @@ def test_latch_only_resets_explicitly():
     assert e.reason == "again"
 
 
+def test_latch_with_a_state_file_outlives_its_process(tmp_path):
+    state = tmp_path / "latch.json"
+    first = EStopLatch(state_file=state)
+    assert not first.is_engaged and not state.exists()  # nothing stored until something happens
+    first.engage("dashboard", t=5.0)
+    restarted = EStopLatch(state_file=state)  # the node after a crash, on the same file
+    assert restarted.is_engaged and restarted.reason == "dashboard" and restarted.engaged_at == 5.0
+    assert not restarted.reset("reset") and EStopLatch(state_file=state).is_engaged
+    assert restarted.reset(RESET_COMMAND)
+    assert not EStopLatch(state_file=state).is_engaged
+    assert not list(tmp_path.glob(".*tmp"))  # written atomically
+
+
 def feed_all(w, t):
     for name in ("perception", "command", "heartbeat"):
         w.feed(name, t)

@@ -45,6 +45,21 @@ def test_follower_reference_stays_within_the_scaled_limits(offset, scale, switch
     assert np.all(np.abs(j) <= PANDA_JOINT_LIMITS.jerk * 0.05 * tol + 1e-3)
 
 
+def test_reflex_continues_from_the_measured_state_and_brakes_to_rest():
+    f = JointFollower(HOME, DT)
+    f.move_to(HOME + 0.5, 0.15, PANDA_JOINT_LIMITS, 0.5, 0.3, 0.05)
+    for _ in range(60):
+        f.step()
+    held_back = HOME + 0.01  # where a contact kept the arm, nearly at rest
+    f.reflex(held_back, np.full(7, 0.02))
+    q = [f.step()[0].copy() for _ in range(240)]
+    assert not f.moving and np.all(f.dq == 0.0)
+    assert np.abs(q[0] - held_back).max() < 1e-3  # from where the arm is, not where the plan was
+    assert np.abs(q[-1] - held_back).max() < 0.01  # braked there: no run toward the old target
+    a = np.diff(np.diff(np.array(q), axis=0), axis=0) / DT**2
+    assert np.all(np.abs(a) <= PANDA_JOINT_LIMITS.acceleration * 0.3 * 1.02 + 1e-6)
+
+
 def test_joint_motion_measured_in_a_trial_stays_within_the_rated_limits():
     safety = LockstepSafety()
     result = TrialRunner(TrialKey("remote", "left_to_right", 0, 0), make_policy("expert"), to_joints=safety).run()
@@ -112,3 +127,25 @@ def test_stale_perception_stops_and_fresh_perception_resumes():
     assert during and all(d.protective_stop and d.reason == "perception_stale" for d in during)
     assert any(d.q_target is not None and not d.halt for d in after)  # moving again
     assert result.protective_stops >= 1 and result.outcome == "success"
+
+
+def test_collision_reflex_bounds_the_tracking_error_when_a_contact_holds_the_arm():
+    # the expert's fingers strike the held newspaper on this trial: without the reflex the wrist
+    # fell 0.7 rad behind its reference and fought the person's grip for two seconds
+    runner = TrialRunner(TrialKey("newspaper", "middle", 2, 0), make_policy("expert"), to_joints=LockstepSafety())
+    threshold = runner.world.config.reflex_tracking_error_rad
+    worst = 0.0
+    step = runner.physics_step
+
+    def measured_step():
+        nonlocal worst
+        going = step()
+        worst = max(worst, float(np.abs(runner.world.joint_positions() - runner.world.reference_q).max()))
+        return going
+
+    runner.physics_step = measured_step
+    result = runner.run()
+    assert runner.world.reflexes > 0
+    assert worst <= threshold
+    reflex_stops = [e for e in result.events if e.get("detail", {}).get("reason") == "collision_reflex"]
+    assert len(reflex_stops) == runner.world.reflexes and result.protective_stops >= len(reflex_stops)

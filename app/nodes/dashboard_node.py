@@ -15,6 +15,7 @@ import collections
 import dataclasses
 import functools
 import logging
+import os
 import threading
 import time
 
@@ -44,6 +45,9 @@ class DashboardNodeConfig:
     host: str = "127.0.0.1"
     port: int = 8080
     render_hz: float = 15.0
+    # the dashboard process runs at this lower CPU priority (os.nice): on a machine it shares
+    # with the control loop, serving browsers yields to perception, policy and safety
+    nice: int = 10
     model: DashboardConfig = DashboardConfig()
     view: ViewConfig = ViewConfig()
 
@@ -52,6 +56,8 @@ class DashboardNodeConfig:
             raise ValueError(f"render_hz must be in {MIN_RENDER_HZ:g}..120, got {self.render_hz!r}")
         if not 0 <= self.port <= 65535:
             raise ValueError(f"port must be in 0..65535, got {self.port!r}")
+        if not 0 <= self.nice <= 19:
+            raise ValueError(f"nice must be in 0..19, got {self.nice!r}")
 
 
 class ControlPublisher:
@@ -205,6 +211,8 @@ def run_dashboard_node(transport: TransportConfig = TransportConfig(), config: D
                        *, on_start=None, **run) -> dict:
     """A dashboard process (see :func:`app.nodes.shell.run_node` for ``run``'s keywords);
     ``on_start`` gets the page's URL once it is served."""
+    os.nice(config.nice)  # this process only, before its server threads start
+
     def make(session, namespace: str) -> DashboardNode:
         node = DashboardNode(session, namespace, config)
         if on_start is not None:

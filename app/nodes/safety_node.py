@@ -28,6 +28,7 @@ import collections
 import logging
 import threading
 import time
+from pathlib import Path
 
 import msgspec
 import numpy as np
@@ -127,7 +128,8 @@ def feed_watchdog(watchdog: Watchdog, trial_uid: str, track: PerceptionTrack | N
 
 class SafetyNode:
     def __init__(self, session, namespace: str, config: SafetyStageConfig = SafetyStageConfig(),
-                 home_joints=WorldConfig().home_joints, keep_states: int = 16, tick_s: float = TICK_S):
+                 home_joints=WorldConfig().home_joints, keep_states: int = 16, tick_s: float = TICK_S,
+                 latch_file: Path | None = None):
         self.kinematics = PandaKinematics(home_joints)
         self.stage = SafetyStage(self.kinematics.solve_ik, config, PandaRobotModel(self.kinematics))
         self.tick_s = tick_s
@@ -135,7 +137,7 @@ class SafetyNode:
         self.hand = HandView()
         self._tracks = Inbox(PerceptionTrack)
         self.last_decision: JointDecision | None = None
-        self.estop = EStopLatch()
+        self.estop = EStopLatch(state_file=latch_file)  # with a file, a restarted node stays latched
         self._estops = Inbox(EStop)
         self.actions = Inbox(PolicyAction, size=4)
         self.states = Inbox(RobotState)
@@ -309,5 +311,6 @@ class SafetyNode:
 
 
 def run_safety_node(transport: TransportConfig = TransportConfig(), config: SafetyStageConfig = SafetyStageConfig(),
-                    **run) -> dict:
-    return run_node(NODE_NAME, lambda session, namespace: SafetyNode(session, namespace, config), transport, **run)
+                    latch_file: Path | None = None, **run) -> dict:
+    return run_node(NODE_NAME, lambda session, namespace: SafetyNode(session, namespace, config, latch_file=latch_file),
+                    transport, **run)

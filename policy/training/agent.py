@@ -96,7 +96,7 @@ class Agent:
         """Behaviour cloning on expert labels, plus the actor's goal auxiliary loss if enabled."""
         lr = self._set_lr()
         b = self.tensors(batch, with_next=False)
-        self.actor.train()
+        self._train_mode(freeze_trunks=False)
         action, goal = self._act(self.actor, b)
         bc = bc_loss(action, b["expert_action"], b["has_expert"])
         aux = goal_aux_loss(goal, b["goal"], b["has_goal"])
@@ -104,14 +104,24 @@ class Agent:
         self.updates += 1
         return {"bc_loss": bc.item(), "goal_loss": aux.item(), "lr": lr}
 
-    def td3_update(self, batch: dict[str, np.ndarray], use_q: bool = True) -> dict[str, float]:
+    def _train_mode(self, freeze_trunks: bool) -> None:
+        """Actor and critic in training mode; with ``freeze_trunks`` their point trunks keep
+        their weights and normalisation statistics (hindsight fine-tuning tunes the heads)."""
+        for net in (self.actor, self.critic):
+            net.train()
+            for name, module in net.named_modules():
+                if name.rsplit(".", 1)[-1] == "trunk":
+                    module.train(not freeze_trunks)
+                    module.requires_grad_(not freeze_trunks)
+
+    def td3_update(self, batch: dict[str, np.ndarray], use_q: bool = True,
+                   freeze_trunks: bool = False) -> dict[str, float]:
         """One critic update; every ``policy_delay`` updates an actor update (``-Q`` only when
         ``use_q``: while the critic warms up the actor keeps to BC) and the target updates."""
         o = self.optim
         lr = self._set_lr()
         b = self.tensors(batch, with_next=True)
-        self.actor.train()
-        self.critic.train()
+        self._train_mode(freeze_trunks)
         with torch.no_grad():
             next_action, _ = self._act(self.actor_target, b, "next_")
             next_action = target_policy_smoothing(next_action, self.scale, o.target_noise, o.target_noise_clip)

@@ -3,7 +3,10 @@
 
 Training runs in three phases, in order: ``bc`` (expert demonstrations with DART noise, behaviour
 cloning), ``dagger`` (learner rollouts relabelled by the expert), ``td3`` (GA-DDPG: TD3 with the
-goal auxiliary losses on a mixed expert / on-policy batch). The ablation rows are configs.
+goal auxiliary losses on a mixed expert / on-policy batch), then optionally ``hindsight``
+(paper section 3.4 and Algorithm 1: learner rollouts on objects without an expert, the grasp
+each successful episode closed at as every earlier state's goal label; trunks frozen, heads
+tuned on expert and hindsight data). The ablation rows are configs.
 """
 
 from __future__ import annotations
@@ -11,11 +14,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
+
 from policy.gaddpg import GADDPGConfig
 from sim_handover.motions import SETTINGS
 from sim_handover.trial import TrialConfig
 
-PHASES = ("bc", "dagger", "td3")
+PHASES = ("bc", "dagger", "td3", "hindsight")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,6 +30,9 @@ class SceneConfig:
     settings: tuple[str, ...] = SETTINGS
     library_fraction: float = 0.5  # of the rollouts, when both library and pool objects are in
     pool_objects: int = 0  # use only this many pool_train objects (seeded pick); 0: all
+    # the hindsight phase's objects, which no expert sees: library names, pool_NNN (test ones
+    # too: fine-tuning on the objects the robot meets) or object spec files (*.toml)
+    hindsight_objects: tuple[str, ...] = ()
 
     def __post_init__(self):
         unknown = [s for s in self.settings if s not in SETTINGS]
@@ -41,9 +49,11 @@ class ScheduleConfig:
     bc_iterations: int = 10
     dagger_iterations: int = 20
     td3_iterations: int = 40
+    hindsight_iterations: int = 0  # after td3; needs scenes.hindsight_objects
     demos_per_iteration: int = 24  # expert trials per bc iteration
     rollouts_per_iteration: int = 12  # learner trials per dagger / td3 iteration
-    updates_per_iteration: int = 20
+    updates_per_iteration: int = 20  # bc and dagger iterations (actor updates)
+    td3_updates_per_iteration: int = 20  # td3 iterations (critic + delayed actor updates, several times dearer)
     critic_warmup_iterations: int = 5  # td3: the actor ignores Q for this many first td3 iterations
     checkpoint_every: int = 5
 
@@ -57,12 +67,11 @@ class ScheduleConfig:
 
     @property
     def iterations(self) -> int:
-        return self.bc_iterations + self.dagger_iterations + self.td3_iterations
+        return self.bc_iterations + self.dagger_iterations + self.td3_iterations + self.hindsight_iterations
 
     def phase(self, iteration: int) -> str:
-        if iteration < self.bc_iterations:
-            return "bc"
-        return "dagger" if iteration < self.bc_iterations + self.dagger_iterations else "td3"
+        ends = np.cumsum([self.bc_iterations, self.dagger_iterations, self.td3_iterations])
+        return PHASES[int(np.searchsorted(ends, iteration, side="right"))]
 
     def td3_index(self, iteration: int) -> int:
         return iteration - self.bc_iterations - self.dagger_iterations
@@ -114,6 +123,7 @@ class TrainConfig:
     workers: int = 2  # rollout processes; 1 runs them in this process
     device: str = "auto"  # auto (cuda if present), cpu or cuda
     threads: int = 0  # torch threads for the updates; 0: torch's default
+    safety_layer: bool = True  # rollouts through the safety stage (as `handover trials`); demos too
     policy: GADDPGConfig = GADDPGConfig()
     trial: TrialConfig = TrialConfig()
     scenes: SceneConfig = SceneConfig()
@@ -127,3 +137,5 @@ class TrainConfig:
                              f"got {self.seed}, {self.threads}, {self.workers}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.schedule.hindsight_iterations and not self.scenes.hindsight_objects:
+            raise ValueError("schedule.hindsight_iterations > 0 needs scenes.hindsight_objects")

@@ -1,11 +1,13 @@
 """``handover train``: the training loop, its checkpoints and its metrics (DESIGN.md, Commands).
 
 Each iteration: rollouts in worker processes (demonstrations in the bc phase, learner rollouts
-later), then ``updates_per_iteration`` updates on batches from the replay buffers, then one
+later), then ``updates_per_iteration`` (``td3_updates_per_iteration`` in the td3 phase) updates
+on batches from the replay buffers, then one
 line of metrics appended to ``metrics.jsonl``. Every ``checkpoint_every`` iterations (and at
 the end) the run directory gets, each written atomically: the replay buffers, ``state.pt``
 (networks, targets, optimisers; the last file written, so a crash leaves the previous
-checkpoint whole), ``policy.pt`` (what ``gaddpg`` loads) and ``training.png``. ``--resume``
+checkpoint whole), ``policy.pt`` (what ``gaddpg`` loads) and ``training.png``; at the end of
+each phase ``policy_<phase>.pt``, the actor as that phase left it. ``--resume``
 continues after the last checkpoint. Every random choice of an iteration is seeded by the
 config's seed and the iteration, so a resumed run makes the choices the uninterrupted run would.
 """
@@ -38,6 +40,7 @@ from sim_handover.objects import HOUSEHOLD_OBJECTS, pool_split
 from sim_handover.trial import TrialKey
 
 STATE_SCHEMA = "handover.train-state/1"
+SEARCHED_SCENES = ("objects", "pool_objects")  # the scene fields that decide the training objects
 MAX_ROLLOUTS_PER_ITERATION = 1000  # trial repeats are numbered iteration * this + index
 
 
@@ -80,18 +83,25 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
     for j in range(count):
         from_library = bool(library) and (not pool or rng.random() < config.scenes.library_fraction)
         names = library if from_library else pool
+        if phase == "hindsight":
+            names = list(config.scenes.hindsight_objects)
         settings = config.scenes.settings
         key = TrialKey(str(names[rng.integers(len(names))]), str(settings[rng.integers(len(settings))]),
                        iteration * MAX_ROLLOUTS_PER_ITERATION + j, config.seed)
         if phase == "bc":
             jobs.append(RolloutJob(key, "expert", config.policy, config.trial,
-                                   dart=(e.dart_probability, e.dart_translation_m, e.dart_rotation_rad)))
+                                   dart=(e.dart_probability, e.dart_translation_m, e.dart_rotation_rad),
+                                   safety_layer=config.safety_layer))
+        elif phase == "hindsight":  # the td3 phase's final exploration noise, and no expert
+            jobs.append(RolloutJob(key, "hindsight", config.policy, config.trial, actor_path=str(actor_path),
+                                   noise=e.noise(1.0), safety_layer=config.safety_layer))
         else:
             noise = (0.0, 0.0)
             if phase == "td3":
                 noise = e.noise(s.td3_index(iteration) / max(s.td3_iterations - 1, 1))
             jobs.append(RolloutJob(key, "learner", config.policy, config.trial, actor_path=str(actor_path),
-                                   noise=noise, expert_steps=int(rng.integers(0, e.expert_init_max_steps + 1))))
+                                   noise=noise, expert_steps=int(rng.integers(0, e.expert_init_max_steps + 1)),
+                                   safety_layer=config.safety_layer))
     return jobs
 
 
@@ -130,8 +140,9 @@ class RolloutPool:
     """Worker processes for the rollouts (forked before any network is built), or this process."""
 
     def __init__(self, workers: int):
-        self.pool = mp.get_context("fork").Pool(workers, initializer=worker_init, maxtasksperchild=100) \
-            if workers > 1 else None
+        # the workers live the whole run: a replacement forked later would inherit the
+        # trainer's torch thread pools with their locks held
+        self.pool = mp.get_context("fork").Pool(workers, initializer=worker_init) if workers > 1 else None
 
     def map(self, fn, items: list) -> list:
         return list(self.pool.imap(fn, items)) if self.pool else [fn(x) for x in items]
@@ -142,10 +153,10 @@ class RolloutPool:
     def __exit__(self, exc_type, exc, tb) -> None:
         if self.pool is None:
             return
-        if exc_type is None:
-            self.pool.close()
-        else:  # interrupted or failed: do not wait for the rollouts in flight
-            self.pool.terminate()
+        # nothing is in flight after a map (and when interrupted nothing is worth waiting for):
+        # terminate. A close() then join() hung once at the end of a 52-iteration run, its
+        # workers exited but never reaped (not reproduced on short runs)
+        self.pool.terminate()
         self.pool.join()
 
 
@@ -158,6 +169,17 @@ def training_objects(config: TrainConfig, pool: RolloutPool) -> tuple[list[str],
     if not library and not pooled:
         raise ValueError(f"scenes.objects: none of {', '.join(names[:5])}... can be held out with a grasp left free")
     return library, pooled
+
+
+def _stored_objects(path: Path, config: TrainConfig) -> tuple[list[str], list[str]] | None:
+    """The training objects a run found holdable, if ``path`` has them for this config's scenes."""
+    if not path.exists():
+        return None
+    stored = json.loads(path.read_text())
+    scenes = _plain(config)["scenes"]
+    if stored.get("seed") != config.seed or any(stored.get("scenes", {}).get(k) != scenes[k] for k in SEARCHED_SCENES):
+        return None
+    return stored["library"], stored["pool"]
 
 
 def _exit_on_sigterm(signum, frame):
@@ -175,6 +197,13 @@ class RunFiles:
     @property
     def policy(self) -> Path:
         return self.out / "policy.pt"
+
+    @property
+    def objects(self) -> Path:
+        return self.out / "objects.json"
+
+    def phase_policy(self, phase: str) -> Path:
+        return self.out / f"policy_{phase}.pt"
 
     @property
     def rollout_actor(self) -> Path:
@@ -231,7 +260,10 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         stack.callback(signal.signal, signal.SIGTERM, previous)
         # forked first, before torch spins up its threads
         pool = stack.enter_context(RolloutPool(config.workers))
-        objects = training_objects(config, pool)
+        objects = _stored_objects(files.objects, config)
+        if objects is None:  # which objects can be held out: minutes for the whole pool (delete
+            # objects.json to search again)
+            objects = training_objects(config, pool)
         if config.threads:
             torch.set_num_threads(config.threads)
         device = _device(config.device)
@@ -258,7 +290,8 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         elif files.metrics.exists():
             files.metrics.unlink()  # a fresh run in a directory without a checkpoint
         _atomic_write_text(files.out / "config.json", json.dumps(_plain(config), indent=1))
-        _atomic_write_text(files.out / "objects.json", json.dumps({"library": objects[0], "pool": objects[1]}))
+        _atomic_write_text(files.objects, json.dumps({"seed": config.seed, "scenes": _plain(config)["scenes"],
+                                                      "library": objects[0], "pool": objects[1]}))
         bar = stack.enter_context(tqdm(total=total, initial=start, desc="train", unit="it", disable=not progress,
                                        dynamic_ncols=True))
         rows = []
@@ -267,6 +300,10 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
             rows.append(row)
             with files.metrics.open("a") as f:
                 f.write(json.dumps(row) + "\n")
+            if iteration == total - 1 or config.schedule.phase(iteration + 1) != row["phase"]:
+                # the policy as each phase left it: the ablation's BC and BC + DAgger rows
+                save_policy(files.phase_policy(row["phase"]), agent.actor, config.policy,
+                            meta={"iteration": iteration, "seed": config.seed, "updates": agent.updates})
             if (iteration + 1) % config.schedule.checkpoint_every == 0 or iteration == total - 1:
                 _checkpoint(config, iteration, agent, expert, onpolicy, files)
             bar.set_postfix(phase=row["phase"], success=row["success"], bc=row.get("bc_loss"), refresh=False)
@@ -297,10 +334,12 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
     t1, cpu1 = time.perf_counter(), time.process_time()
     sums: dict[str, list[float]] = defaultdict(list)
     if len(expert) or len(onpolicy):
-        use_q = phase == "td3" and s.td3_index(iteration) >= s.critic_warmup_iterations
-        for _ in range(s.updates_per_iteration):
+        use_q = phase == "hindsight" or (phase == "td3" and s.td3_index(iteration) >= s.critic_warmup_iterations)
+        rl = phase in ("td3", "hindsight")
+        for _ in range(s.td3_updates_per_iteration if rl else s.updates_per_iteration):
             batch = mixed_batch(expert, onpolicy, config, rng)
-            metrics = agent.td3_update(batch, use_q) if phase == "td3" else agent.bc_update(batch)
+            metrics = agent.td3_update(batch, use_q, freeze_trunks=phase == "hindsight") if rl \
+                else agent.bc_update(batch)
             for k, v in metrics.items():
                 sums[k].append(v)
     t2, cpu2 = time.perf_counter(), time.process_time()

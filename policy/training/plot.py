@@ -36,7 +36,7 @@ def plot_training(metrics_path: Path, out_path: Path) -> Path:
             ax.legend(fontsize=7)
     # shade the phases so the curves read against the schedule
     for ax in axes:
-        for phase, colour in (("dagger", "#eef"), ("td3", "#efe")):
+        for phase, colour in (("dagger", "#eef"), ("td3", "#efe"), ("hindsight", "#fee")):
             its = [r["iteration"] for r in rows if r.get("phase") == phase]
             if its:
                 ax.axvspan(min(its) - 0.5, max(its) + 0.5, color=colour, zorder=0)

@@ -7,6 +7,9 @@ Two behaviours share one recorder:
 * ``learner``: the actor acts (after 0..k expert steps, the expert-initialised start), with
   exploration noise in the td3 phase; the expert re-plans from every learner state and its
   first action and goal are the labels (DAgger).
+* ``hindsight``: the actor acts on an object no expert sees; if the trial succeeds, the hand
+  pose at which the final attempt closed is the goal label of each of that attempt's states,
+  in the state's hand frame (``T_t^-1 T_T``, paper section 3.4); no action labels.
 
 Every step records the policy input (perception on the camera frames, as at inference), the
 executed action, the expert's action and goal. The reward is sparse and comes from the trial's
@@ -28,7 +31,7 @@ from policy.gaddpg import GADDPGConfig, GADDPGPolicy, PolicyObserver, load_polic
 from sim_handover.expert import ExpertPlanner
 from sim_handover.interface import Action, Observation
 from sim_handover.objects import resolve_object
-from sim_handover.transforms import point_matching_distance, quat_from_rotation
+from sim_handover.transforms import invert, point_matching_distance, quat_from_rotation
 from sim_handover.trial import TrialConfig, TrialKey, TrialRunner, build_world
 
 
@@ -44,12 +47,13 @@ class RolloutJob:
     dart: tuple[float, float, float] = (0.0, 0.0, 0.0)  # probability, translation m, rotation rad
     noise: tuple[float, float] = (0.0, 0.0)  # learner exploration, uniform: translation m, rotation rad
     expert_steps: int = 0  # learner rollouts: the expert acts for this many first steps
+    safety_layer: bool = True  # through the safety stage `handover trials` evaluates with
 
     def __post_init__(self):
-        if self.behaviour not in ("expert", "learner"):
-            raise ValueError(f"behaviour must be expert or learner, got {self.behaviour!r}")
-        if self.behaviour == "learner" and self.actor_path is None:
-            raise ValueError("a learner rollout needs actor_path")
+        if self.behaviour not in ("expert", "learner", "hindsight"):
+            raise ValueError(f"behaviour must be expert, learner or hindsight, got {self.behaviour!r}")
+        if self.behaviour != "expert" and self.actor_path is None:
+            raise ValueError(f"a {self.behaviour} rollout needs actor_path")
 
 
 @dataclasses.dataclass
@@ -95,6 +99,8 @@ class RecordingPolicy:
 
     def act(self, obs: Observation) -> Action:
         seen = self.observer.observe(obs)
+        if self.job.behaviour == "hindsight":
+            return self._act_alone(seen, obs)
         # the expert plans with the same step budget the learner sees
         label = self.expert.act(dataclasses.replace(obs, remaining_steps=seen.remaining))
         if obs.gripper_closed or seen.input is None:
@@ -125,10 +131,36 @@ class RecordingPolicy:
         })
         return executed
 
+    def _act_alone(self, seen, obs: Observation) -> Action:
+        """A hindsight step: the learner (with exploration noise) and no expert at all."""
+        if obs.gripper_closed or seen.input is None:
+            return self.learner.respond(seen, obs)
+        delta, goal = self.learner.predict(seen.input)
+        delta = np.clip(delta + _uniform_noise(self.rng, *self.job.noise), -self.bound, self.bound)
+        executed = self.learner.decide(seen, obs, delta, goal)
+        self.steps.append({
+            "points": seen.input.points, "labels": seen.input.labels, "remaining": seen.input.remaining,
+            "action": np.asarray(executed.delta, np.float32), "expert_action": np.zeros(6, np.float32),
+            "has_expert": False, "goal": np.zeros(7), "has_goal": False, "close": bool(executed.close),
+            "T_world_ee": np.array(obs.T_world_ee),
+        })
+        return executed
+
+    def _relabel_hindsight(self) -> None:
+        """The final attempt's states get the grasp it closed at as their goal."""
+        last_close = len(self.steps) - 1
+        start = max((i + 1 for i, st in enumerate(self.steps[:last_close]) if st["close"]), default=0)
+        T_close = self.steps[last_close]["T_world_ee"]
+        for st in self.steps[start:]:
+            st["goal"], st["has_goal"] = _goal_vector(invert(st["T_world_ee"]) @ T_close), True
+
     def episode(self, success: bool) -> dict[str, np.ndarray]:
         """The recorded steps as replay fields: done at every close and at the end, reward 1
-        on the last step of a successful trial (its final, successful attempt)."""
+        on the last step of a successful trial (its final, successful attempt); a successful
+        hindsight trial's final attempt gets its goals from where it closed."""
         n = len(self.steps)
+        if n and success and self.job.behaviour == "hindsight":
+            self._relabel_hindsight()
         fields = ("points", "labels", "remaining", "action", "expert_action", "has_expert", "goal", "has_goal")
         episode = {k: np.array([s[k] for s in self.steps]) for k in fields} if n else {}
         done = np.array([s["close"] for s in self.steps], dtype=bool)
@@ -158,9 +190,15 @@ def run_rollout(job: RolloutJob) -> RolloutResult:
     """One recorded trial; an exception becomes an ``error`` result instead of killing the run."""
     start = time.process_time()
     try:
-        learner = _learner(job) if job.behaviour == "learner" else None
+        learner = _learner(job) if job.behaviour != "expert" else None
         recorder = RecordingPolicy(job, learner)
-        result = TrialRunner(job.key, recorder, job.trial, model=resolve_object(job.key.object)).run()
+        to_joints = None
+        if job.safety_layer:
+            from app.lockstep import LockstepSafety  # the evaluation's robot side, in training too
+
+            to_joints = LockstepSafety()
+        result = TrialRunner(job.key, recorder, job.trial, model=resolve_object(job.key.object),
+                             to_joints=to_joints).run()
         errors = recorder.goal_errors
         return RolloutResult(job.key, job.behaviour, result.outcome, recorder.episode(result.outcome == "success"),
                              float(np.mean(errors)) if errors else None, time.process_time() - start)

@@ -1,0 +1,60 @@
+"""The ablation table's pure parts: rows, per-row figures, Markdown."""
+
+import pytest
+
+from app.ablation import ablation_markdown, parse_rows, row_summary
+from sim_handover.outcomes import summarize
+
+
+def _trial(setting: str, outcome: str, tth=None, attempts=1) -> dict:
+    failures = [outcome] if outcome in ("hand_contact", "drop", "timeout") else []
+    return {"object": "mug", "setting": setting, "outcome": outcome, "failures": failures,
+            "time_to_handover_s": tth, "grasp_attempts": attempts}
+
+
+def test_rows_parse_labels_and_bare_policies():
+    assert parse_rows(("BC=runs/a=b/policy_bc.pt", "servo")) == [("BC=runs/a", "b/policy_bc.pt"), ("servo", "servo")]
+    with pytest.raises(ValueError, match="label=policy"):
+        parse_rows(("BC=",))
+    with pytest.raises(ValueError, match="differ"):
+        parse_rows(("servo", "servo=servo"))
+
+
+def test_row_summary_splits_static_and_each_moving_setting():
+    trials = [_trial("left", "success", 4.0), _trial("middle", "hand_contact"), _trial("left_to_right", "success", 6.0),
+              _trial("left_to_right", "drop", attempts=2), _trial("right_to_left", "timeout", attempts=0)]
+    s = row_summary({"trials": trials, "summary": summarize(trials)})
+    assert s["n"] == 5 and s["success"] == pytest.approx(0.4)
+    assert s["static"] == pytest.approx(0.5)
+    assert s["left_to_right"] == pytest.approx(0.5) and s["right_to_left"] == 0.0
+    assert s["hand_contact"] == pytest.approx(0.2) and s["drop"] == pytest.approx(0.2)
+    assert s["time_to_handover_s"] == pytest.approx(5.0) and s["grasp_attempts"] == pytest.approx(1.0)
+
+
+def test_markdown_has_the_command_and_one_line_per_row():
+    trials = [_trial("left", "success", 4.0)]
+    s = row_summary({"trials": trials, "summary": summarize(trials)})
+    md = ablation_markdown([("servo", "servo", s), ("BC", "x/policy_bc.pt", s)], "handover ablation --repeats 3", "1 trial")
+    assert "handover ablation --repeats 3" in md
+    table = [line for line in md.splitlines() if line.startswith("| ")]
+    assert len(table) == 3 and "`x/policy_bc.pt`" in table[2] and "100.0%" in table[1]
+
+
+def test_ablation_command_runs_every_row_on_the_same_trials(tmp_path, monkeypatch, capsys):
+    from app.cli import ablation
+
+    monkeypatch.setattr("sys.argv", ["handover", "ablation", "--objects", "mug"])
+    out = tmp_path / "ablation.md"
+    ablation(rows=("servo", "privileged=expert"), objects="mug", settings="middle", repeats=1, workers=1, out=out,
+             json_dir=tmp_path / "rows", progress=False)
+    md = out.read_text()
+    assert "handover ablation --objects mug" in md
+    assert [line.split(" | ")[0] for line in md.splitlines() if line.startswith("| ") and "`" in line] == \
+        ["| servo", "| privileged"]
+    docs = sorted((tmp_path / "rows").glob("*.json"))
+    assert [d.name for d in docs] == ["00_servo.json", "01_expert.json"]
+    import json
+
+    keys = [[(t["object"], t["setting"], t["repeat"], t["seed"]) for t in json.loads(d.read_text())["trials"]]
+            for d in docs]
+    assert keys[0] == keys[1] and len(keys[0]) == 1

@@ -276,8 +276,9 @@ class TrunkConfig:
 
     "cpu" keeps every layer, radius, centre count and the normalisation of the paper, halves
     every width and takes fewer neighbours per ball, chosen by measurement on 2 CPU cores
-    (README, "Policy network on CPU"; `handover bench policy`): at the paper's sizes one
-    batch-128 TD3 update took about 11 s, far too slow for a 2.5-hour training budget.
+    (README, "Policy network on CPU"; `handover bench policy`): with full widths and 32
+    neighbours per ball one batch-128 TD3 update took 10.8 s, far too slow for a 2.5-hour
+    training budget (the paper's 64/128 neighbours cost more still).
 
     * nsample 16 in SA1 (paper 64): SA1's 2 cm balls hold about 180 of the 1024 object
       points, so max-pooling sees a random 16 instead of a random 64.

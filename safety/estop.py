@@ -5,7 +5,7 @@ the explicit reset command (:data:`RESET_COMMAND`, e.g. from a ``control/session
 message); anything else leaves the latch engaged. Thread-safe.
 
 With a ``state_file`` the latch survives its process: every engage and reset is written there
-atomically before it takes effect for callers, and a latch built on an existing file starts
+atomically as it happens (under the latch's lock), and a latch built on an existing file starts
 as the file says. A safety node the supervisor restarts after a crash therefore comes back
 engaged if the e-stop was engaged, and a reset still needs the explicit command.
 """

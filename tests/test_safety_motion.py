@@ -131,7 +131,7 @@ def test_stale_perception_stops_and_fresh_perception_resumes():
 
 def test_collision_reflex_bounds_the_tracking_error_when_a_contact_holds_the_arm():
     # the expert's fingers strike the held newspaper on this trial: without the reflex the wrist
-    # fell 0.7 rad behind its reference and fought the person's grip for two seconds
+    # fell far behind its reference and kept pushing against the person's grip
     runner = TrialRunner(TrialKey("newspaper", "middle", 2, 0), make_policy("expert"), to_joints=LockstepSafety())
     threshold = runner.world.config.reflex_tracking_error_rad
     worst = 0.0

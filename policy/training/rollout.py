@@ -122,13 +122,7 @@ class RecordingPolicy:
             if not expert_turn:
                 delta = np.clip(delta + _uniform_noise(self.rng, *self.job.noise), -self.bound, self.bound)
                 executed = self.learner.decide(seen, obs, delta, goal)
-        has_goal = label.T_ee_goal is not None
-        self.steps.append({
-            "points": seen.input.points, "labels": seen.input.labels, "remaining": seen.input.remaining,
-            "action": np.asarray(executed.delta, np.float32), "expert_action": np.asarray(label.delta, np.float32),
-            "has_expert": has_goal, "goal": _goal_vector(label.T_ee_goal) if has_goal else np.zeros(7),
-            "has_goal": has_goal, "close": bool(executed.close),
-        })
+        self._record(seen, obs, executed, label if label.T_ee_goal is not None else None)
         return executed
 
     def _act_alone(self, seen, obs: Observation) -> Action:
@@ -138,13 +132,19 @@ class RecordingPolicy:
         delta, goal = self.learner.predict(seen.input)
         delta = np.clip(delta + _uniform_noise(self.rng, *self.job.noise), -self.bound, self.bound)
         executed = self.learner.decide(seen, obs, delta, goal)
+        self._record(seen, obs, executed, None)
+        return executed
+
+    def _record(self, seen, obs: Observation, executed: Action, label: Action | None) -> None:
+        """One approach step: the policy input, the executed action and, if the expert planned
+        from this state, its action and goal as labels (the hand pose for hindsight goals)."""
         self.steps.append({
             "points": seen.input.points, "labels": seen.input.labels, "remaining": seen.input.remaining,
-            "action": np.asarray(executed.delta, np.float32), "expert_action": np.zeros(6, np.float32),
-            "has_expert": False, "goal": np.zeros(7), "has_goal": False, "close": bool(executed.close),
-            "T_world_ee": np.array(obs.T_world_ee),
+            "action": np.asarray(executed.delta, np.float32),
+            "expert_action": np.asarray(label.delta if label else np.zeros(6), np.float32),
+            "has_expert": label is not None, "goal": _goal_vector(label.T_ee_goal) if label else np.zeros(7),
+            "has_goal": label is not None, "close": bool(executed.close), "T_world_ee": np.array(obs.T_world_ee),
         })
-        return executed
 
     def _relabel_hindsight(self) -> None:
         """The final attempt's states get the grasp it closed at as their goal."""

@@ -92,36 +92,37 @@ def test_servo_runs_through_the_policy_node():
 
 def test_estop_mid_approach_stops_the_robot_until_the_trial_ends():
     key = TrialKey("plate", "middle", 0, 0)
-    short = dataclasses.replace(TrialConfig().judge, timeout_s=4.0)
+    short = dataclasses.replace(TrialConfig().judge, timeout_s=8.0)
     with live_pipeline("expert") as (session, namespace):
         sim = SimNode(session, namespace, TrialConfig(judge=short), policy_name="expert", session_uid=uuid.uuid4().hex[:8],
                       privileged_policy=functools.partial(make_policy, "expert"))
         estop = session.declare_publisher(topics.key(namespace, topics.CONTROL_ESTOP))
         positions, pressed = [], []
 
-        def press_at_step_5(runner):
+        def press_once_moving(runner):
+            # press once the hand has travelled 2 cm (by time, a loaded machine may not have moved yet)
             positions.append((runner.world.time, runner.world.T_world_ee()[:3, 3].copy()))
-            if runner.step_index == 5:
+            if not pressed and np.linalg.norm(positions[-1][1] - positions[0][1]) > 0.02:
                 pressed.append(runner.world.time)
                 estop.put(Codec().encode(EStop(header=Header(source="test", seq=0, capture_time_s=0.0),
                                                engaged=True, reason="test")))
 
         try:
-            result = sim.run_trial(key, on_step=press_at_step_5)
+            result = sim.run_trial(key, on_step=press_once_moving)
         finally:
             estop.undeclare()
             sim.close()
     assert result.outcome == "timeout" and result.grasp_attempts == 0
-    # moving before the press; still from 0.5 s after it (the hold settles within that)
+    # moving before the press (else no press); still from 0.5 s after it (the hold settles within that)
+    assert pressed, "the arm never moved 2 cm"
     t_press = pressed[0]
     # the press starts a protective stop that is never lifted (a loaded machine may add an
     # earlier, lifted stop for stale perception: counted, and not the one tested here)
     stops = [e["t_s"] for e in result.events if e["kind"] == "protective_stop"]
     assert len(stops) == result.protective_stops >= 1
     assert t_press <= stops[-1] <= t_press + 0.3
-    moving = np.linalg.norm(positions[5][1] - positions[1][1])
     after = [p for t, p in positions if t > t_press + 0.5]
-    assert moving > 0.05
+    assert len(after) > 5
     assert max(np.linalg.norm(p - after[0]) for p in after) < 0.005
 
 

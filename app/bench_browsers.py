@@ -1,19 +1,23 @@
 """Does watching slow the loop? ``handover bench pipeline --browsers N`` (issue 6: with two
 browsers connected, the end-to-end latency p99 may rise by at most 10%).
 
-Each round runs :func:`app.bench_stages.bench_pipeline_stages` twice on fresh pipelines:
-once as it is, once with a dashboard node process (started as ``handover run`` starts it)
-subscribed to the same namespace and N headless Chromium browsers (Debian's chromium and
-chromium-driver, driven by selenium) showing its page. Rounds alternate the two conditions
-(A/B/A/B), so the drift of a shared machine falls on both, and the figures are medians over
-rounds. The browsers render WebGL in software (no GPU here): what they cost this machine's
-cores is reported beside the latencies (``watch_cpu_cores``), since it is not the dashboard's
-throttle but the CPU they take from the pipeline.
+Each round runs :func:`app.bench_stages.bench_pipeline_stages` three times on fresh
+pipelines: as it is; with a dashboard node process (started as ``handover run`` starts it)
+subscribed to the same namespace and N websocket clients that take every message it pushes and
+render nothing (viewers whose browsers run on other machines, as in a study: what serving them
+costs this machine); and with the dashboard and N headless Chromium browsers (Debian's chromium
+and chromium-driver, driven by selenium) showing its page. Rounds cycle the conditions
+(A/B/C/A/B/C), so the drift of a shared machine falls on all, and the figures are medians over
+rounds. The browsers render WebGL in software (no GPU here): what the watchers cost this
+machine's cores is reported beside the latencies (``watch_cpu_cores``), since it is not the
+dashboard's throttle but the CPU they take from the pipeline.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import multiprocessing as mp
 import shutil
 import subprocess
 import time
@@ -97,30 +101,15 @@ def _cpu_s(processes: list[psutil.Process]) -> float:
 
 
 @contextlib.contextmanager
-def watched_by_browsers(session, namespace: str, browsers: int, record: dict,
-                        browser_nice: int = BROWSER_NICE) -> Iterator[None]:
-    """A dashboard node process on the pipeline's namespace and ``browsers`` Chromium pages on
-    it, live before this yields; ``record["watch_cpu_cores"]``: the CPU the dashboard and the
-    browsers took while it was held, in cores. The browsers' processes run at CPU priority
-    ``browser_nice`` (0: as started)."""
+def dashboard_node(session, namespace: str) -> Iterator[tuple[int, subprocess.Popen]]:
+    """A dashboard node process on the pipeline's namespace, alive: yields its port and process."""
     port = free_loopback_port()
     argv = node_argv("dashboard", listening_endpoint(session), namespace, "--host", "127.0.0.1", "--port", str(port))
     dashboard = subprocess.Popen(argv, stdout=subprocess.DEVNULL)
     monitor = HeartbeatMonitor(session, namespace, timeout_s=SupervisorConfig().stale_after_s)
     try:
         wait_alive(monitor, ["dashboard"], PAGE_TIMEOUT_S)
-        with contextlib.ExitStack() as stack:
-            drivers = [stack.enter_context(headless_chromium()) for _ in range(browsers)]
-            for driver in drivers:
-                open_dashboard(driver, f"http://127.0.0.1:{port}")
-            time.sleep(2.0)  # the scene's first full push reaches every page before timing
-            pages = [p for d in drivers for p in psutil.Process(d.service.process.pid).children(recursive=True)]
-            for page in pages:
-                page.nice(browser_nice)
-            watchers = [psutil.Process(dashboard.pid)] + pages
-            cpu0, wall0 = _cpu_s(watchers), time.perf_counter()
-            yield
-            record["watch_cpu_cores"] = (_cpu_s(watchers) - cpu0) / (time.perf_counter() - wall0)
+        yield port, dashboard
     finally:
         monitor.close()
         dashboard.terminate()
@@ -129,6 +118,81 @@ def watched_by_browsers(session, namespace: str, browsers: int, record: dict,
         except subprocess.TimeoutExpired:
             dashboard.kill()
             dashboard.wait()
+
+
+@contextlib.contextmanager
+def _timed_cpu(processes: list[psutil.Process], record: dict) -> Iterator[None]:
+    """``record["watch_cpu_cores"]``: the CPU ``processes`` took while this was held, in cores."""
+    cpu0, wall0 = _cpu_s(processes), time.perf_counter()
+    yield
+    record["watch_cpu_cores"] = (_cpu_s(processes) - cpu0) / (time.perf_counter() - wall0)
+
+
+@contextlib.contextmanager
+def watched_by_browsers(session, namespace: str, browsers: int, record: dict,
+                        browser_nice: int = BROWSER_NICE) -> Iterator[None]:
+    """A dashboard node and ``browsers`` Chromium pages on it, live before this yields; the
+    browsers' processes run at CPU priority ``browser_nice`` (0: as started)."""
+    with dashboard_node(session, namespace) as (port, dashboard), contextlib.ExitStack() as stack:
+        drivers = [stack.enter_context(headless_chromium()) for _ in range(browsers)]
+        for driver in drivers:
+            open_dashboard(driver, f"http://127.0.0.1:{port}")
+        time.sleep(2.0)  # the scene's first full push reaches every page before timing
+        pages = [p for d in drivers for p in psutil.Process(d.service.process.pid).children(recursive=True)]
+        for page in pages:
+            page.nice(browser_nice)
+        with _timed_cpu([psutil.Process(dashboard.pid)] + pages, record):
+            yield
+
+
+async def _drain(url: str, clients: int, connected, stop, received) -> None:
+    import viser
+    import websockets
+
+    async def one(i: int) -> None:
+        async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:
+            first = await ws.recv()
+            received[i] += len(first)
+            connected.release()
+            while not stop.is_set():
+                try:
+                    received[i] += len(await asyncio.wait_for(ws.recv(), timeout=0.2))
+                except asyncio.TimeoutError:
+                    pass
+
+    await asyncio.gather(*(one(i) for i in range(clients)))
+
+
+def _stream_viewers(url: str, clients: int, connected, stop, received) -> None:
+    asyncio.run(_drain(url, clients, connected, stop, received))
+
+
+@contextlib.contextmanager
+def watched_by_streams(session, namespace: str, clients: int, record: dict) -> Iterator[None]:
+    """A dashboard node and ``clients`` websocket viewers on it (one process; they speak viser's
+    protocol, take every message and render nothing), connected before this yields;
+    ``record["viewer_kbps"]``: what the dashboard sent each viewer meanwhile."""
+    context = mp.get_context("spawn")
+    connected, stop = context.Semaphore(0), context.Event()
+    received = context.Array("q", clients)
+    with dashboard_node(session, namespace) as (port, dashboard):
+        viewers = context.Process(target=_stream_viewers, daemon=True,
+                                  args=(f"ws://127.0.0.1:{port}", clients, connected, stop, received))
+        viewers.start()
+        try:
+            for _ in range(clients):
+                if not connected.acquire(timeout=PAGE_TIMEOUT_S):
+                    raise RuntimeError(f"a websocket viewer got nothing from the dashboard within {PAGE_TIMEOUT_S:.0f} s")
+            time.sleep(2.0)  # the scene's first full push, as for the browsers
+            sent0, wall0 = sum(received), time.perf_counter()
+            with _timed_cpu([psutil.Process(dashboard.pid), psutil.Process(viewers.pid)], record):
+                yield
+            record["viewer_kbps"] = (sum(received) - sent0) * 8e-3 / (time.perf_counter() - wall0) / clients
+        finally:
+            stop.set()
+            viewers.join(timeout=10.0)
+            if viewers.is_alive():
+                viewers.kill()
 
 
 def _median_of(runs: list[dict], field: str) -> float:
@@ -146,32 +210,47 @@ def _condition(runs: list[dict], label: str, **extra) -> dict:
                     "medians over rounds", **extra}
 
 
+def _ratio(base: dict, watched: dict, without: list[dict], with_watchers: list[dict], rounds: int, what: str) -> dict:
+    ratio = watched["p99"] / base["p99"]
+    pair_ratios = [w[LATENCY]["p99"] / b[LATENCY]["p99"] for b, w in zip(without, with_watchers)]
+    return {"median": ratio, "p95": ratio, "p99": ratio, "n": rounds, "unit": "x", "limit": P99_RATIO_LIMIT,
+            "within_limit": bool(ratio <= P99_RATIO_LIMIT), "p50_ratio": watched["median"] / base["median"],
+            "per_round": pair_ratios, "note": f"p99 with {what} / p99 without (medians over rounds)"}
+
+
 def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int = 2, rounds: int = 2,
                             browser_nice: int = BROWSER_NICE) -> dict:
-    """Bench JSON entries: ``pipeline_no_dashboard_ms`` and ``pipeline_<N>_browsers_ms`` (capture to
-    command, medians over ``rounds`` alternated rounds of ``frames`` frames each) and
-    ``pipeline_browsers_p99_ratio`` (with / without, against :data:`P99_RATIO_LIMIT`)."""
+    """Bench JSON entries: ``pipeline_no_dashboard_ms``, ``pipeline_<N>_stream_viewers_ms`` and
+    ``pipeline_<N>_browsers_ms`` (capture to command, medians over ``rounds`` rounds of
+    ``frames`` frames each, the conditions in turn) and ``pipeline_stream_viewers_p99_ratio``,
+    ``pipeline_browsers_p99_ratio`` (watched / alone, against :data:`P99_RATIO_LIMIT`)."""
     if browsers < 1 or rounds < 1:
         raise ValueError(f"browsers and rounds must be >= 1, got {browsers} and {rounds}")
-    without, with_browsers, cpu = [], [], []
+    without, streamed, browsed, stream_records, browser_records = [], [], [], [], []
     for i in range(rounds):
-        print(f"round {i + 1}/{rounds}: the pipeline alone, then watched by a dashboard and {browsers} browsers",
-              flush=True)
+        print(f"round {i + 1}/{rounds}: the pipeline alone, then watched by a dashboard and {browsers} "
+              f"websocket viewers, then by a dashboard and {browsers} browsers", flush=True)
         without.append(bench_pipeline_stages(frames=frames, fps=fps))
-        record: dict = {}
-        with_browsers.append(bench_pipeline_stages(
-            frames=frames, fps=fps, watchers=lambda s, ns: watched_by_browsers(s, ns, browsers, record, browser_nice)))
-        cpu.append(record["watch_cpu_cores"])
-    base, watched = _condition(without, "no dashboard"), _condition(
-        with_browsers, f"dashboard node (nice 10) + {browsers} headless Chromium (software WebGL, nice {browser_nice})",
-        watch_cpu_cores=float(np.median(cpu)), browser_nice=browser_nice)
-    ratio = watched["p99"] / base["p99"]
-    pair_ratios = [w[LATENCY]["p99"] / b[LATENCY]["p99"] for b, w in zip(without, with_browsers)]
+        stream_records.append({})
+        streamed.append(bench_pipeline_stages(
+            frames=frames, fps=fps, watchers=lambda s, ns: watched_by_streams(s, ns, browsers, stream_records[-1])))
+        browser_records.append({})
+        browsed.append(bench_pipeline_stages(frames=frames, fps=fps, watchers=lambda s, ns: watched_by_browsers(
+            s, ns, browsers, browser_records[-1], browser_nice)))
+    base = _condition(without, "no dashboard")
+    streams = _condition(
+        streamed, f"dashboard node (nice 10) + {browsers} websocket viewers that render nothing "
+                  "(browsers on other machines)",
+        watch_cpu_cores=float(np.median([r["watch_cpu_cores"] for r in stream_records])),
+        viewer_kbps=float(np.median([r["viewer_kbps"] for r in stream_records])))
+    pages = _condition(
+        browsed, f"dashboard node (nice 10) + {browsers} headless Chromium (software WebGL, nice {browser_nice})",
+        watch_cpu_cores=float(np.median([r["watch_cpu_cores"] for r in browser_records])), browser_nice=browser_nice)
     return {
         "pipeline_no_dashboard_ms": base,
-        f"pipeline_{browsers}_browsers_ms": watched,
-        "pipeline_browsers_p99_ratio": {
-            "median": ratio, "p95": ratio, "p99": ratio, "n": rounds, "unit": "x", "limit": P99_RATIO_LIMIT,
-            "within_limit": bool(ratio <= P99_RATIO_LIMIT), "p50_ratio": watched["median"] / base["median"],
-            "per_round": pair_ratios, "note": f"p99 with {browsers} browsers / p99 without (medians over rounds)"},
+        f"pipeline_{browsers}_stream_viewers_ms": streams,
+        f"pipeline_{browsers}_browsers_ms": pages,
+        "pipeline_stream_viewers_p99_ratio": _ratio(base, streams, without, streamed, rounds,
+                                                    f"{browsers} websocket viewers"),
+        "pipeline_browsers_p99_ratio": _ratio(base, pages, without, browsed, rounds, f"{browsers} browsers"),
     }

@@ -246,8 +246,9 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
         objects: library objects (first N) tracked through all five settings.
         pipeline_frames: clouds sent at 30 fps through the pipeline bench.
         soak_s: stretch the pipeline bench to at least this long (300 for the 5-minute soak).
-        browsers: with pipeline, time the stages alone and with a dashboard node and this many
-            headless Chromium pages on it, in alternating rounds, and report the p99 ratio.
+        browsers: with pipeline, time the stages alone, with a dashboard node and this many
+            websocket viewers that render nothing (browsers elsewhere), and with the dashboard
+            and this many headless Chromium pages, in turn, and report the p99 ratios.
         browser_nice: CPU priority of those browsers (19: lowest, as viewers on other machines
             would cost this one nothing; 0: as started).
         seed: seed of the benchmark trials.

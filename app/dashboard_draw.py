@@ -88,6 +88,12 @@ def covariance_ellipsoid(covariance: np.ndarray, n_sigma: float = 2.0) -> tuple[
     return quat_from_rotation(eigenvectors), n_sigma * np.sqrt(np.clip(eigenvalues, 0.0, None))
 
 
+def has_estimate(status: str, position: np.ndarray, covariance: np.ndarray) -> bool:
+    """Whether a track has a position estimate to draw: none before its first measurement
+    (``init``, NaN by design) or once ``lost``."""
+    return status not in ("init", "lost") and bool(np.isfinite(position).all() and np.isfinite(covariance).all())
+
+
 def frustum_fov_aspect(camera: CameraConfig) -> tuple[float, float]:
     """(vertical field of view in radians, width / height) of the camera's pinhole image."""
     return 2 * math.atan(camera.height / 2 / camera.fy), camera.width / camera.height

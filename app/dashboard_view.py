@@ -21,6 +21,7 @@ from app.dashboard_draw import (
     box_edge_segments,
     covariance_ellipsoid,
     frustum_fov_aspect,
+    has_estimate,
     gripper_outline_segments,
     point_colors,
     pose_to_viser,
@@ -256,16 +257,18 @@ class DashboardView:
                                                   track.object_points_m.to_numpy(), Label.OBJECT)
         self.hand_points = self._segment_points(self.hand_points, "/track/hand_points",
                                                 track.hand_points_m.to_numpy(), Label.HAND)
-        visible = track.status != "lost"
-        position = np.asarray(track.position_m)
-        wxyz, semi_axes = covariance_ellipsoid(track.covariance.to_numpy(), self.config.covariance_sigma)
+        position, covariance = np.asarray(track.position_m), track.covariance.to_numpy()
+        visible = has_estimate(track.status, position, covariance)
+        for handle in (self.track_point, self.track_ellipsoid, self.track_velocity):
+            handle.visible = visible
+        if not visible:
+            return
+        wxyz, semi_axes = covariance_ellipsoid(covariance, self.config.covariance_sigma)
         self.track_point.position = position
         self.track_ellipsoid.position, self.track_ellipsoid.wxyz = position, wxyz
         self.track_ellipsoid.scale = tuple(float(a) for a in np.maximum(semi_axes, 1e-4))
         # The arrow shows where the object will be in 0.5 s at its tracked velocity.
         self.track_velocity.points = np.array([[position, position + 0.5 * np.asarray(track.velocity_mps)]], np.float32)
-        for handle in (self.track_point, self.track_ellipsoid, self.track_velocity):
-            handle.visible = visible
 
     def _draw_goal(self, snap: Snapshot) -> None:
         if snap.T_world_goal is None:

@@ -50,6 +50,10 @@ class GADDPGConfig:
     cage_points: int = 25  # of 1024 object points between the fingers: close
     cage_points_at_goal: int = 6  # ... or this many once the goal head puts the hand at the grasp
     at_goal_m: float = 0.012
+    # the attempt's step budget ran out with fewer points than this caged: closing would grasp
+    # air and cost the fingers' close and reopen, so a new attempt starts instead (while the
+    # trial has steps left)
+    cage_points_at_budget_end: int = 0
 
 
 def build_actor(config: GADDPGConfig) -> Actor:
@@ -181,13 +185,17 @@ class GADDPGPolicy:
             return Action(np.clip(delta_from_pose(T_ee_goal), -bound, bound), T_ee_goal=T_ee_goal)
         caged = cage_count(seen.track.object_points, obs.T_world_ee)
         at_goal = np.linalg.norm(T_ee_goal[:3, 3]) < c.at_goal_m and caged >= c.cage_points_at_goal
+        caged_close = caged >= c.cage_points or at_goal
+        out_of_budget = seen.remaining == 0
+        if out_of_budget and caged < c.cage_points_at_budget_end and obs.remaining_steps > 0:
+            self.observer.budget.reset()  # far from the object: a new attempt rather than a close on air
+            out_of_budget = False
         score = None
         if self.close_gate is not None:
-            decision = self.close_gate.decide(seen.track, obs.T_world_ee, caged >= c.cage_points or at_goal,
-                                              obs.remaining_steps)
-            close, score = decision.close or seen.remaining == 0, decision.score
+            decision = self.close_gate.decide(seen.track, obs.T_world_ee, caged_close, obs.remaining_steps)
+            close, score = decision.close or out_of_budget, decision.score
         else:
-            close = seen.remaining == 0 or caged >= c.cage_points or at_goal
+            close = out_of_budget or caged_close
         if close:
             return Action(np.zeros(6), close=True, T_ee_goal=T_ee_goal, grasp_score=score)
         return Action(np.clip(delta, -bound, bound), close=False, T_ee_goal=T_ee_goal, grasp_score=score)

@@ -2,9 +2,16 @@
 
 From any hand pose it picks the nearest reachable grasp of the object's grasp set (by the
 point-matching distance of the gripper keypoints, with hysteresis so it does not flicker
-between near-equal grasps), approaches through a standoff pose behind the grasp, and moves
-within the per-step action bounds. Each step yields the delta-pose action and the grasp goal
-relative to the current hand: the labels for BC, DAgger and the goal heads.
+between near-equal grasps), approaches along the grasp's approach line from a standoff behind
+it, and moves within the per-step action bounds. Each step yields the delta-pose action and
+the grasp goal relative to the current hand: the labels for BC, DAgger and the goal heads.
+
+The approach is a smooth function of the hand's pose relative to the grasp: it aims at a point
+on the approach line as far behind the grasp as the hand is off that line (the full standoff
+beyond ``approach_blend`` alignment tolerances, the grasp itself within ``on_line``), and
+slows from the full step to ``final_approach_m`` inside the standoff. A learner imitates a
+smooth expert; a mode switch (standoff first, then the line) would give nearby states
+contradictory labels exactly where the learner has to be precise.
 """
 
 from __future__ import annotations
@@ -31,9 +38,10 @@ class ExpertConfig:
     max_translation_m: float = 0.06  # per step and axis (REFERENCE.md)
     max_rotation_rad: float = np.deg2rad(30.0)
     final_approach_m: float = 0.03  # per-step cap inside the standoff, gentle near the hand
-    align_tolerance_m: float = 0.012
+    align_tolerance_m: float = 0.012  # off the approach line by this (or this angle): one tolerance
     align_tolerance_rad: float = np.deg2rad(12.0)
-    final_line_slack: float = 2.5  # leave the approach line only past this many tolerances
+    on_line: float = 0.5  # within this many tolerances: aim at the grasp itself
+    approach_blend: float = 2.5  # beyond this many: aim at the full standoff; in between, blend
     close_tolerance_m: float = 0.004  # handles and rims leave little room
     close_tolerance_rad: float = np.deg2rad(6.0)
     switch_ratio: float = 0.75  # switch grasps only when the new one is this much nearer
@@ -66,11 +74,9 @@ class ExpertPlanner:
     def __init__(self, config: ExpertConfig = ExpertConfig()):
         self.config = config
         self._goal_obj: np.ndarray | None = None  # current grasp in the object frame
-        self._on_final_line = False
 
     def reset(self, seed: int) -> None:
         self._goal_obj = None
-        self._on_final_line = False
 
     def _candidates(self, T_world_obj: np.ndarray, grasps_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         grasps_obj = with_finger_swaps(grasps_obj)
@@ -97,12 +103,9 @@ class ExpertPlanner:
                 return current_world
         for i in order[: self.config.reach_checks]:
             if self._reachable(cand_world[i], reachable):
-                if self._goal_obj is None or not np.array_equal(cand_obj[i], self._goal_obj):
-                    self._on_final_line = False
                 self._goal_obj = cand_obj[i]
                 return cand_world[i]
         # nothing verifiably reachable from here: head for the nearest; IK is re-tried next step
-        self._on_final_line = False
         self._goal_obj = cand_obj[order[0]]
         return cand_world[order[0]]
 
@@ -116,24 +119,20 @@ class ExpertPlanner:
             return Action(np.zeros(6), close=False, T_ee_goal=None)
         T_ee_goal = invert(T_world_ee) @ grasp
         e = invert(grasp) @ T_world_ee  # the hand in the grasp frame
-        lateral = np.linalg.norm(e[:2, 3])
-        along = e[2, 3]  # -standoff at the standoff pose, 0 at the grasp
+        distance = np.linalg.norm(e[:3, 3])
         rot = rotation_angle(e[:3, :3])
-        if np.linalg.norm(e[:3, 3]) < c.close_tolerance_m and rot < c.close_tolerance_rad:
+        if distance < c.close_tolerance_m and rot < c.close_tolerance_rad:
             return Action(np.zeros(6), close=True, T_ee_goal=T_ee_goal)
+        off_line = max(np.linalg.norm(e[:2, 3]) / c.align_tolerance_m, rot / c.align_tolerance_rad)
+        back = c.standoff_m * np.clip((off_line - c.on_line) / (c.approach_blend - c.on_line), 0.0, 1.0)
+        inside = np.clip((distance - c.standoff_m) / c.standoff_m, 0.0, 1.0)  # 0 within the standoff
+        step = c.final_approach_m + inside * (c.max_translation_m - c.final_approach_m)
         standoff = grasp @ make_pose((0, 0, -c.standoff_m))
-        # hysteresis: once on the approach line, small tracking errors do not send it back
-        slack = c.final_line_slack if self._on_final_line else 1.0
-        on_final_line = (lateral < c.align_tolerance_m * slack and rot < c.align_tolerance_rad * slack
-                         and -c.standoff_m - 0.03 < along < 0.01)
-        self._on_final_line = on_final_line
         to_standoff = np.linalg.norm(invert(T_world_ee)[:3, :3] @ (standoff[:3, 3] - T_world_ee[:3, 3]))
         steps_via_standoff = np.ceil(to_standoff / c.max_translation_m) + np.ceil(c.standoff_m / c.final_approach_m)
-        if on_final_line or remaining_steps < steps_via_standoff:
-            delta = limit_delta(T_ee_goal, c.final_approach_m if on_final_line else c.max_translation_m,
-                                c.max_rotation_rad)
-        else:
-            delta = limit_delta(invert(T_world_ee) @ standoff, c.max_translation_m, c.max_rotation_rad)
+        if remaining_steps < steps_via_standoff:  # no time for the approach line: straight for the grasp
+            back, step = 0.0, c.max_translation_m
+        delta = limit_delta(invert(T_world_ee) @ grasp @ make_pose((0, 0, -back)), step, c.max_rotation_rad)
         return Action(delta_from_pose(delta), close=False, T_ee_goal=T_ee_goal)
 
     def act(self, obs: Observation) -> Action:

@@ -11,11 +11,12 @@ ruckig's intermediate waypoints (a cloud service) never are.
 from __future__ import annotations
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError
 
 from sim_handover.interface import JointLimits
 
 N_JOINTS = 7
+_PLANNED = (Result.Working, Result.Finished)
 
 
 class JointFollower:
@@ -78,18 +79,30 @@ class JointFollower:
         inp.current_position, inp.current_velocity, inp.current_acceleration = self.q, self.dq, self.ddq
         inp.control_interface = ControlInterface.Velocity
 
+    def _update(self) -> Result:
+        try:
+            return self._otg.update(self._input, self._out)
+        except RuckigError:  # some inputs make ruckig raise instead of returning an error code
+            return Result.Error
+
     def step(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Advance one control cycle; the reference (q, dq, ddq) to track."""
         if self._input is None:
             return self.q, self.dq, self.ddq
-        result = self._otg.update(self._input, self._out)
-        if result not in (Result.Working, Result.Finished):
-            # a refused plan must not leave the arm running on: brake at the limits it had
+        result = self._update()
+        if result not in _PLANNED:
+            # a refused plan must not leave the arm running on: brake at the limits it had;
+            # if ruckig refuses that too (it can, from a high acceleration), brake from zero
+            # acceleration (a step in the reference's acceleration, not a runaway)
             self.failures += 1
-            braking = self._input.control_interface == ControlInterface.Velocity
-            self._input.control_interface = ControlInterface.Velocity
-            result = Result.Error if braking else self._otg.update(self._input, self._out)
-            if result not in (Result.Working, Result.Finished):
+            if self._input.control_interface != ControlInterface.Velocity:
+                self._input.control_interface = ControlInterface.Velocity
+                result = self._update()
+            if result not in _PLANNED:
+                self.ddq = np.zeros(N_JOINTS)
+                self._input.current_acceleration = self.ddq
+                result = self._update()
+            if result not in _PLANNED:
                 self._input, self.dq, self.ddq = None, np.zeros(N_JOINTS), np.zeros(N_JOINTS)
                 return self.q, self.dq, self.ddq
         self._out.pass_to_input(self._input)

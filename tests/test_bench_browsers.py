@@ -6,8 +6,9 @@ import time
 
 import pytest
 
-from app.bench_browsers import bench_pipeline_browsers, listening_endpoint
+from app.bench_browsers import LATENCY, bench_pipeline_browsers, listening_endpoint, watched_by_streams
 from app.bench_pipeline import free_loopback_port
+from app.bench_stages import bench_pipeline_stages
 from app.transport import TransportConfig, open_session
 
 
@@ -37,3 +38,11 @@ def test_no_links_is_a_clear_error():
 def test_bad_counts_are_refused():
     with pytest.raises(ValueError, match="browsers and rounds must be >= 1"):
         bench_pipeline_browsers(browsers=0)
+
+
+def test_websocket_viewers_receive_the_dashboard_stream():
+    record: dict = {}
+    result = bench_pipeline_stages(frames=60, watchers=lambda s, ns: watched_by_streams(s, ns, 2, record))
+    assert result[LATENCY]["n"] > 30  # the pipeline ran while watched
+    assert record["viewer_kbps"] > 10.0  # each viewer got the live scene, not just the first push
+    assert 0.0 < record["watch_cpu_cores"] < 2.0

@@ -14,7 +14,7 @@ from app.dashboard_controls import (
     session_message,
     session_params,
 )
-from app.dashboard_draw import box_edge_segments, covariance_ellipsoid, gripper_outline_segments
+from app.dashboard_draw import box_edge_segments, covariance_ellipsoid, gripper_outline_segments, has_estimate
 from app.dashboard_state import DashboardConfig, DashboardState
 from app.dashboard_text import latency_markdown, safety_markdown, trials_markdown
 from app.messages import Array, Header, PolicyAction, RobotState, SafetyStatus, TrialEvent, topics
@@ -191,3 +191,12 @@ def test_covariance_ellipsoid_axes_and_rotation():
     np.testing.assert_allclose(sorted(semi), 2.0 * sigmas)
     with pytest.raises(ValueError, match="3x3 or 6x6"):
         covariance_ellipsoid(np.eye(2))
+
+
+def test_a_track_has_an_estimate_to_draw_only_while_tracking_or_predicting():
+    position, covariance = np.array([0.6, 0.0, 0.3]), np.eye(6) * 1e-4
+    assert has_estimate("tracking", position, covariance) and has_estimate("predicting", position, covariance)
+    assert not has_estimate("lost", position, covariance)
+    # before its first measurement the tracker reports NaN (eigh of it raised in the render loop)
+    assert not has_estimate("init", np.full(3, np.nan), np.full((6, 6), np.nan))
+    assert not has_estimate("tracking", position, np.full((6, 6), np.inf))

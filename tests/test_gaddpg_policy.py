@@ -64,6 +64,24 @@ def test_close_rules_and_action_bounds(checkpoint):
     assert not closing.close and closing.delta[2] == pytest.approx(bound.translation_m)  # follows the goal
 
 
+def test_out_of_budget_far_from_the_object_a_new_attempt_starts_instead_of_a_close(checkpoint):
+    policy = GADDPGPolicy.from_checkpoint(checkpoint, torch.device("cpu"))
+    policy.config = dataclasses.replace(policy.config, cage_points_at_budget_end=3)
+    obs = _observation()
+    rng = np.random.default_rng(0)
+    far = transform_points(obs.T_world_ee, rng.uniform(-0.02, 0.02, (1024, 3)) + [0, 0, 0.3])
+    few = far.copy()
+    few[:3] = transform_points(obs.T_world_ee, np.full((3, 3), (CAGE_MIN + CAGE_MAX) / 2))  # 3 caged
+    goal_far = make_pose((0.0, 0.0, 0.2))
+    for _ in range(5):
+        policy.observer.budget.tick(obs)
+    went_on = policy.decide(_seen(policy, far, obs, 0), obs, np.full(6, 0.01), goal_far)
+    assert not went_on.close and policy.observer.budget.steps == 0  # the budget starts over
+    assert policy.decide(_seen(policy, few, obs, 0), obs, np.zeros(6), goal_far).close  # enough caged
+    last_step = _observation(remaining_steps=0)
+    assert policy.decide(_seen(policy, far, last_step, 0), last_step, np.zeros(6), goal_far).close  # trial's end
+
+
 class _ScriptedGate:
     """A grasp-score gate that closes when told to, and records what the policy handed it."""
 

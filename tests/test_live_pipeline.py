@@ -66,7 +66,7 @@ def test_the_learned_policy_acts_on_the_perception_node_track(tmp_path):
     assert action.header.capture_time_s == pytest.approx(1000.12)
 
 
-STATIC = [TrialKey("mug", "left", 0, 0), TrialKey("pen", "right", 0, 0)]
+STATIC = [TrialKey("mug", "left", 0, 0), TrialKey("remote", "right", 0, 0)]
 
 
 def test_realtime_trials_agree_with_lockstep_in_outcome_on_static_settings():

@@ -257,14 +257,17 @@ def migrate(conn: sqlite3.Connection) -> int:
     if version == 0 and not _has_tables(conn):
         conn.execute("BEGIN IMMEDIATE")
         try:
-            for stmt in _statements(SCHEMA_V1):
-                conn.execute(stmt)
-            conn.execute("PRAGMA user_version = 1")
+            # another process (a recorder node, say) may have created it while this one waited
+            # for the write lock: check again under the lock
+            if not _has_tables(conn):
+                for stmt in _statements(SCHEMA_V1):
+                    conn.execute(stmt)
+                conn.execute("PRAGMA user_version = 1")
             conn.execute("COMMIT")
         except BaseException:
             conn.execute("ROLLBACK")
             raise
-        version = 1
+        version = user_version(conn)
     if version == 0:
         names = {r[0] for r in _rows(conn, "SELECT name FROM sqlite_master WHERE type = 'table'")}
         if "trials" not in names:
@@ -278,16 +281,17 @@ def migrate(conn: sqlite3.Connection) -> int:
         conn.execute("PRAGMA foreign_keys = OFF")
         conn.execute("BEGIN IMMEDIATE")
         try:
-            step(conn)
-            problems = _rows(conn, "PRAGMA foreign_key_check")
-            if problems:
-                raise MigrationError(f"version {version} -> {version + 1}: foreign key violations {problems[:5]}")
-            conn.execute(f"PRAGMA user_version = {version + 1}")
+            if user_version(conn) == version:  # else another process took this step meanwhile
+                step(conn)
+                problems = _rows(conn, "PRAGMA foreign_key_check")
+                if problems:
+                    raise MigrationError(f"version {version} -> {version + 1}: foreign key violations {problems[:5]}")
+                conn.execute(f"PRAGMA user_version = {version + 1}")
             conn.execute("COMMIT")
         except BaseException:
             conn.execute("ROLLBACK")
             raise
         finally:
             conn.execute(f"PRAGMA foreign_keys = {'ON' if fk else 'OFF'}")
-        version += 1
+        version = user_version(conn)
     return version

@@ -447,3 +447,18 @@ def test_killed_recorder_loses_no_committed_trial(tmp_path):
         evs = events.get(tid, [])
         assert [e["detail"] for e in evs] == [{"repeat": t["repeat"], "k": k} for k in range(6)], tid
     assert len({t["session_id"] for t in rows.values()}) == runs
+
+
+def test_a_schema_another_process_created_while_this_one_waited_is_kept(tmp_path, monkeypatch):
+    path = tmp_path / "study.db"
+    StudyStore(path).close()  # the other process (a recorder node) won the race
+    # this one saw an empty database (version 0, no tables) before it asked for the write lock
+    for name, empty in (("_has_tables", False), ("user_version", 0)):
+        real, calls = getattr(schema, name), []
+        monkeypatch.setattr(schema, name, lambda conn, real=real, calls=calls, empty=empty:
+                            calls.append(conn) or (empty if len(calls) == 1 else real(conn)))
+    conn = sqlite3.connect(path, isolation_level=None)
+    try:
+        assert schema.migrate(conn) == schema.SCHEMA_VERSION  # no "table participants already exists"
+    finally:
+        conn.close()

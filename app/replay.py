@@ -34,9 +34,13 @@ def check_replay_topics(names: Sequence[str]) -> tuple[str, ...]:
 
 def replay_messages(messages: Iterable[RecordedMessage], publish: Callable[[str, bytes], None], *,
                     speed: float = 1.0, clock: Callable[[], float] = time.monotonic,
-                    sleep: Callable[[float], None] = time.sleep, stop: Callable[[], bool] = lambda: False) -> Counter:
+                    sleep: Callable[[float], None] = time.sleep, stop: Callable[[], bool] = lambda: False,
+                    max_lag_s: float = 0.5) -> Counter:
     """Publish each message (``publish(topic, payload)``) at ``(log_time - first log_time) /
-    speed`` after the first; returns the count per topic. ``stop()`` ends it early."""
+    speed`` after the first; returns the count per topic. ``stop()`` ends it early. A replay
+    held up by more than ``max_lag_s`` (its process paused, e.g. with SIGSTOP while a
+    screenshot is taken) goes on from there at the recorded spacing instead of catching up in
+    a burst."""
     if not speed > 0:
         raise ValueError(f"replay speed must be > 0, got {speed!r}")
     sent: Counter = Counter()
@@ -45,6 +49,9 @@ def replay_messages(messages: Iterable[RecordedMessage], publish: Callable[[str,
         if first_ns is None:
             first_ns, start_s = msg.log_time_ns, clock()
         due_s = start_s + (msg.log_time_ns - first_ns) / 1e9 / speed
+        if (lag_s := clock() - due_s) > max_lag_s:
+            start_s += lag_s
+            due_s += lag_s
         while not stop() and (wait_s := due_s - clock()) > 0:
             sleep(min(wait_s, 0.1))  # short naps so a stop is seen soon
         if stop():

@@ -226,6 +226,7 @@ class TrialRunner:
         self.step_frames = []  # the camera frames of the current policy step (the safety layer's view)
         self.next_frame_time = 0.0
         self.first_contact_time: float | None = None  # robot first touches the object
+        self._release_logged = False
         self.min_hand_distance = np.inf
         self.max_ee_speed = 0.0
         self._physics_steps = 0
@@ -303,6 +304,10 @@ class TrialRunner:
         self.command_meter.update(w.follower.dq)
         if self.first_contact_time is None and (any(contacts.finger_contacts) or contacts.robot_pushes_object):
             self.first_contact_time = w.time
+            self._event("first_contact")
+        if w.release_time is not None and not self._release_logged:  # as it happens: the dashboard shows it live
+            self.events.append({"t_s": float(w.release_time), "kind": "release"})
+            self._release_logged = True
         if self.camera is not None and w.time >= self.next_frame_time - 1e-9:
             self.frames.append(self.camera.render(w.scene_meshes(), self.camera_rng, capture_time=w.time))
             self.next_frame_time += 1.0 / c.camera.fps
@@ -338,10 +343,6 @@ class TrialRunner:
         events = list(self.events)
         if w.motion.moving and w.motion.times[-1] <= w.time:
             events.append({"t_s": float(w.motion.times[-1]), "kind": "human_motion_stop"})
-        if self.first_contact_time is not None:
-            events.append({"t_s": float(self.first_contact_time), "kind": "first_contact"})
-        if w.release_time is not None:
-            events.append({"t_s": float(w.release_time), "kind": "release"})
         end = j.success_time if j.outcome == "success" else j.failure_times.get(j.outcome, w.time)
         events.append({"t_s": float(end), "kind": "success" if j.outcome == "success" else "failure",
                        "detail": {"outcome": j.outcome}})

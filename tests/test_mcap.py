@@ -259,6 +259,21 @@ def test_replay_keeps_the_recorded_order_and_spacing():
         replay_messages(msgs, print, speed=0)
 
 
+def test_a_paused_replay_goes_on_at_the_recorded_spacing():
+    clock = [0.0]
+    sent_at = []
+    log_ns = [int(t * 1e9) for t in (1.0, 1.2, 1.4, 1.6)]
+    msgs = [RecordedMessage("robot/state", bytes([i]), t, 0, i, RAW_ENCODING) for i, t in enumerate(log_ns)]
+
+    def publish(topic, payload):
+        sent_at.append(clock[0])
+        if payload == bytes([1]):
+            clock[0] += 10.0  # the process was stopped for 10 s after the second message
+
+    replay_messages(msgs, publish, clock=lambda: clock[0], sleep=lambda dt: clock.__setitem__(0, clock[0] + dt))
+    np.testing.assert_allclose(sent_at, [0.0, 0.2, 10.2, 10.4], atol=1e-9)  # no burst after the pause
+
+
 def test_replay_republishes_a_recording_over_zenoh_with_its_spacing(tmp_path):
     """Payloads come back identical and in order; arrival gaps follow the recorded gaps within a
     loose tolerance (loopback delivery jitter, not a speed figure)."""

@@ -145,6 +145,26 @@ def test_every_library_object_can_be_grasped_by_the_expert(name):
     assert ok.time_to_handover_s is not None and ok.time_to_handover_s <= TrialConfig().judge.timeout_s
 
 
+def test_contact_and_release_are_events_as_they_happen():
+    """The live dashboard's retreating state needs the release event when the person lets go,
+    not at the trial's end."""
+    runner = TrialRunner(TrialKey("mug", "middle", 0, 0), ExpertPlanner(), TrialConfig())
+    kinds_at = {}
+    try:
+        while runner.step():
+            for kind, happened in (("first_contact", runner.first_contact_time), ("release", runner.world.release_time)):
+                if happened is not None and kind not in kinds_at:
+                    kinds_at[kind] = [e["kind"] for e in runner.events]
+        result = runner.result()
+    finally:
+        runner.world.close()
+    assert result.outcome == "success"
+    assert "first_contact" in kinds_at["first_contact"] and "release" in kinds_at["release"]
+    timeline = [e["kind"] for e in result.events]
+    assert timeline.count("release") == 1 and timeline.count("first_contact") == 1
+    assert timeline.index("first_contact") < timeline.index("release") < timeline.index("success")
+
+
 def test_user_mesh_object_can_be_grasped_by_the_expert(tmp_path):
     """A user object from a TOML spec and an OBJ mesh (a medicine-box-sized block, in mm)."""
     corners = [(x, y, z) for x in (-52.5, 52.5) for y in (-27.5, 27.5) for z in (-15.0, 15.0)]

@@ -17,6 +17,7 @@ from policy.features import FeatureConfig, policy_input
 from policy.gaddpg import build_actor, load_policy, network_inputs
 from policy.losses import bc_loss
 from policy.replay import ReplayBuffer
+from policy.training.agent import Agent
 from policy.training.config import TrainConfig
 from policy.training.loop import train
 from sim_handover.transforms import make_pose, rotation_from_euler_xyz, transform_points
@@ -131,8 +132,12 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
         raise AssertionError("resume searched the training objects again")
 
     monkeypatch.setattr("policy.training.loop.training_objects", no_search)
+    synced = []
+    sync_targets = Agent.sync_targets
+    monkeypatch.setattr(Agent, "sync_targets", lambda agent: synced.append(agent.updates) or sync_targets(agent))
     full = _tiny(updates_per_iteration=10)
     rows = train(full, tmp_path, resume=True, progress=False)
+    assert synced == [rows[0]["updates"]]  # once, as td3 starts from the actor dagger left
     assert (tmp_path / "policy_dagger.pt").exists() and (tmp_path / "policy_td3.pt").exists()
     assert [(r["iteration"], r["phase"]) for r in rows] == [(2, "dagger"), (3, "td3")]
     assert rows[0]["updates"] == 2 * bc_only.schedule.updates_per_iteration + 10  # the count went on
@@ -143,6 +148,19 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     assert torch.load(tmp_path / "state.pt", weights_only=True)["iteration"] == 3
     assert len(list(tmp_path.glob("replay_*.npz"))) == 2  # only the last checkpoint's buffers
     assert (tmp_path / "training.png").stat().st_size > 0
+
+
+def test_sync_targets_copies_the_trained_networks():
+    config = _tiny()
+    agent = Agent(config.policy, config.optim, torch.device("cpu"))
+    with torch.no_grad():
+        for p in agent.actor.parameters():
+            p.add_(0.1)
+    def same(a, b):
+        return all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    assert not same(agent.actor, agent.actor_target)
+    agent.sync_targets()
+    assert same(agent.actor, agent.actor_target) and same(agent.critic, agent.critic_target)
 
 
 def test_hindsight_fine_tuning_labels_goals_from_the_closing_pose_and_keeps_the_trunks(tmp_path):

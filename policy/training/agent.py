@@ -104,6 +104,13 @@ class Agent:
         self.updates += 1
         return {"bc_loss": bc.item(), "goal_loss": aux.item(), "lr": lr}
 
+    @torch.no_grad()
+    def sync_targets(self) -> None:
+        """Targets become copies of the networks (TD3 starts from the actor that BC and DAgger
+        trained, not from the initial one its target would otherwise still hold)."""
+        for target, source in ((self.actor_target, self.actor), (self.critic_target, self.critic)):
+            target.load_state_dict(source.state_dict())
+
     def _train_mode(self, freeze_trunks: bool) -> None:
         """Actor and critic in training mode; with ``freeze_trunks`` their point trunks keep
         their weights and normalisation statistics (hindsight fine-tuning tunes the heads)."""
@@ -139,7 +146,7 @@ class Agent:
                 with self._autocast():
                     q = self.critic.q1(b["points"], b["channels"], action, b["remaining"], groups=b["groups"]).float()
             la = actor_loss(action, q, b["expert_action"], b["has_expert"], goal if o.goal_aux else None,
-                            goal_target, b["has_goal"], bc_weight=o.bc_weight)
+                            goal_target, b["has_goal"], bc_weight=o.bc_weight, normalise_q=o.normalise_q)
             self._step(self.actor_opt, la)
             self.critic_opt.zero_grad(set_to_none=True)  # -Q reached the critic's weights: drop it
             with torch.no_grad():

@@ -333,6 +333,8 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
             onpolicy.add_episode(episode)
     t1, cpu1 = time.perf_counter(), time.process_time()
     sums: dict[str, list[float]] = defaultdict(list)
+    if phase == "td3" and s.td3_index(iteration) == 0:
+        agent.sync_targets()
     if len(expert) or len(onpolicy):
         use_q = phase == "hindsight" or (phase == "td3" and s.td3_index(iteration) >= s.critic_warmup_iterations)
         rl = phase in ("td3", "hindsight")

@@ -202,14 +202,11 @@ def actor_loss(
     goal_target: Optional[Tensor] = None,
     goal_mask: Optional[Tensor] = None,
     bc_weight: float = 0.2,
-    normalise_q: bool = False,
 ) -> Tensor:
     """Paper Eq. 4: ``lambda L_BC + (1 - lambda) (-Q(s, a_theta)) + L_AUX``.
 
     Without ``q_of_pred`` this is pure BC (+ aux) with weight 1 on BC (DAgger/BC stage).
     ``expert_mask`` marks samples with an expert label (BC is skipped for the others).
-    ``normalise_q`` divides Q by the batch's mean ``|Q|`` (not differentiated), as TD3+BC
-    (Fujimoto and Gu 2021) does, so that the Q term's weight does not depend on the reward's scale.
     """
     total = action_pred.new_zeros(())
     if q_of_pred is None:
@@ -218,8 +215,7 @@ def actor_loss(
     else:
         if action_expert is not None:
             total = total + bc_weight * bc_loss(action_pred, action_expert, expert_mask)
-        q = q_of_pred / q_of_pred.detach().abs().mean().clamp_min(1e-6) if normalise_q else q_of_pred
-        total = total + (1.0 - bc_weight) * (-q.mean())
+        total = total + (1.0 - bc_weight) * (-q_of_pred.mean())
     if goal_pred is not None and goal_target is not None:
         total = total + goal_aux_loss(goal_pred, goal_target, goal_mask)
     return total

@@ -133,17 +133,3 @@ def test_critic_and_actor_loss_wrappers():
     l_rl = losses.actor_loss(a, q_of_pred=torch.tensor([[2.0], [4.0]]), action_expert=a, bc_weight=0.2)
     assert float(l_rl) == pytest.approx(-0.8 * 3.0)
 
-
-def test_normalised_q_term_does_not_depend_on_the_reward_scale():
-    a = torch.zeros(2, 6)
-    q = torch.tensor([[2.0], [4.0]], requires_grad=True)
-    loss = losses.actor_loss(a, q_of_pred=q, action_expert=a, bc_weight=0.2, normalise_q=True)
-    assert float(loss.detach()) == pytest.approx(-0.8)  # mean Q over mean |Q|
-    loss.backward()
-    scaled = (10.0 * q.detach()).requires_grad_()
-    loss_scaled = losses.actor_loss(a, q_of_pred=scaled, action_expert=a, bc_weight=0.2, normalise_q=True)
-    assert float(loss_scaled.detach()) == pytest.approx(float(loss.detach()))
-    loss_scaled.backward()
-    # the gradient reaching the actor through Q shrinks with Q's scale: the direction is kept,
-    # the step is not the reward's scale times larger
-    torch.testing.assert_close(scaled.grad * 10.0, q.grad)

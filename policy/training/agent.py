@@ -146,7 +146,7 @@ class Agent:
                 with self._autocast():
                     q = self.critic.q1(b["points"], b["channels"], action, b["remaining"], groups=b["groups"]).float()
             la = actor_loss(action, q, b["expert_action"], b["has_expert"], goal if o.goal_aux else None,
-                            goal_target, b["has_goal"], bc_weight=o.bc_weight, normalise_q=o.normalise_q)
+                            goal_target, b["has_goal"], bc_weight=o.bc_weight)
             self._step(self.actor_opt, la)
             self.critic_opt.zero_grad(set_to_none=True)  # -Q reached the critic's weights: drop it
             with torch.no_grad():

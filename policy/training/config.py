@@ -105,7 +105,6 @@ class OptimConfig:
     lr_decay_every: int = 2000  # ... every this many updates
     goal_aux: bool = True  # goal auxiliary losses on actor (and critic in td3)
     bc_weight: float = 0.2  # lambda of the td3 actor loss
-    normalise_q: bool = False  # the td3 actor's Q term over the batch's mean |Q| (TD3+BC)
     gamma: float = 0.95
     tau: float = 0.001  # Polyak rate of the actor target and critic target twin 1 (0.999 kept)
     twin2_copy_every: int = 3000  # critic target twin 2: hard copy every this many updates

@@ -17,10 +17,8 @@ live session directly missed every grasp.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import re
 import signal
-import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -33,11 +31,11 @@ sys.path.insert(0, str(ROOT))
 
 from app.bench_browsers import headless_chromium, open_dashboard  # noqa: E402
 from app.bench_pipeline import free_loopback_port  # noqa: E402
+from study.store import StudyStore  # noqa: E402
 
 #: state seen before the shot -> (file, states accepted just after it, only in the trial that
 #: succeeded): the grasp is shot once the person has let go (``retreating``, the object in the
-#: gripper); ``grasping`` lasts a few tenths of a second and polling the page in software WebGL
-#: takes about one, so it was never seen
+#: gripper); ``grasping`` is over before a poll of the page in software WebGL comes round
 SHOTS = {"approaching": ("dashboard_approach.png", {"approaching"}, False),
          "retreating": ("dashboard_grasp.png", {"retreating", "done"}, True)}
 STATE = re.compile(r"State\s+(\w+)")
@@ -46,11 +44,11 @@ WINDOW = "1280,900"
 ZOOM_IN_PX = 400  # mouse-wheel pixels over the scene: the default view leaves the robot small
 
 
-def wait_for_page(url: str, session: subprocess.Popen, timeout_s: float) -> None:
+def wait_for_page(url: str, server: subprocess.Popen, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if session.poll() is not None:
-            raise RuntimeError(f"handover run exited with {session.returncode} before serving {url}")
+        if server.poll() is not None:
+            raise RuntimeError(f"the dashboard node exited with {server.returncode} before serving {url}")
         try:
             with urllib.request.urlopen(url, timeout=2):
                 return
@@ -100,13 +98,9 @@ def first_success(db: Path) -> tuple[str, str, int] | None:
     """(object, setting, repeat) of the first successful trial in the study store, if any."""
     if not db.exists():
         return None
-    with contextlib.closing(sqlite3.connect(db, timeout=5.0)) as conn:
-        try:
-            row = conn.execute("SELECT object, setting, repeat FROM trials WHERE outcome = 'success' "
-                               "ORDER BY id LIMIT 1").fetchone()
-        except sqlite3.OperationalError:  # the recorder has not created its tables yet
-            return None
-    return None if row is None else (row[0], row[1], int(row[2]))
+    with StudyStore(db) as store:
+        return next(((t["object"], t["setting"], t["repeat"]) for t in store.trials() if t["outcome"] == "success"),
+                    None)
 
 
 def record(folder: Path, timeout_s: float, policy: str | None) -> tuple[Path, tuple[str, str, int]]:

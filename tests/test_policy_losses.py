@@ -132,4 +132,3 @@ def test_critic_and_actor_loss_wrappers():
     assert float(l_bc) == pytest.approx(float(losses.bc_loss(a, torch.full((2, 6), 0.01))))
     l_rl = losses.actor_loss(a, q_of_pred=torch.tensor([[2.0], [4.0]]), action_expert=a, bc_weight=0.2)
     assert float(l_rl) == pytest.approx(-0.8 * 3.0)
-

@@ -30,6 +30,7 @@ from app.bench_pipeline import free_loopback_port
 from app.bench_stages import bench_pipeline_stages
 from app.heartbeat import HeartbeatMonitor
 from app.live_session import node_argv
+from app.priority import idle_session
 from app.realtime import wait_alive
 from app.supervisor import SupervisorConfig
 
@@ -38,16 +39,22 @@ P99_RATIO_LIMIT = 1.10
 #: The browsers stand for researchers' screens, which in a study run on their own machines:
 #: on this one they get the lowest CPU priority, so the bench measures what the dashboard
 #: node (itself at nice 10, app/nodes/dashboard_node.py) costs the loop, not what two
-#: software-WebGL renderers cost two shared cores. ``--browser-nice 0`` measures that too.
-BROWSER_NICE = 19
+#: software-WebGL renderers cost two shared cores. "idle": chromedriver and all it starts in a
+#: session of their own at nice 19 in Linux's SCHED_IDLE class (app/priority.py): a nice value
+#: on the processes does not hold, since Chromium run as root sets its own threads' nice
+#: (compositor and IO threads -8, the rest 0), and under autogroups it only counts within a session.
+#: ``--browser-priority normal`` measures the browsers as they start themselves.
+BROWSER_PRIORITIES = ("idle", "normal")
 PAGE_TIMEOUT_S = 90.0  # software WebGL on a loaded 2-core machine takes a while to show a page
 LATENCY = "pipeline_capture_to_command_ms"
 
 
 @contextlib.contextmanager
-def headless_chromium(window_size: str = "1400,900", page_timeout_s: float = PAGE_TIMEOUT_S) -> Iterator:
+def headless_chromium(window_size: str = "1400,900", page_timeout_s: float = PAGE_TIMEOUT_S,
+                      priority: str = "normal") -> Iterator:
     """A selenium driver of Debian's headless Chromium with the system chromedriver (nothing
-    downloaded); WebGL through SwiftShader, as there is no GPU."""
+    downloaded); WebGL through SwiftShader, as there is no GPU. ``priority`` "idle": the
+    driver and the browser run in the SCHED_IDLE class (see :data:`BROWSER_PRIORITIES`)."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -60,7 +67,10 @@ def headless_chromium(window_size: str = "1400,900", page_timeout_s: float = PAG
     for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", f"--window-size={window_size}",
                 "--use-angle=swiftshader", "--enable-unsafe-swiftshader"):
         options.add_argument(arg)
-    driver = webdriver.Chrome(service=Service(chromedriver), options=options)
+    if priority not in BROWSER_PRIORITIES:
+        raise ValueError(f"browser priority must be one of {BROWSER_PRIORITIES}, got {priority!r}")
+    popen_kw = {"start_new_session": True, "preexec_fn": idle_session} if priority == "idle" else {}
+    driver = webdriver.Chrome(service=Service(chromedriver, popen_kw=popen_kw), options=options)
     driver.set_page_load_timeout(page_timeout_s)
     try:
         yield driver
@@ -105,7 +115,8 @@ def dashboard_node(session, namespace: str) -> Iterator[tuple[int, subprocess.Po
     """A dashboard node process on the pipeline's namespace, alive: yields its port and process."""
     port = free_loopback_port()
     argv = node_argv("dashboard", listening_endpoint(session), namespace, "--host", "127.0.0.1", "--port", str(port))
-    dashboard = subprocess.Popen(argv, stdout=subprocess.DEVNULL)
+    # a session of its own, as the supervisor starts it in `handover run`
+    dashboard = subprocess.Popen(argv, stdout=subprocess.DEVNULL, start_new_session=True)
     monitor = HeartbeatMonitor(session, namespace, timeout_s=SupervisorConfig().stale_after_s)
     try:
         wait_alive(monitor, ["dashboard"], PAGE_TIMEOUT_S)
@@ -130,17 +141,15 @@ def _timed_cpu(processes: list[psutil.Process], record: dict) -> Iterator[None]:
 
 @contextlib.contextmanager
 def watched_by_browsers(session, namespace: str, browsers: int, record: dict,
-                        browser_nice: int = BROWSER_NICE) -> Iterator[None]:
-    """A dashboard node and ``browsers`` Chromium pages on it, live before this yields; the
-    browsers' processes run at CPU priority ``browser_nice`` (0: as started)."""
+                        browser_priority: str = "idle") -> Iterator[None]:
+    """A dashboard node and ``browsers`` Chromium pages on it, live before this yields, the
+    browsers at ``browser_priority`` (:data:`BROWSER_PRIORITIES`)."""
     with dashboard_node(session, namespace) as (port, dashboard), contextlib.ExitStack() as stack:
-        drivers = [stack.enter_context(headless_chromium()) for _ in range(browsers)]
+        drivers = [stack.enter_context(headless_chromium(priority=browser_priority)) for _ in range(browsers)]
         for driver in drivers:
             open_dashboard(driver, f"http://127.0.0.1:{port}")
         time.sleep(2.0)  # the scene's first full push reaches every page before timing
         pages = [p for d in drivers for p in psutil.Process(d.service.process.pid).children(recursive=True)]
-        for page in pages:
-            page.nice(browser_nice)
         with _timed_cpu([psutil.Process(dashboard.pid)] + pages, record):
             yield
 
@@ -219,7 +228,7 @@ def _ratio(base: dict, watched: dict, without: list[dict], with_watchers: list[d
 
 
 def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int = 2, rounds: int = 2,
-                            browser_nice: int = BROWSER_NICE) -> dict:
+                            browser_priority: str = "idle") -> dict:
     """Bench JSON entries: ``pipeline_no_dashboard_ms``, ``pipeline_<N>_stream_viewers_ms`` and
     ``pipeline_<N>_browsers_ms`` (capture to command, medians over ``rounds`` rounds of
     ``frames`` frames each, the conditions in turn) and ``pipeline_stream_viewers_p99_ratio``,
@@ -236,7 +245,7 @@ def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int
             frames=frames, fps=fps, watchers=lambda s, ns: watched_by_streams(s, ns, browsers, stream_records[-1])))
         browser_records.append({})
         browsed.append(bench_pipeline_stages(frames=frames, fps=fps, watchers=lambda s, ns: watched_by_browsers(
-            s, ns, browsers, browser_records[-1], browser_nice)))
+            s, ns, browsers, browser_records[-1], browser_priority)))
     base = _condition(without, "no dashboard")
     streams = _condition(
         streamed, f"dashboard node (nice 10) + {browsers} websocket viewers that render nothing "
@@ -244,8 +253,10 @@ def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int
         watch_cpu_cores=float(np.median([r["watch_cpu_cores"] for r in stream_records])),
         viewer_kbps=float(np.median([r["viewer_kbps"] for r in stream_records])))
     pages = _condition(
-        browsed, f"dashboard node (nice 10) + {browsers} headless Chromium (software WebGL, nice {browser_nice})",
-        watch_cpu_cores=float(np.median([r["watch_cpu_cores"] for r in browser_records])), browser_nice=browser_nice)
+        browsed, f"dashboard node (nice 10) + {browsers} headless Chromium (software WebGL, "
+                 f"{browser_priority} priority)",
+        watch_cpu_cores=float(np.median([r["watch_cpu_cores"] for r in browser_records])),
+        browser_priority=browser_priority)
     return {
         "pipeline_no_dashboard_ms": base,
         f"pipeline_{browsers}_stream_viewers_ms": streams,

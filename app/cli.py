@@ -228,7 +228,8 @@ def compare(a: tyro.conf.Positional[Path], b: tyro.conf.Positional[Path]) -> Non
 
 def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "policy", "faults", "all"]] = "all",
           out: Path | None = None, trials: int = 6, frames: int = 200, objects: int = 10,
-          pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0, browser_nice: int = 19,
+          pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0,
+          browser_priority: Literal["idle", "normal"] = "idle",
           seed: int = 0) -> None:
     """Benchmarks; prints a table and writes the Bench JSON.
 
@@ -249,14 +250,15 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
         browsers: with pipeline, time the stages alone, with a dashboard node and this many
             websocket viewers that render nothing (browsers elsewhere), and with the dashboard
             and this many headless Chromium pages, in turn, and report the p99 ratios.
-        browser_nice: CPU priority of those browsers (19: lowest, as viewers on other machines
-            would cost this one nothing; 0: as started).
+        browser_priority: CPU priority of those browsers: idle (Linux's SCHED_IDLE class, as
+            viewers on other machines would cost this one nothing) or normal (as they start).
         seed: seed of the benchmark trials.
     """
     from app.bench import run_benchmarks
 
     doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed, objects=objects,
-                         pipeline_frames=pipeline_frames, soak_s=soak_s, browsers=browsers, browser_nice=browser_nice)
+                         pipeline_frames=pipeline_frames, soak_s=soak_s, browsers=browsers,
+                         browser_priority=browser_priority)
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(doc, indent=1))

@@ -4,8 +4,10 @@ As on a real arm, the controller runs ruckig every control cycle (here every phy
 from the state of the trajectory it is following (position, velocity, acceleration) toward
 the newest commanded target, within the limits that command carries, and never faster than
 the command's duration (``minimum_duration``). A halt brakes to rest wherever the arm gets
-to (ruckig's velocity interface, target velocity 0). Only single-target planning is used;
-ruckig's intermediate waypoints (a cloud service) never are.
+to (ruckig's velocity interface, target velocity 0). A collision reflex brings the reference
+back to where the arm was held, jerk-limited from the reference's own state, so the commanded
+trajectory stays within the limits through it. Only single-target planning is used; ruckig's
+intermediate waypoints (a cloud service) never are.
 """
 
 from __future__ import annotations
@@ -28,10 +30,13 @@ class JointFollower:
         self.dq = np.zeros(N_JOINTS)
         self.ddq = np.zeros(N_JOINTS)
         self.failures = 0  # plans ruckig refused (the arm then brakes at its rated limits)
+        self.reflexing = False  # a collision reflex's return is under way: commands wait until it is at rest
+        self._rated: JointLimits | None = None  # the unscaled limits of the newest command
 
     def reset(self, q) -> None:
         self.q, self.dq, self.ddq = np.asarray(q, dtype=float).copy(), np.zeros(N_JOINTS), np.zeros(N_JOINTS)
         self._input = None
+        self.reflexing = False
 
     @property
     def moving(self) -> bool:
@@ -39,6 +44,7 @@ class JointFollower:
 
     def _new_input(self, limits: JointLimits, speed_scale: float, acceleration_scale: float,
                    jerk_scale: float) -> InputParameter:
+        self._rated = limits
         inp = InputParameter(N_JOINTS)
         inp.current_position, inp.current_velocity, inp.current_acceleration = self.q, self.dq, self.ddq
         inp.max_velocity = np.asarray(limits.velocity, float) * speed_scale
@@ -51,7 +57,9 @@ class JointFollower:
     def move_to(self, q_target, duration_s: float, limits: JointLimits, speed_scale: float = 1.0,
                 acceleration_scale: float = 1.0, jerk_scale: float = 1.0) -> None:
         """Follow a new trajectory to ``q_target`` at rest, taking at least ``duration_s``.
-        A ``speed_scale`` of 0 (or less) halts instead."""
+        A ``speed_scale`` of 0 (or less) halts instead. Ignored during a reflex's return."""
+        if self.reflexing:
+            return
         if not speed_scale > 0:
             self.halt(limits, acceleration_scale, jerk_scale)
             return
@@ -61,23 +69,33 @@ class JointFollower:
         self._input = inp
 
     def halt(self, limits: JointLimits, acceleration_scale: float = 1.0, jerk_scale: float = 1.0) -> None:
-        """Brake to rest within the given fractions of the rated limits."""
-        if not self.moving:
+        """Brake to rest within the given fractions of the rated limits (a reflex's return
+        already ends at rest)."""
+        if not self.moving or self.reflexing:
             return
         inp = self._new_input(limits, 1.0, acceleration_scale, jerk_scale)
         inp.control_interface = ControlInterface.Velocity
         self._input = inp
 
-    def reflex(self, q, dq) -> None:
-        """Collision reflex: something holds the arm back (its tracking error grew too large).
-        Continue from where the arm really is, at its real velocity, and brake to rest within
-        the current limits, so the stored-up error is not released at once when it frees."""
-        if self._input is None:
+    def reflex(self, q) -> None:
+        """Collision reflex: something holds the arm back at ``q`` (its tracking error grew too
+        large). The reference returns there and comes to rest, planned from its own position,
+        velocity and acceleration within the rated limits (the fastest lawful stop, as the
+        Panda's reflex brakes): the stored-up error is let go gradually rather than released at
+        once, and the command stays jerk-limited (a jump to the measured state would be a step
+        the Panda itself rejects)."""
+        if self._input is None or self.reflexing:
             return
-        self.q, self.dq, self.ddq = np.asarray(q, float).copy(), np.asarray(dq, float).copy(), np.zeros(N_JOINTS)
         inp = self._input
-        inp.current_position, inp.current_velocity, inp.current_acceleration = self.q, self.dq, self.ddq
-        inp.control_interface = ControlInterface.Velocity
+        inp.control_interface = ControlInterface.Position
+        inp.max_velocity = np.asarray(self._rated.velocity, float)
+        inp.max_acceleration = np.asarray(self._rated.acceleration, float)
+        inp.max_jerk = np.asarray(self._rated.jerk, float)
+        inp.target_position = np.asarray(q, dtype=float).copy()
+        inp.target_velocity = np.zeros(N_JOINTS)
+        inp.target_acceleration = np.zeros(N_JOINTS)
+        inp.minimum_duration = None
+        self.reflexing = True
 
     def _update(self) -> Result:
         try:
@@ -104,6 +122,7 @@ class JointFollower:
                 result = self._update()
             if result not in _PLANNED:
                 self._input, self.dq, self.ddq = None, np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+                self.reflexing = False
                 return self.q, self.dq, self.ddq
         self._out.pass_to_input(self._input)
         self.q = np.array(self._out.new_position)
@@ -112,4 +131,5 @@ class JointFollower:
         if result == Result.Finished:
             self.dq, self.ddq = np.zeros(N_JOINTS), np.zeros(N_JOINTS)  # at rest (target, or braked)
             self._input = None
+            self.reflexing = False
         return self.q, self.dq, self.ddq

@@ -330,11 +330,10 @@ class HandoverWorld:
                                          positionGains=self._arm_gains, physicsClientId=cid)
         pb.stepSimulation(physicsClientId=cid)
         self.time = t_next
-        if self.follower.moving and self.config.reflex_tracking_error_rad > 0:
+        if self.follower.moving and not self.follower.reflexing and self.config.reflex_tracking_error_rad > 0:
             q = self.joint_positions()
             if np.abs(q - self.reference_q).max() > self.config.reflex_tracking_error_rad:
-                self.follower.reflex(q, self.joint_velocities())
-                self.reference_q = q
+                self.follower.reflex(q)
                 self.reflexes += 1
         contacts = self.contact_state()
         self._apply_release_rule(contacts)

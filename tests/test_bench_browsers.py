@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import os
 import time
 
+import psutil
 import pytest
 
-from app.bench_browsers import LATENCY, bench_pipeline_browsers, listening_endpoint, watched_by_streams
+from app.bench_browsers import (LATENCY, bench_pipeline_browsers, headless_chromium, listening_endpoint,
+                                watched_by_streams)
 from app.bench_pipeline import free_loopback_port
+from app.priority import autogroup_nice
 from app.bench_stages import bench_pipeline_stages
 from app.transport import TransportConfig, open_session
 
@@ -46,3 +50,38 @@ def test_websocket_viewers_receive_the_dashboard_stream():
     assert result[LATENCY]["n"] > 30  # the pipeline ran while watched
     assert record["viewer_kbps"] > 10.0  # each viewer got the live scene, not just the first push
     assert 0.0 < record["watch_cpu_cores"] < 2.0
+
+
+def _scheduling_classes(driver) -> list[int]:
+    """The scheduling class of every live thread the driver started (threads come and go)."""
+    classes = []
+    for process in psutil.Process(driver.service.process.pid).children(recursive=True):
+        for thread in process.threads():
+            try:
+                classes.append(os.sched_getscheduler(thread.id))
+            except ProcessLookupError:
+                pass
+    return classes
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux scheduling classes")
+def test_idle_browsers_keep_every_thread_in_the_idle_class():
+    """Chromium run as root sets its compositor and IO threads to nice -8 itself (so nice 19 on
+    its processes never held): the idle class must hold for every thread it starts, in a
+    session of its own at nice 19."""
+    with headless_chromium(priority="idle") as driver:
+        driver.get("data:text/html,<canvas></canvas>")
+        classes = _scheduling_classes(driver)
+        assert len(classes) > 10  # browser, GPU and renderer processes with their threads
+        assert set(classes) == {os.SCHED_IDLE}
+        session = autogroup_nice(driver.service.process.pid)
+        assert session in (None, 19)  # None: a kernel without autogroups
+    with headless_chromium(priority="normal") as driver:
+        driver.get("data:text/html,<canvas></canvas>")
+        assert os.SCHED_IDLE not in _scheduling_classes(driver)
+
+
+def test_an_unknown_browser_priority_is_refused():
+    with pytest.raises(ValueError, match="browser priority must be one of"):
+        with headless_chromium(priority="low"):
+            pass

@@ -36,28 +36,40 @@ def test_follower_reference_stays_within_the_scaled_limits(offset, scale, switch
     q = [f.step()[0].copy() for _ in range(switch_after)]
     f.move_to(HOME - np.array(offset), 0.15, PANDA_JOINT_LIMITS, scale * 0.5, 0.3, 0.05)  # a new target mid-way
     q += [f.step()[0].copy() for _ in range(240)]
-    v = np.diff(np.array(q), axis=0) / DT
-    a = np.diff(v, axis=0) / DT
-    j = np.diff(a, axis=0) / DT
+    v, a, j = _finite_differences(q)
     tol = 1.02  # finite differences of the sampled reference
     assert np.all(np.abs(v) <= PANDA_JOINT_LIMITS.velocity * scale * 0.5 * tol + 1e-9)
     assert np.all(np.abs(a) <= PANDA_JOINT_LIMITS.acceleration * 0.3 * tol + 1e-6)
     assert np.all(np.abs(j) <= PANDA_JOINT_LIMITS.jerk * 0.05 * tol + 1e-3)
 
 
-def test_reflex_continues_from_the_measured_state_and_brakes_to_rest():
+def _finite_differences(q):
+    v = np.diff(np.array(q), axis=0) / DT
+    a = np.diff(v, axis=0) / DT
+    return v, a, np.diff(a, axis=0) / DT
+
+
+def test_reflex_brings_the_reference_back_to_the_held_arm_within_the_limits():
     f = JointFollower(HOME, DT)
     f.move_to(HOME + 0.5, 0.15, PANDA_JOINT_LIMITS, 0.5, 0.3, 0.05)
-    for _ in range(60):
-        f.step()
-    held_back = HOME + 0.01  # where a contact kept the arm, nearly at rest
-    f.reflex(held_back, np.full(7, 0.02))
-    q = [f.step()[0].copy() for _ in range(240)]
-    assert not f.moving and np.all(f.dq == 0.0)
-    assert np.abs(q[0] - held_back).max() < 1e-3  # from where the arm is, not where the plan was
-    assert np.abs(q[-1] - held_back).max() < 0.01  # braked there: no run toward the old target
-    a = np.diff(np.diff(np.array(q), axis=0), axis=0) / DT**2
-    assert np.all(np.abs(a) <= PANDA_JOINT_LIMITS.acceleration * 0.3 * 1.02 + 1e-6)
+    q = [f.step()[0].copy() for _ in range(60)]
+    held_back = q[-1] - 0.12  # where a contact kept the arm, behind its moving reference
+    f.reflex(held_back)
+    assert f.reflexing
+    f.move_to(HOME + 0.5, 0.15, PANDA_JOINT_LIMITS, 0.5, 0.3, 0.05)  # commands wait for the reflex
+    f.halt(PANDA_JOINT_LIMITS)
+    q += [f.step()[0].copy() for _ in range(480)]
+    assert not f.moving and not f.reflexing and np.all(f.dq == 0.0)
+    np.testing.assert_allclose(q[-1], held_back, atol=1e-9)  # let go of the stored-up error
+    # continuous through the reflex (no step to the measured state), braking within the rated limits
+    v, a, j = _finite_differences(q)
+    tol = 1.02  # finite differences of the sampled reference
+    assert np.all(np.abs(v) <= PANDA_JOINT_LIMITS.velocity * tol + 1e-9)
+    assert np.all(np.abs(a) <= PANDA_JOINT_LIMITS.acceleration * tol + 1e-6)
+    assert np.all(np.abs(j) <= PANDA_JOINT_LIMITS.jerk * tol + 1e-3)
+    assert np.abs(a).max() > PANDA_JOINT_LIMITS.acceleration.min() * 0.3  # harder than the HRI profile
+    f.move_to(HOME, 0.15, PANDA_JOINT_LIMITS)  # at rest: commands move it again
+    assert f.moving
 
 
 def test_joint_motion_measured_in_a_trial_stays_within_the_rated_limits():
@@ -131,7 +143,8 @@ def test_stale_perception_stops_and_fresh_perception_resumes():
 
 def test_collision_reflex_bounds_the_tracking_error_when_a_contact_holds_the_arm():
     # the expert's fingers strike the held newspaper on this trial: without the reflex the wrist
-    # fell far behind its reference and kept pushing against the person's grip
+    # fell far behind its reference and kept pushing against the person's grip; a reflex that
+    # jumped the reference to the measured state commanded 25 times the rated acceleration
     runner = TrialRunner(TrialKey("newspaper", "middle", 2, 0), make_policy("expert"), to_joints=LockstepSafety())
     threshold = runner.world.config.reflex_tracking_error_rad
     worst = 0.0
@@ -146,6 +159,9 @@ def test_collision_reflex_bounds_the_tracking_error_when_a_contact_holds_the_arm
     runner.physics_step = measured_step
     result = runner.run()
     assert runner.world.reflexes > 0
-    assert worst <= threshold
+    assert worst <= threshold * 1.1  # the reference's braking distance past the trigger: millimetres
+    commanded = (result.max_commanded_joint_velocity_ratio, result.max_commanded_joint_acceleration_ratio,
+                 result.max_commanded_joint_jerk_ratio)
+    assert all(0.0 < ratio <= 1.0 + 1e-9 for ratio in commanded)
     reflex_stops = [e for e in result.events if e.get("detail", {}).get("reason") == "collision_reflex"]
     assert len(reflex_stops) == runner.world.reflexes and result.protective_stops >= len(reflex_stops)

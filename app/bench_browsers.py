@@ -115,8 +115,7 @@ def dashboard_node(session, namespace: str) -> Iterator[tuple[int, subprocess.Po
     """A dashboard node process on the pipeline's namespace, alive: yields its port and process."""
     port = free_loopback_port()
     argv = node_argv("dashboard", listening_endpoint(session), namespace, "--host", "127.0.0.1", "--port", str(port))
-    # a session of its own, as the supervisor starts it in `handover run`
-    dashboard = subprocess.Popen(argv, stdout=subprocess.DEVNULL, start_new_session=True)
+    dashboard = subprocess.Popen(argv, stdout=subprocess.DEVNULL)
     monitor = HeartbeatMonitor(session, namespace, timeout_s=SupervisorConfig().stale_after_s)
     try:
         wait_alive(monitor, ["dashboard"], PAGE_TIMEOUT_S)

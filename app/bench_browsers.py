@@ -54,7 +54,8 @@ def headless_chromium(window_size: str = "1400,900", page_timeout_s: float = PAG
                       priority: str = "normal") -> Iterator:
     """A selenium driver of Debian's headless Chromium with the system chromedriver (nothing
     downloaded); WebGL through SwiftShader, as there is no GPU. ``priority`` "idle": the
-    driver and the browser run in the SCHED_IDLE class (see :data:`BROWSER_PRIORITIES`)."""
+    driver and the browser run in a session of their own at nice 19 in the SCHED_IDLE class
+    (see :data:`BROWSER_PRIORITIES`)."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 

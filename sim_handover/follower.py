@@ -86,15 +86,9 @@ class JointFollower:
         the Panda itself rejects)."""
         if self._input is None or self.reflexing:
             return
-        inp = self._input
-        inp.control_interface = ControlInterface.Position
-        inp.max_velocity = np.asarray(self._rated.velocity, float)
-        inp.max_acceleration = np.asarray(self._rated.acceleration, float)
-        inp.max_jerk = np.asarray(self._rated.jerk, float)
+        inp = self._new_input(self._rated, 1.0, 1.0, 1.0)
         inp.target_position = np.asarray(q, dtype=float).copy()
-        inp.target_velocity = np.zeros(N_JOINTS)
-        inp.target_acceleration = np.zeros(N_JOINTS)
-        inp.minimum_duration = None
+        self._input = inp
         self.reflexing = True
 
     def _update(self) -> Result:

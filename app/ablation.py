@@ -2,8 +2,11 @@
 Tables 1-2 style), written as Markdown with the command that produced it.
 
 A row is ``label=policy`` (any name ``handover trials --policy`` takes). The default rows are
-the baselines and the snapshots one GA-DDPG training run leaves (``policy_<phase>.pt``, see
-policy/training/loop.py): the actor after BC, after BC + DAgger, and after TD3 (``policy.pt``).
+the baselines and the snapshots the shipped training runs leave (``policy_<phase>.pt``, see
+policy/training/loop.py): the recipe without the goal auxiliary losses after BC and after BC +
+DAgger (``checkpoints/gaddpg_no_goal_aux``), the shipped recipe after BC, after BC + DAgger and
+after TD3 (``checkpoints/gaddpg``), and the shipped recipe without the hand points
+(``checkpoints/gaddpg_no_hand``).
 """
 
 from __future__ import annotations
@@ -13,9 +16,12 @@ from sim_handover.motions import MOVING_SETTINGS, SETTINGS
 DEFAULT_ROWS = (
     "servo=servo",
     "expert (privileged)=expert",
+    "BC=checkpoints/gaddpg_no_goal_aux/policy_bc.pt",
+    "BC + DAgger=checkpoints/gaddpg_no_goal_aux/policy.pt",
     "BC + goal aux=checkpoints/gaddpg/policy_bc.pt",
     "BC + DAgger + goal aux=checkpoints/gaddpg/policy_dagger.pt",
     "GA-DDPG (TD3 + goal aux on actor and critic)=checkpoints/gaddpg/policy.pt",
+    "GA-DDPG without hand points=checkpoints/gaddpg_no_hand/policy.pt",
 )
 
 

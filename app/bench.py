@@ -168,8 +168,9 @@ def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int
             results.update(bench_pipeline_stages(frames=pipeline_frames, fps=30.0))
     if which in ("policy", "all"):  # two threads: before pinning this process to a core
         from app.bench_policy import bench_policy
+        from app.policies import DEFAULT_CHECKPOINT
 
-        results.update(bench_policy(seed=seed))
+        results.update(bench_policy(seed=seed, checkpoint=DEFAULT_CHECKPOINT))
     _one_core()
     if which in ("sim", "all"):
         results.update(bench_camera(config, frames, seed))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import time
+from pathlib import Path
 from typing import Callable, Optional
 
 import torch
@@ -130,10 +131,14 @@ def time_updates(step: TD3Step, batch: int, updates: int, warmup: int = 1) -> di
 
 
 def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates: int = 5,
-                 batch: int = TRAIN_BATCH, threads: int = 2, seed: int = 0) -> dict:
+                 batch: int = TRAIN_BATCH, threads: int = 2, seed: int = 0,
+                 checkpoint: Optional[Path] = None) -> dict:
+    """The figures above; with ``checkpoint`` (a gaddpg ``policy.pt``) also that actor's
+    inference at its own input size (object plus hand points), which the 1024-point figure
+    does not cover when the policy sees the hand."""
     from app.bench import stats
 
-    from policy.gaddpg import NetworkConfig
+    from policy.gaddpg import NetworkConfig, load_policy
 
     trunk = NetworkConfig().trunk if trunk is None else trunk  # the shipped policy's trunk
     previous_threads = torch.get_num_threads()
@@ -143,12 +148,16 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
         step = TD3Step(trunk)
         inference = time_inference(copy.deepcopy(step.actor), calls)
         train = time_updates(step, batch, updates)
+        if checkpoint is not None:
+            shipped, shipped_config = load_policy(checkpoint, torch.device("cpu"))
+            shipped_points = shipped_config.features.n_points
+            shipped_inference = time_inference(shipped, calls, points=shipped_points)
     finally:
         torch.set_num_threads(previous_threads)
     sizes = {"trunk": f"sa1 nsample {trunk.sa1.nsample} mlp {trunk.sa1.mlp}, sa2 nsample {trunk.sa2.nsample} "
                       f"mlp {trunk.sa2.mlp}, sa3 mlp {trunk.sa3.mlp}, fc {trunk.fc}, norm {trunk.norm}",
              "threads": threads}
-    return {
+    results = {
         "policy_actor_inference_ms": stats(inference, "ms", batch=1, points=POINTS, **sizes,
                                            note="actor forward in eval mode, sampling and grouping included"),
         "policy_train_update_ms": stats(
@@ -159,3 +168,9 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
             note="one TD3 update: groups of s and s' once, critic step (targets, both twins, goal heads), "
                  "actor step through Q1 (BC + goal), Polyak targets"),
     }
+    if checkpoint is not None:
+        results["policy_actor_inference_checkpoint_ms"] = stats(
+            shipped_inference, "ms", batch=1, points=shipped_points, checkpoint=str(checkpoint), threads=threads,
+            hand_points=shipped_config.features.hand_points,
+            note="the checkpoint's actor forward in eval mode at its own input size, sampling and grouping included")
+    return results

@@ -145,7 +145,7 @@ def ablation(rows: tuple[str, ...] = (), objects: str = "all", settings: str = "
 
     Args:
         rows: label=policy pairs (policy as for `handover trials`); default: servo, expert and
-            the BC, BC + DAgger and final snapshots of checkpoints/gaddpg.
+            the snapshots of checkpoints/gaddpg, gaddpg_no_goal_aux and gaddpg_no_hand.
         objects: 'all', or comma-separated library names / pool_NNN.
         settings: 'all', or comma-separated settings.
         repeats: trials per object and setting.
@@ -239,8 +239,9 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
             to perception track over Zenoh on loopback, the perception node in its own
             process; then capture to a command at the robot per stage, through perception,
             policy and safety node processes), policy (GA-DDPG actor batch-1 inference at
-            1024 points and one training update, 2 threads), faults (the safety layer's fault
-            cases: safe state, time to reach it, record complete; not part of all).
+            1024 points and at the shipped checkpoint's input size, one training update, 2
+            threads), faults (the safety layer's fault cases: safe state, time to reach it,
+            record complete; not part of all).
         out: write the Bench JSON here.
         trials: headless expert trials timed for throughput.
         frames: camera frames timed for frame cost.

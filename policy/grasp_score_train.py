@@ -116,7 +116,9 @@ def compare_gate(keys: list[TrialKey], policies: tuple[str, ...], make_policy: C
     jobs = [GateTrialJob(k, p, make_policy, make_to_joints, config, near_m) for p in policies for k in keys]
     bar = tqdm(total=len(jobs), desc="gate trials", unit="trial", disable=not progress, dynamic_ncols=True)
     records = []
-    pool = mp.get_context("fork").Pool(workers, maxtasksperchild=10) if workers > 1 else None
+    # forkserver, not fork (as sim_handover/batch.py): the caller has loaded a torch policy to
+    # check it, and a forked child inherits its thread pools' locks held and hangs on them
+    pool = mp.get_context("forkserver").Pool(workers, maxtasksperchild=10) if workers > 1 else None
     try:
         for record in (pool.imap(_gate_trial, jobs) if pool else map(_gate_trial, jobs)):
             records.append(record)

@@ -179,3 +179,19 @@ def test_parallel_trials_of_a_learned_policy_finish(checkpoint, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     trials = json.loads(out.read_text())["trials"]
     assert len(trials) == 2 and all(t["outcome"] in OUTCOMES and t["outcome"] != "error" for t in trials)
+
+
+def test_the_gate_comparison_runs_in_worker_processes_after_the_parent_loaded_torch(checkpoint):
+    """`handover gate-trials --workers 2` loads the policy in the parent first (to fail early);
+    with forked workers the children hung on the torch thread pools' inherited locks."""
+    from app.lockstep import LockstepSafety
+    from policy.grasp_score_train import compare_gate
+
+    make_policy(str(checkpoint)).predict  # the parent's torch is initialised, as in the CLI
+    torch.ones(64, 64) @ torch.ones(64, 64)
+    config = TrialConfig(judge=dataclasses.replace(JudgeConfig(), timeout_s=1.0))
+    keys = [TrialKey("medicine_box", "middle", r, 0) for r in range(2)]
+    doc = compare_gate(keys, (str(checkpoint),), make_policy, LockstepSafety, config=config, workers=2, progress=False)
+    report = doc["policies"][str(checkpoint)]
+    assert report["n"] == 2
+    assert sum(report["failure_rates"].values()) + report["success_rate"] == pytest.approx(1.0)

@@ -5,15 +5,14 @@ grasp-score gate (it drives ``sim_handover``; inference lives in ``policy.grasp_
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing as mp
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from tqdm import tqdm
 
 from policy.grasp_data import SPLITS, GraspDataConfig, build_datasets, load_dataset
 from policy.grasp_score import TrainScoreConfig, fit_and_report
+from sim_handover.batch import in_workers
 from sim_handover.interface import Action, Observation
 from sim_handover.objects import resolve_object
 from sim_handover.outcomes import summarize
@@ -114,19 +113,7 @@ def compare_gate(keys: list[TrialKey], policies: tuple[str, ...], make_policy: C
     """The same trials under each policy: the Trials summary plus attempts per success and the
     time from arriving near the grasp to closing (first attempt)."""
     jobs = [GateTrialJob(k, p, make_policy, make_to_joints, config, near_m) for p in policies for k in keys]
-    bar = tqdm(total=len(jobs), desc="gate trials", unit="trial", disable=not progress, dynamic_ncols=True)
-    records = []
-    # forkserver, not fork (as sim_handover/batch.py): the caller has loaded a torch policy to
-    # check it, and a forked child inherits its thread pools' locks held and hangs on them
-    pool = mp.get_context("forkserver").Pool(workers, maxtasksperchild=10) if workers > 1 else None
-    try:
-        for record in (pool.imap(_gate_trial, jobs) if pool else map(_gate_trial, jobs)):
-            records.append(record)
-            bar.update()
-    finally:
-        bar.close()
-        if pool:
-            pool.close()
+    records = list(in_workers(_gate_trial, jobs, workers, progress, desc="gate trials"))
     report = {}
     for p in policies:
         trials = [r for r in records if r["policy"] == p]

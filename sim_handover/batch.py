@@ -9,7 +9,7 @@ import multiprocessing as mp
 import traceback
 from collections import defaultdict
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 from tqdm import tqdm
 
@@ -56,26 +56,33 @@ def run_job(job: BatchJob) -> TrialResult | dict:
         return {"key": job.key, "error": traceback.format_exc()}
 
 
-def run_batch(jobs: list[BatchJob], workers: int = 1, progress: bool = True,
-              on_result: Callable[[TrialResult | dict], None] | None = None) -> list[TrialResult | dict]:
-    """Run the jobs; ``on_result`` sees each result as soon as it is in (the study recorder
-    stores it then, so a crash loses no finished trial)."""
-    bar = tqdm(total=len(jobs), desc="trials", unit="trial", disable=not progress, dynamic_ncols=True)
-    results = []
+def in_workers(fn: Callable, jobs: list, workers: int = 1, progress: bool = True, desc: str = "trials") -> Iterator:
+    """``fn`` over ``jobs`` in order, in ``workers`` processes (in this one for 1), with a
+    progress bar; each result is yielded as soon as it is in."""
+    bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not progress, dynamic_ncols=True)
     with contextlib.ExitStack() as stack:
+        stack.callback(bar.close)
         if workers <= 1:
-            stream = map(run_job, jobs)
+            stream = map(fn, jobs)
         else:
             # forkserver, not fork: a parent that loaded a torch policy (to check it before the
             # batch) has thread pools whose locks a forked child inherits held, and hangs on
             pool = stack.enter_context(mp.get_context("forkserver").Pool(workers, maxtasksperchild=20))
-            stream = pool.imap(run_job, jobs)
+            stream = pool.imap(fn, jobs)
         for result in stream:
-            results.append(result)
-            if on_result is not None:
-                on_result(result)
+            yield result
             bar.update()
-    bar.close()
+
+
+def run_batch(jobs: list[BatchJob], workers: int = 1, progress: bool = True,
+              on_result: Callable[[TrialResult | dict], None] | None = None) -> list[TrialResult | dict]:
+    """Run the jobs; ``on_result`` sees each result as soon as it is in (the study recorder
+    stores it then, so a crash loses no finished trial)."""
+    results = []
+    for result in in_workers(run_job, jobs, workers, progress):
+        results.append(result)
+        if on_result is not None:
+            on_result(result)
     return results
 
 

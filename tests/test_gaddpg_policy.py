@@ -187,8 +187,8 @@ def test_the_gate_comparison_runs_in_worker_processes_after_the_parent_loaded_to
     from app.lockstep import LockstepSafety
     from policy.grasp_score_train import compare_gate
 
-    make_policy(str(checkpoint)).predict  # the parent's torch is initialised, as in the CLI
-    torch.ones(64, 64) @ torch.ones(64, 64)
+    make_policy(str(checkpoint))  # the parent loads the policy first, as the CLI does
+    torch.ones(64, 64) @ torch.ones(64, 64)  # ... and its torch thread pools are up
     config = TrialConfig(judge=dataclasses.replace(JudgeConfig(), timeout_s=1.0))
     keys = [TrialKey("medicine_box", "middle", r, 0) for r in range(2)]
     doc = compare_gate(keys, (str(checkpoint),), make_policy, LockstepSafety, config=config, workers=2, progress=False)

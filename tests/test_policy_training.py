@@ -143,11 +143,33 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     assert rows[0]["updates"] == 2 * bc_only.schedule.updates_per_iteration + 10  # the count went on
     assert all(not r["errors"] for r in rows), rows
     assert rows[0]["onpolicy_buffer"] > 0 and rows[0]["goal_error_m"] is not None
+    assert all(r["heldout_bc_loss"] > 0 for r in _rows(tmp_path))  # every iteration brought labelled steps
     assert np.isfinite(rows[1]["critic_loss"]) and np.isfinite(rows[1]["actor_loss"])
     assert [r["iteration"] for r in _rows(tmp_path)] == [0, 1, 2, 3]
     assert torch.load(tmp_path / "state.pt", weights_only=True)["iteration"] == 3
     assert len(list(tmp_path.glob("replay_*.npz"))) == 2  # only the last checkpoint's buffers
     assert (tmp_path / "training.png").stat().st_size > 0
+
+
+def test_the_heldout_bc_loss_is_the_actors_loss_and_leaves_training_as_it_was():
+    config = _tiny()
+    agent = Agent(config.policy, config.optim, torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    n, n_points = 40, config.policy.features.n_points
+    steps = {"points": rng.normal(scale=0.1, size=(n, n_points, 3)).astype(np.float32),
+             "labels": np.zeros((n, n_points), np.uint8), "remaining": rng.random(n).astype(np.float32),
+             "action": np.zeros((n, 6), np.float32),
+             "expert_action": rng.uniform(-0.05, 0.05, (n, 6)).astype(np.float32),
+             "has_expert": np.arange(n) % 3 != 0, "goal": np.tile([1, 0, 0, 0, 0, 0, 0.1], (n, 1)).astype(np.float32),
+             "has_goal": np.ones(n, bool), "reward": np.zeros(n, np.float32), "done": np.arange(n) == n - 1}
+    weights = [p.clone() for p in agent.actor.parameters()]
+    rng_state = torch.get_rng_state()
+    loss = agent.heldout_bc_loss(steps, chunk=7)  # chunks that do not divide the steps
+    assert torch.equal(torch.get_rng_state(), rng_state)
+    assert all(torch.equal(a, b) for a, b in zip(weights, agent.actor.parameters()))
+    labelled = {k: v[steps["has_expert"]] for k, v in steps.items()}
+    assert loss == pytest.approx(_bc_loss(agent.actor, labelled, config), rel=1e-5)
+    assert agent.heldout_bc_loss(dict(steps, has_expert=np.zeros(n, bool))) is None
 
 
 def test_sync_targets_copies_the_trained_networks():

@@ -105,6 +105,24 @@ class Agent:
         return {"bc_loss": bc.item(), "goal_loss": aux.item(), "lr": lr}
 
     @torch.no_grad()
+    def heldout_bc_loss(self, steps: dict[str, np.ndarray], chunk: int = 128) -> float | None:
+        """The actor's BC loss (eval mode, no update) on expert-labelled ``steps`` it has not
+        trained on: set against the training batches' loss it tells fitting the buffers from
+        acting well in new states. None when no step has a label. Draws nothing from torch's
+        random stream (eval mode, deterministic sampling), so training runs the same with it."""
+        labelled = np.flatnonzero(steps["has_expert"])
+        if not len(labelled):
+            return None
+        self.actor.eval()
+        total = 0.0
+        for start in range(0, len(labelled), chunk):
+            idx = labelled[start:start + chunk]
+            b = self.tensors({k: v[idx] for k, v in steps.items()}, with_next=False)
+            action, _ = self._act(self.actor, b)
+            total += bc_loss(action, b["expert_action"]).item() * len(idx)
+        return total / len(labelled)
+
+    @torch.no_grad()
     def sync_targets(self) -> None:
         """Targets become copies of the networks (TD3 starts from the actor that BC and DAgger
         trained, not from the initial one its target would otherwise still hold)."""

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from policy.augment import random_half_turn
 from policy.gaddpg import save_policy
 from policy.replay import ReplayBuffer
 from policy.training.agent import Agent
@@ -113,7 +114,10 @@ def mixed_batch(expert: ReplayBuffer, onpolicy: ReplayBuffer, config: TrainConfi
     if not len(expert):
         n_on = size
     parts = [b.sample(n, rng) for b, n in ((expert, size - n_on), (onpolicy, n_on)) if n > 0]
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    if config.optim.half_turn_augment > 0:
+        batch = random_half_turn(batch, rng, config.optim.half_turn_augment)
+    return batch
 
 
 def _device(name: str) -> torch.device:
@@ -323,14 +327,19 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
         agent.actor.eval()
         save_policy(files.rollout_actor, agent.actor, config.policy)
     results = pool.map(run_rollout, iteration_jobs(config, iteration, files.rollout_actor, objects))
+    fresh = []
     for r in results:
         if r.outcome == "error" or not len(r.episode.get("reward", ())):
             continue
         if r.behaviour == "expert":
-            expert.add_episode(r.episode)
+            episode = r.episode
+            expert.add_episode(episode)
         else:
             episode = dict(r.episode, has_expert=r.episode["has_expert"] & config.exploration.dagger_labels)
             onpolicy.add_episode(episode)
+        fresh.append(episode)
+    # this iteration's steps, before the actor trains on them: its loss on states it has not seen
+    heldout = agent.heldout_bc_loss({k: np.concatenate([e[k] for e in fresh]) for k in fresh[0]}) if fresh else None
     t1, cpu1 = time.perf_counter(), time.process_time()
     sums: dict[str, list[float]] = defaultdict(list)
     if phase == "td3" and s.td3_index(iteration) == 0:
@@ -347,7 +356,7 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
     t2, cpu2 = time.perf_counter(), time.process_time()
     errors = [r.error for r in results if r.error]
     return {"iteration": iteration, "phase": phase, **_summarise_rollouts(results),
-            **{k: float(np.mean(v)) for k, v in sums.items()}, "updates": agent.updates,
+            **{k: float(np.mean(v)) for k, v in sums.items()}, "heldout_bc_loss": heldout, "updates": agent.updates,
             "expert_buffer": len(expert), "onpolicy_buffer": len(onpolicy), "rollout_s": t1 - t0,
             "update_s": t2 - t1, "rollout_cpu_s": float(sum(r.cpu_s for r in results)), "update_cpu_s": cpu2 - cpu1,
             "errors": errors[:2]}

@@ -20,7 +20,7 @@ def plot_training(metrics_path: Path, out_path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     rows = read_metrics(metrics_path)
-    panels = [("losses", ("bc_loss", "goal_loss", "critic_loss")), ("rollout success (bc: the DART expert)", ("success",)),
+    panels = [("losses", ("bc_loss", "heldout_bc_loss", "goal_loss", "critic_loss")), ("rollout success (bc: the DART expert)", ("success",)),
               ("goal error (m)", ("goal_error_m",))]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2))
     for ax, (title, keys) in zip(axes, panels):

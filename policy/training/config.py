@@ -112,7 +112,6 @@ class OptimConfig:
     target_noise: float = 0.2  # TD3 smoothing, fractions of the action bound
     target_noise_clip: float = 0.5
     smooth_l1: bool = True  # critic TD loss as in the original code
-    half_turn_augment: float = 0.0  # probability that a batch step is seen from the half-turned hand (policy/augment.py)
     bf16: bool = False  # autocast the network passes to bfloat16 (CPU AMX / GPU)
     expert_capacity: int = 50_000
     onpolicy_capacity: int = 100_000

@@ -30,7 +30,6 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from policy.augment import random_half_turn
 from policy.gaddpg import save_policy
 from policy.replay import ReplayBuffer
 from policy.training.agent import Agent
@@ -114,10 +113,7 @@ def mixed_batch(expert: ReplayBuffer, onpolicy: ReplayBuffer, config: TrainConfi
     if not len(expert):
         n_on = size
     parts = [b.sample(n, rng) for b, n in ((expert, size - n_on), (onpolicy, n_on)) if n > 0]
-    batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    if config.optim.half_turn_augment > 0:
-        batch = random_half_turn(batch, rng, config.optim.half_turn_augment)
-    return batch
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def _device(name: str) -> torch.device:

@@ -334,9 +334,9 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
             episode = dict(r.episode, has_expert=r.episode["has_expert"] & config.exploration.dagger_labels)
             onpolicy.add_episode(episode)
         fresh.append(episode)
+    t1, cpu1 = time.perf_counter(), time.process_time()  # the scoring below counts as update time
     # this iteration's steps, before the actor trains on them: its loss on states it has not seen
     heldout = agent.heldout_bc_loss({k: np.concatenate([e[k] for e in fresh]) for k in fresh[0]}) if fresh else None
-    t1, cpu1 = time.perf_counter(), time.process_time()
     sums: dict[str, list[float]] = defaultdict(list)
     if phase == "td3" and s.td3_index(iteration) == 0:
         agent.sync_targets()

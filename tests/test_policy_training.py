@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 from pathlib import Path
@@ -151,17 +152,27 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     assert (tmp_path / "training.png").stat().st_size > 0
 
 
+def _synthetic_steps(config: TrainConfig, n: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """``n`` made-up steps (a third without an expert label) with their successors."""
+    rng = np.random.default_rng(seed)
+    n_points = config.policy.features.n_points
+    steps = {"action": rng.uniform(-0.05, 0.05, (n, 6)).astype(np.float32),
+             "expert_action": rng.uniform(-0.05, 0.05, (n, 6)).astype(np.float32),
+             "has_expert": np.arange(n) % 3 != 0, "goal": np.tile([1, 0, 0, 0, 0, 0, 0.1], (n, 1)).astype(np.float32),
+             "has_goal": np.ones(n, bool), "reward": (np.arange(n) == n - 1).astype(np.float32),
+             "done": np.arange(n) == n - 1}
+    for prefix in ("", "next_"):
+        steps[prefix + "points"] = rng.normal(scale=0.1, size=(n, n_points, 3)).astype(np.float32)
+        steps[prefix + "labels"] = np.zeros((n, n_points), np.uint8)
+        steps[prefix + "remaining"] = rng.random(n).astype(np.float32)
+    return steps
+
+
 def test_the_heldout_bc_loss_is_the_actors_loss_and_leaves_training_as_it_was():
     config = _tiny()
     agent = Agent(config.policy, config.optim, torch.device("cpu"))
-    rng = np.random.default_rng(0)
-    n, n_points = 40, config.policy.features.n_points
-    steps = {"points": rng.normal(scale=0.1, size=(n, n_points, 3)).astype(np.float32),
-             "labels": np.zeros((n, n_points), np.uint8), "remaining": rng.random(n).astype(np.float32),
-             "action": np.zeros((n, 6), np.float32),
-             "expert_action": rng.uniform(-0.05, 0.05, (n, 6)).astype(np.float32),
-             "has_expert": np.arange(n) % 3 != 0, "goal": np.tile([1, 0, 0, 0, 0, 0, 0.1], (n, 1)).astype(np.float32),
-             "has_goal": np.ones(n, bool), "reward": np.zeros(n, np.float32), "done": np.arange(n) == n - 1}
+    n = 40
+    steps = _synthetic_steps(config, n)
     weights = [p.clone() for p in agent.actor.parameters()]
     rng_state = torch.get_rng_state()
     loss = agent.heldout_bc_loss(steps, chunk=7)  # chunks that do not divide the steps
@@ -170,6 +181,30 @@ def test_the_heldout_bc_loss_is_the_actors_loss_and_leaves_training_as_it_was():
     labelled = {k: v[steps["has_expert"]] for k, v in steps.items()}
     assert loss == pytest.approx(_bc_loss(agent.actor, labelled, config), rel=1e-5)
     assert agent.heldout_bc_loss(dict(steps, has_expert=np.zeros(n, bool))) is None
+
+
+def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss():
+    config = _tiny()
+    config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, bc_weight=0.7, policy_delay=1))
+    agent = Agent(config.policy, config.optim, torch.device("cpu"))
+    batch = _synthetic_steps(config, 24)
+    before = copy.deepcopy(agent)
+    metrics = agent.td3_update(batch, use_q=True)
+    # the same norms by hand, on the networks as they were before the update's critic step
+    # changed the critic: recompute Q with the critic the update used (its state after the step)
+    b = before.tensors(batch, with_next=False)
+    before.critic.load_state_dict(agent.critic.state_dict())
+    before._train_mode(freeze_trunks=False)
+    action, _ = before._act(before.actor, b)
+    q = before.critic.q1(b["points"], b["channels"], action, b["remaining"], groups=b["groups"])
+    for name, term in (("actor_bc_grad_norm", 0.7 * bc_loss(action, b["expert_action"], b["has_expert"])),
+                       ("actor_q_grad_norm", 0.3 * -q.mean())):
+        before.actor.zero_grad()
+        term.backward(retain_graph=True)
+        norm = torch.sqrt(sum((p.grad ** 2).sum() for p in before.actor.parameters() if p.grad is not None))
+        assert metrics[name] == pytest.approx(norm.item(), rel=1e-4) and metrics[name] > 0
+    warm_up = Agent(config.policy, config.optim, torch.device("cpu")).td3_update(batch, use_q=False)
+    assert "actor_q_grad_norm" not in warm_up and "actor_loss" in warm_up  # no Q term while the critic warms up
 
 
 def test_sync_targets_copies_the_trained_networks():

@@ -165,6 +165,8 @@ class Agent:
                     q = self.critic.q1(b["points"], b["channels"], action, b["remaining"], groups=b["groups"]).float()
             la = actor_loss(action, q, b["expert_action"], b["has_expert"], goal if o.goal_aux else None,
                             goal_target, b["has_goal"], bc_weight=o.bc_weight)
+            if q is not None:
+                metrics.update(self._action_term_grad_norms(action, q, b))
             self._step(self.actor_opt, la)
             self.critic_opt.zero_grad(set_to_none=True)  # -Q reached the critic's weights: drop it
             with torch.no_grad():
@@ -177,6 +179,19 @@ class Agent:
         if self.updates % o.twin2_copy_every == 0:
             _polyak(self.critic_target.twin2, self.critic.twin2, 1.0)
         return metrics
+
+    def _action_term_grad_norms(self, action: torch.Tensor, q: torch.Tensor, b) -> dict[str, float]:
+        """Gradient norms over the actor's weights of Eq. 4's two action terms, lambda L_BC and
+        (1 - lambda)(-Q). Adam scales the summed gradient, so lambda alone does not say which
+        term steers the actor: these do."""
+        params = [p for p in self.actor.parameters() if p.requires_grad]
+        terms = {"actor_bc_grad_norm": self.optim.bc_weight * bc_loss(action, b["expert_action"], b["has_expert"]),
+                 "actor_q_grad_norm": (1.0 - self.optim.bc_weight) * -q.mean()}
+        norms = {}
+        for name, term in terms.items():
+            grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+            norms[name] = float(torch.sqrt(sum((g.float() ** 2).sum() for g in grads if g is not None)))
+        return norms
 
     # ------------------------------------------------------------------ state
 

@@ -135,6 +135,9 @@ def format_table(doc: dict) -> str:
     )
     closes = summary.get("by_final_close_reason") or {}
     if closes:
-        lines.append("last close: " + "  ".join(
-            f"{reason} {g['n']} ({g['success_rate']:.0%} success)" for reason, g in closes.items()))
+        def close(reason: str, g: dict) -> str:
+            error = g.get("median_grasp_error_m")
+            where = f", median {error * 100:.1f} cm from a grasp" if error is not None else ""
+            return f"{reason} {g['n']} ({g['success_rate']:.0%} success{where})"
+        lines.append("last close: " + "  ".join(close(reason, g) for reason, g in closes.items()))
     return "\n".join(lines)

@@ -17,8 +17,11 @@ def _rate(rows: list[dict]) -> dict:
 
 
 def _final_close(rows: list[dict]) -> dict:
-    """Trials grouped by why their last grasp closed: how often each ended in each outcome."""
-    return {**_rate(rows), "outcomes": dict(Counter(r["outcome"] for r in rows))}
+    """Trials grouped by why their last grasp closed: how often each ended in each outcome, and
+    how far from a grasp the hand was at that close (the median; None for records without it)."""
+    errors = [r["final_close_grasp_error_m"] for r in rows if r.get("final_close_grasp_error_m") is not None]
+    return {**_rate(rows), "outcomes": dict(Counter(r["outcome"] for r in rows)),
+            "median_grasp_error_m": float(np.median(errors)) if errors else None}
 
 
 def summarize(trials: list[dict]) -> dict:

@@ -19,7 +19,7 @@ import numpy as np
 
 from sim_handover.camera import CameraConfig, Label, RaycastCamera
 from sim_handover.executive import ArmCommand, ExecutiveConfig, GraspExecutive, RobotSnapshot
-from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps
+from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps, with_finger_swaps
 from sim_handover.hand import Grip, candidate_grips, hand_parts_for, sample_hold
 from sim_handover.interface import Action, JointCommand, JointLimits, Observation, Policy, PrivilegedState
 from sim_handover.joint_meter import JointMeter
@@ -27,6 +27,7 @@ from sim_handover.judge import JudgeConfig, OutcomeJudge
 from sim_handover.motions import MotionConfig, TrialSpec, setting_motion
 from sim_handover.objects import ObjectModel, resolve_object
 from sim_handover.shapes import body_mesh
+from sim_handover.transforms import point_matching_distances
 from sim_handover.world import HandoverWorld, WorldConfig
 
 GRASP_CACHE_DIR = Path.home() / ".cache" / "handover" / "grasps"
@@ -142,6 +143,9 @@ class TrialResult:
     max_commanded_joint_jerk_ratio: float | None = None
     # why each grasp attempt closed, in order (Action.close_reason; None where unknown)
     close_reasons: list[str | None] = dataclasses.field(default_factory=list)
+    # at the last close, the hand's point-matching distance (Eq. 2) to the nearest grasp of the
+    # trial's set, by the simulator's truth: how far from a grasp the fingers closed (None: no close)
+    final_close_grasp_error_m: float | None = None
     # timeline for study fluency metrics: {"t_s", "kind", "detail"}; not part of the Trials JSON
     events: list[dict] = dataclasses.field(default_factory=list)
 
@@ -158,7 +162,7 @@ class TrialResult:
             "max_commanded_joint_velocity_ratio": self.max_commanded_joint_velocity_ratio,
             "max_commanded_joint_acceleration_ratio": self.max_commanded_joint_acceleration_ratio,
             "max_commanded_joint_jerk_ratio": self.max_commanded_joint_jerk_ratio,
-            "close_reasons": self.close_reasons,
+            "close_reasons": self.close_reasons, "final_close_grasp_error_m": self.final_close_grasp_error_m,
         }
 
 
@@ -224,6 +228,7 @@ class TrialRunner:
         # commands come from the safety node, without the reason: None)
         self.close_reason: str | None = None
         self.close_reasons: list[str | None] = []
+        self.final_close_grasp_error: float | None = None
         self.protective_stops = 0
         self._stopped = False
         self.joint_meter = JointMeter(w.dt)
@@ -268,6 +273,15 @@ class TrialRunner:
             privileged=PrivilegedState(w.T_world_obj(), velocity, self.grasps_obj, self._reachable),
         )
 
+    def grasp_error_m(self) -> float | None:
+        """The hand's point-matching distance to the nearest grasp of the trial's set (either
+        finger assignment), from the simulator's poses; None when the set is empty."""
+        if not len(self.grasps_obj):
+            return None
+        w = self.world
+        grasps_world = w.T_world_obj() @ with_finger_swaps(self.grasps_obj)
+        return float(point_matching_distances(w.T_world_ee(), grasps_world).min())
+
     def _event(self, kind: str, **detail) -> None:
         self.events.append({"t_s": float(self.world.time), "kind": kind, **({"detail": detail} if detail else {})})
 
@@ -283,6 +297,7 @@ class TrialRunner:
                 self._event("grasp_close", attempt=self.attempts, **reason)
                 self.close_reasons.append(self.close_reason)
                 self.close_reason = None  # each close its own reason, never a stale one
+                self.final_close_grasp_error = self.grasp_error_m()
             else:
                 self._event("grasp_open", attempt=self.attempts)
             self.gripper_closed = command.gripper_closed
@@ -375,6 +390,7 @@ class TrialRunner:
             max_ee_speed_mps=self.max_ee_speed, protective_stops=self.protective_stops, sim_time_s=self.world.time,
             grip=f"axis{self.world.grip.held_axis}{'+' if self.world.grip.held_sign > 0 else '-'}",
             events=self.timeline(), close_reasons=list(self.close_reasons),
+            final_close_grasp_error_m=self.final_close_grasp_error,
             **(self.joint_meter.ratios(self.rated_limits) if self.rated_limits is not None else {}),
             **(self.command_meter.ratios(self.rated_limits, "max_commanded_joint") if self.rated_limits is not None else {}),
         )

@@ -167,6 +167,9 @@ def test_contact_and_release_are_events_as_they_happen():
     closes = [e for e in result.events if e["kind"] == "grasp_close"]
     assert [e["detail"]["reason"] for e in closes] == result.close_reasons == ["at_grasp"] * result.grasp_attempts
     assert result.to_json()["close_reasons"] == result.close_reasons
+    # the expert closes at a grasp (within its close tolerances), the simulator's poses say how near
+    assert 0.0 <= result.final_close_grasp_error_m < 0.01
+    assert result.to_json()["final_close_grasp_error_m"] == result.final_close_grasp_error_m
 
 
 def test_the_person_opens_the_hand_over_the_opening_time_then_withdraws():
@@ -279,19 +282,19 @@ def test_run_batch_and_trials_document():
 
 
 def test_the_summary_groups_trials_by_why_their_last_grasp_closed():
-    def trial(outcome, reasons):
+    def trial(outcome, reasons, error=None):
         return {"object": "pen", "setting": "middle", "outcome": outcome, "time_to_handover_s": None,
                 "failures": [] if outcome == "success" else [outcome], "grasp_attempts": len(reasons),
-                "close_reasons": reasons}
+                "close_reasons": reasons, "final_close_grasp_error_m": error}
 
     from_before_the_field = trial("success", ["cage"])
     del from_before_the_field["close_reasons"]
-    trials = [trial("success", ["cage"]), trial("drop", ["cage", "budget"]), trial("drop", ["budget"]),
+    trials = [trial("success", ["cage"]), trial("drop", ["cage", "budget"], 0.05), trial("drop", ["budget"], 0.02),
               trial("timeout", []), trial("success", [None]), from_before_the_field]
     closes = summarize(trials)["by_final_close_reason"]
-    assert closes == {"budget": {"n": 2, "success_rate": 0.0, "outcomes": {"drop": 2}},
-                      "cage": {"n": 1, "success_rate": 1.0, "outcomes": {"success": 1}}}
-    assert "last close: budget 2 (0% success)  cage 1 (100% success)" in format_table(
+    assert closes == {"budget": {"n": 2, "success_rate": 0.0, "outcomes": {"drop": 2}, "median_grasp_error_m": 0.035},
+                      "cage": {"n": 1, "success_rate": 1.0, "outcomes": {"success": 1}, "median_grasp_error_m": None}}
+    assert "last close: budget 2 (0% success, median 3.5 cm from a grasp)  cage 1 (100% success)" in format_table(
         {"trials": trials, "summary": {**summarize(trials), "error_rate": 0.0}})
 
 

@@ -207,6 +207,30 @@ def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss():
     assert "actor_q_grad_norm" not in warm_up and "actor_loss" in warm_up  # no Q term while the critic warms up
 
 
+def test_the_weight_average_follows_every_actor_step_and_is_what_a_run_saves(tmp_path):
+    config = _tiny(dagger_iterations=0, td3_iterations=0, bc_iterations=1)
+    config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, actor_average=0.9))
+    agent = Agent(config.policy, config.optim, torch.device("cpu"))
+    initial = [p.clone() for p in agent.actor.parameters()]
+    agent.bc_update(_synthetic_steps(config, 24))
+    for avg, start, now in zip(agent.actor_average.parameters(), initial, agent.actor.parameters()):
+        assert torch.allclose(avg, 0.9 * start + 0.1 * now, atol=1e-6)
+    assert not all(torch.equal(a, b) for a, b in zip(agent.actor_average.parameters(), agent.actor.parameters()))
+    # resuming a state saved without the average starts it from the saved actor
+    state = agent.state_dict()
+    resumed = Agent(config.policy, config.optim, torch.device("cpu"))
+    resumed.load_state_dict({k: v for k, v in state.items() if k != "actor_average"})
+    assert all(torch.equal(a, b) for a, b in zip(resumed.actor_average.parameters(), agent.actor.parameters()))
+    resumed.load_state_dict(state)
+    assert all(torch.equal(a, b) for a, b in zip(resumed.actor_average.parameters(), agent.actor_average.parameters()))
+
+    train(config, tmp_path, progress=False)
+    saved, _ = load_policy(tmp_path / "policy.pt", torch.device("cpu"))
+    stored = torch.load(tmp_path / "state.pt", weights_only=True)["agent"]
+    assert all(torch.equal(saved.state_dict()[k], v) for k, v in stored["actor_average"].items())
+    assert not all(torch.equal(saved.state_dict()[k], v) for k, v in stored["actor"].items())
+
+
 def test_sync_targets_copies_the_trained_networks():
     config = _tiny()
     agent = Agent(config.policy, config.optim, torch.device("cpu"))

@@ -37,11 +37,22 @@ class Agent:
         self.actor = build_actor(policy).to(device)
         self.critic = build_critic(policy).to(device)
         self.actor_target = copy.deepcopy(self.actor).eval()
+        self.actor_average = copy.deepcopy(self.actor).eval() if optim.actor_average > 0 else None
         self.critic_target = copy.deepcopy(self.critic).eval()
         self.actor_opt = _optimizer(self.actor, optim)
         self.critic_opt = _optimizer(self.critic, optim)
         self.updates = 0
         self.scale = policy.network.bounds.scale(device=device)
+
+    @property
+    def acting_actor(self) -> nn.Module:
+        """The actor that rolls out and is saved: the weight average when there is one."""
+        return self.actor_average if self.actor_average is not None else self.actor
+
+    def _actor_step(self, loss: torch.Tensor) -> None:
+        self._step(self.actor_opt, loss)
+        if self.actor_average is not None:
+            _polyak(self.actor_average, self.actor, 1.0 - self.optim.actor_average)
 
     # ------------------------------------------------------------------ plumbing
 
@@ -100,25 +111,25 @@ class Agent:
         action, goal = self._act(self.actor, b)
         bc = bc_loss(action, b["expert_action"], b["has_expert"])
         aux = goal_aux_loss(goal, b["goal"], b["has_goal"])
-        self._step(self.actor_opt, bc + aux if self.optim.goal_aux else bc)
+        self._actor_step(bc + aux if self.optim.goal_aux else bc)
         self.updates += 1
         return {"bc_loss": bc.item(), "goal_loss": aux.item(), "lr": lr}
 
     @torch.no_grad()
     def heldout_bc_loss(self, steps: dict[str, np.ndarray], chunk: int = 128) -> float | None:
-        """The actor's BC loss (eval mode, no update) on expert-labelled ``steps`` it has not
+        """The acting actor's BC loss (eval mode, no update) on expert-labelled ``steps`` it has not
         trained on: set against the training batches' loss it tells fitting the buffers from
         acting well in new states. None when no step has a label. Draws nothing from torch's
         random stream (eval mode, deterministic sampling), so training runs the same with it."""
         labelled = np.flatnonzero(steps["has_expert"])
         if not len(labelled):
             return None
-        self.actor.eval()
+        actor = self.acting_actor.eval()
         total = 0.0
         for start in range(0, len(labelled), chunk):
             idx = labelled[start:start + chunk]
             b = self.tensors({k: v[idx] for k, v in steps.items()}, with_next=False)
-            action, _ = self._act(self.actor, b)
+            action, _ = self._act(actor, b)
             total += bc_loss(action, b["expert_action"]).item() * len(idx)
         return total / len(labelled)
 
@@ -167,7 +178,7 @@ class Agent:
                             goal_target, b["has_goal"], bc_weight=o.bc_weight)
             if q is not None:
                 metrics.update(self._action_term_grad_norms(action, q, b))
-            self._step(self.actor_opt, la)
+            self._actor_step(la)
             self.critic_opt.zero_grad(set_to_none=True)  # -Q reached the critic's weights: drop it
             with torch.no_grad():
                 metrics.update(actor_loss=la.item(),
@@ -199,9 +210,12 @@ class Agent:
         return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
                 "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
                 "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "updates": self.updates}
+                "updates": self.updates,
+                **({"actor_average": self.actor_average.state_dict()} if self.actor_average is not None else {})}
 
     def load_state_dict(self, state: dict) -> None:
         for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
             getattr(self, name).load_state_dict(state[name])
         self.updates = int(state["updates"])
+        if self.actor_average is not None:  # a run without the average so far starts it from its actor
+            self.actor_average.load_state_dict(state.get("actor_average", state["actor"]))

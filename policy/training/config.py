@@ -109,6 +109,11 @@ class OptimConfig:
     tau: float = 0.001  # Polyak rate of the actor target and critic target twin 1 (0.999 kept)
     twin2_copy_every: int = 3000  # critic target twin 2: hard copy every this many updates
     policy_delay: int = 2
+    # decay of an exponential average of the actor's weights, taken after every actor step;
+    # rollouts, the held-out loss and the saved policies use the average (0: the actor itself).
+    # The trained actor swings between iterations (rollout success 0.12 to 0.81 in one DAgger
+    # phase); the average is a policy that does not depend on which update came last
+    actor_average: float = 0.0
     target_noise: float = 0.2  # TD3 smoothing, fractions of the action bound
     target_noise_clip: float = 0.5
     smooth_l1: bool = True  # critic TD loss as in the original code

@@ -302,7 +302,7 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
                 f.write(json.dumps(row) + "\n")
             if iteration == total - 1 or config.schedule.phase(iteration + 1) != row["phase"]:
                 # the policy as each phase left it: the ablation's BC and BC + DAgger rows
-                save_policy(files.phase_policy(row["phase"]), agent.actor, config.policy,
+                save_policy(files.phase_policy(row["phase"]), agent.acting_actor, config.policy,
                             meta={"iteration": iteration, "seed": config.seed, "updates": agent.updates})
             if (iteration + 1) % config.schedule.checkpoint_every == 0 or iteration == total - 1:
                 _checkpoint(config, iteration, agent, expert, onpolicy, files)
@@ -320,8 +320,7 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
     rng = np.random.default_rng([config.seed, iteration, 1])
     t0 = time.perf_counter()
     if phase != "bc":
-        agent.actor.eval()
-        save_policy(files.rollout_actor, agent.actor, config.policy)
+        save_policy(files.rollout_actor, agent.acting_actor.eval(), config.policy)
     results = pool.map(run_rollout, iteration_jobs(config, iteration, files.rollout_actor, objects))
     fresh = []
     for r in results:
@@ -368,6 +367,6 @@ def _checkpoint(config: TrainConfig, iteration: int, agent: Agent, expert: Repla
     for old in files.out.glob("replay_*.npz"):  # only the checkpoint's own buffers are kept
         if old.name not in replay.values():
             old.unlink()
-    save_policy(files.policy, agent.actor, config.policy,
+    save_policy(files.policy, agent.acting_actor, config.policy,
                 meta={"iteration": iteration, "seed": config.seed, "updates": agent.updates})
     plot_training(files.metrics, files.figure)

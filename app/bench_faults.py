@@ -112,7 +112,9 @@ class MotionProbe:
 def record_complete(result: TrialResult) -> bool:
     """Judged, the Trials JSON fields all filled in, the timeline closed by ``trial_end``."""
     doc = result.to_json()
-    filled = all(doc[k] is not None for k in doc if k != "time_to_handover_s")
+    # null by meaning: no time to handover without a success, no close distance without a close
+    may_be_null = {"time_to_handover_s"} | ({"final_close_grasp_error_m"} if not result.grasp_attempts else set())
+    filled = all(doc[k] is not None for k in doc if k not in may_be_null)
     return filled and result.outcome not in ("error", "") and bool(result.events) and result.events[-1]["kind"] == "trial_end"
 
 

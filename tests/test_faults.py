@@ -5,13 +5,32 @@ node killed, e-stop). The watchdog steps of the nodes are tested on a virtual cl
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from app.bench_faults import FAULT_AT_S, lockstep_case, live_case, live_servo_pipeline
+from app.bench_faults import FAULT_AT_S, lockstep_case, live_case, live_servo_pipeline, record_complete
 from app.messages import Array, Header, PerceptionTrack, SafetyCommand
 from app.nodes.safety_node import feed_watchdog, keepalive, node_watchdog
 from app.nodes.sim_node import CommandWatch
+from sim_handover.trial import TrialKey, TrialResult
+
+
+def test_a_record_without_a_close_may_lack_the_close_distance_but_not_one_with_a_close():
+    def result(attempts, error):
+        fields = dict(trial_seed=1, outcome="timeout", failures=["timeout"], time_to_handover_s=None,
+                      grasp_attempts=attempts, min_hand_distance_m=0.2, max_ee_speed_mps=0.3, protective_stops=1,
+                      sim_time_s=4.0, grip="axis0+", max_joint_velocity_ratio=0.5, max_joint_acceleration_ratio=0.5,
+                      max_joint_jerk_ratio=0.5, max_commanded_joint_velocity_ratio=0.5,
+                      max_commanded_joint_acceleration_ratio=0.5, max_commanded_joint_jerk_ratio=0.5,
+                      close_reasons=["cage"] * attempts, final_close_grasp_error_m=error,
+                      events=[{"t_s": 4.0, "kind": "trial_end"}])
+        return TrialResult(key=TrialKey("mug", "middle", 0, 0), **fields)
+
+    assert record_complete(result(0, None)) and record_complete(result(1, 0.02))
+    assert not record_complete(result(1, None))
+    assert not record_complete(dataclasses.replace(result(0, None), max_joint_jerk_ratio=None))
 
 
 @pytest.mark.parametrize("fault, expected", [

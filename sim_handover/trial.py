@@ -228,7 +228,7 @@ class TrialRunner:
         # commands come from the safety node, without the reason: None)
         self.close_reason: str | None = None
         self.close_reasons: list[str | None] = []
-        self.final_close_grasp_error: float | None = None
+        self.final_close_grasp_error_m: float | None = None
         self.protective_stops = 0
         self._stopped = False
         self.joint_meter = JointMeter(w.dt)
@@ -297,7 +297,7 @@ class TrialRunner:
                 self._event("grasp_close", attempt=self.attempts, **reason)
                 self.close_reasons.append(self.close_reason)
                 self.close_reason = None  # each close its own reason, never a stale one
-                self.final_close_grasp_error = self.grasp_error_m()
+                self.final_close_grasp_error_m = self.grasp_error_m()
             else:
                 self._event("grasp_open", attempt=self.attempts)
             self.gripper_closed = command.gripper_closed
@@ -390,7 +390,7 @@ class TrialRunner:
             max_ee_speed_mps=self.max_ee_speed, protective_stops=self.protective_stops, sim_time_s=self.world.time,
             grip=f"axis{self.world.grip.held_axis}{'+' if self.world.grip.held_sign > 0 else '-'}",
             events=self.timeline(), close_reasons=list(self.close_reasons),
-            final_close_grasp_error_m=self.final_close_grasp_error,
+            final_close_grasp_error_m=self.final_close_grasp_error_m,
             **(self.joint_meter.ratios(self.rated_limits) if self.rated_limits is not None else {}),
             **(self.command_meter.ratios(self.rated_limits, "max_commanded_joint") if self.rated_limits is not None else {}),
         )

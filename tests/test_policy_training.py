@@ -190,8 +190,8 @@ def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss():
     batch = _synthetic_steps(config, 24)
     before = copy.deepcopy(agent)
     metrics = agent.td3_update(batch, use_q=True)
-    # the same norms by hand, on the networks as they were before the update's critic step
-    # changed the critic: recompute Q with the critic the update used (its state after the step)
+    # the same norms by hand: the actor as it was before the update, and the critic as the
+    # update's actor step saw it (after its critic step)
     b = before.tensors(batch, with_next=False)
     before.critic.load_state_dict(agent.critic.state_dict())
     before._train_mode(freeze_trunks=False)

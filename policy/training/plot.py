@@ -20,18 +20,20 @@ def plot_training(metrics_path: Path, out_path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     rows = read_metrics(metrics_path)
-    panels = [("losses", ("bc_loss", "heldout_bc_loss", "goal_loss", "critic_loss")), ("rollout success (bc: the DART expert)", ("success",)),
-              ("goal error (m)", ("goal_error_m",)),
-              ("actor gradient norm per term (td3)", ("actor_bc_grad_norm", "actor_q_grad_norm"))]
+    # (title, metrics, log scale)
+    panels = [("losses", ("bc_loss", "heldout_bc_loss", "goal_loss", "critic_loss"), True),
+              ("rollout success (bc: the DART expert)", ("success",), False),
+              ("goal error (m)", ("goal_error_m",), False),
+              ("actor gradient norm per term (td3)", ("actor_bc_grad_norm", "actor_q_grad_norm"), True)]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2))
-    for ax, (title, keys) in zip(axes, panels):
+    for ax, (title, keys, log) in zip(axes, panels):
         for key in keys:
             pts = [(r["iteration"], r[key]) for r in rows if r.get(key) is not None]
             if pts:
                 ax.plot(*zip(*pts), marker=".", label=key)
         ax.set_title(title)
         ax.set_xlabel("iteration")
-        if title == "losses" or title.startswith("actor gradient"):
+        if log:
             ax.set_yscale("log")
         if ax.lines:
             ax.legend(fontsize=7)

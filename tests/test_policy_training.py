@@ -313,3 +313,86 @@ def test_a_run_with_parallel_workers_finishes_and_exits(tmp_path):
                           timeout=240)
     assert done.returncode == 0, done.stderr[-2000:]
     assert [r["rollouts"] for r in _rows(tmp_path / "run")] == [2]
+
+
+def _weights(path: Path) -> dict[str, torch.Tensor]:
+    return load_policy(path, torch.device("cpu"))[0].state_dict()
+
+
+def test_validation_makes_the_best_snapshot_the_runs_policy_and_leaves_training_as_it_was(tmp_path, monkeypatch):
+    import policy.training.loop as loop
+    from policy.training.config import ValidationConfig
+
+    plain = _tiny(dagger_iterations=2, td3_iterations=0, updates_per_iteration=10)
+    validated = dataclasses.replace(plain, validation=ValidationConfig(
+        every=1, objects=("medicine_box",), settings=("middle",), repeats=2, seed=3))
+    train(plain, tmp_path / "plain", progress=False)
+
+    # the real validation trials run; their success is then scripted so that the selection is
+    # tested against a known best (iteration 2, not the last)
+    scripted = {2: 0.5, 3: 0.0, 4: 0.5}
+    seen = []
+
+    def validate(config, snapshot, map_fn):
+        figures = loop_validate(config, snapshot, map_fn)
+        seen.append(figures)
+        return dict(figures, validation_success=scripted[_iteration_of(snapshot)])
+
+    loop_validate = loop.validate
+    monkeypatch.setattr(loop, "validate", validate)
+    rows = train(validated, tmp_path / "validated", progress=False)
+    assert [r.get("validation_success") for r in rows] == [None, None, 0.5, 0.0]  # none in bc
+    assert all(f["validation_trials"] == 2 and f["validation_errors"] == 0 and 0 <= f["validation_success"] <= 1
+               for f in seen), seen
+    run = tmp_path / "validated"
+    assert sorted(p.name for p in (run / "snapshots").iterdir()) == ["policy_00002.pt", "policy_00003.pt"]
+    assert (run / "policy.pt").read_bytes() == (run / "snapshots" / "policy_00002.pt").read_bytes()
+    # validation changes nothing of the training itself
+    for name in ("policy_bc.pt", "policy_dagger.pt"):
+        a, b = _weights(tmp_path / "plain" / name), _weights(run / name)
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    assert _rows(tmp_path / "plain")[-1]["bc_loss"] == _rows(run)[-1]["bc_loss"]
+
+    # resumed for one more iteration: a tie goes to the later snapshot
+    longer = dataclasses.replace(validated, schedule=dataclasses.replace(validated.schedule, dagger_iterations=3))
+    rows = train(longer, run, resume=True, progress=False)
+    assert [r["iteration"] for r in rows] == [4] and rows[0]["validation_success"] == 0.5
+    assert (run / "policy.pt").read_bytes() == (run / "snapshots" / "policy_00004.pt").read_bytes()
+
+
+def _iteration_of(snapshot: Path) -> int:
+    return int(snapshot.stem.split("_")[1])
+
+
+def test_validation_is_due_every_so_many_iterations_after_bc_and_at_the_end():
+    from policy.training.config import ValidationConfig
+    from policy.training.validation import best_row, due
+
+    config = dataclasses.replace(_tiny(bc_iterations=4, dagger_iterations=5, td3_iterations=2),
+                                 validation=ValidationConfig(every=4))
+    assert [i for i in range(11) if due(config, i)] == [7, 10]  # 3 is bc; 10 is the last
+    assert not any(due(dataclasses.replace(config, validation=ValidationConfig()), i) for i in range(11))
+    rows = [{"iteration": 5}, {"iteration": 6, "validation_success": 0.4}, {"iteration": 7, "validation_success": 0.4},
+            {"iteration": 8, "validation_success": 0.2}]
+    assert best_row(rows) is rows[2] and best_row(rows[:1]) is None
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("seed", 0, "batch seed of the test trials"),
+    ("objects", None, "not library or pool_train"),  # a held-out test object
+    ("settings", ("sideways",), "unknown"),
+    ("every", -1, "every must be >= 0"),
+])
+def test_validation_config_refuses_the_test_trials_and_unknown_scenes(field, value, message):
+    from policy.training.config import ValidationConfig
+    from sim_handover.objects import pool_split
+
+    if field == "objects":
+        value = (pool_split("test")[0],)
+    with pytest.raises(ValueError, match=message):
+        ValidationConfig(**{field: value})
+
+
+@pytest.mark.parametrize("path", sorted(TINY.parent.glob("*.toml")), ids=lambda p: p.name)
+def test_every_training_config_in_the_repository_loads(path):
+    assert load_config(TrainConfig, path).schedule.iterations > 0

@@ -1,5 +1,6 @@
 """The training configuration: every default in one place, overridden by a TOML file
-(``[policy]``, ``[scenes]``, ``[schedule]``, ``[exploration]``, ``[optim]``; see configs/train/).
+(``[policy]``, ``[scenes]``, ``[schedule]``, ``[exploration]``, ``[optim]``, ``[validation]``;
+see configs/train/).
 
 Training runs in three phases, in order: ``bc`` (expert demonstrations with DART noise, behaviour
 cloning), ``dagger`` (learner rollouts relabelled by the expert), ``td3`` (GA-DDPG: TD3 with the
@@ -18,6 +19,7 @@ import numpy as np
 
 from policy.gaddpg import GADDPGConfig
 from sim_handover.motions import SETTINGS
+from sim_handover.objects import HOUSEHOLD_OBJECTS, pool_split
 from sim_handover.trial import TrialConfig
 
 PHASES = ("bc", "dagger", "td3", "hindsight")
@@ -128,6 +130,33 @@ class OptimConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ValidationConfig:
+    """Model selection (policy/training/validation.py): the actor runs `handover trials`' trials
+    on these scenes every ``every`` iterations after bc; ``policy.pt`` is the best snapshot."""
+
+    every: int = 0  # 0: no validation, policy.pt is the last actor
+    objects: tuple[str, ...] = tuple(HOUSEHOLD_OBJECTS)  # the evaluation's objects ...
+    settings: tuple[str, ...] = SETTINGS
+    repeats: int = 1
+    seed: int = 1  # ... under another batch seed than the test trials' 0
+
+    def __post_init__(self):
+        if self.every < 0 or self.repeats < 1:
+            raise ValueError(f"validation: every must be >= 0 and repeats >= 1, got {self.every}, {self.repeats}")
+        if self.seed == 0:
+            raise ValueError("validation.seed: 0 is the batch seed of the test trials (`handover trials` "
+                             "default); select on other scenes, e.g. 1")
+        known = set(HOUSEHOLD_OBJECTS) | set(pool_split("train"))
+        unknown = [o for o in self.objects if o not in known]
+        if unknown or not self.objects:
+            raise ValueError(f"validation.objects: {unknown or 'empty'} not library or pool_train objects "
+                             "(held-out test objects stay unseen)")
+        bad = [s for s in self.settings if s not in SETTINGS]
+        if bad or not self.settings:
+            raise ValueError(f"validation.settings: unknown {bad or 'empty'}; choose from {', '.join(SETTINGS)}")
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     seed: int = 0
     workers: int = 2  # rollout processes; 1 runs them in this process
@@ -140,6 +169,7 @@ class TrainConfig:
     schedule: ScheduleConfig = ScheduleConfig()
     exploration: ExplorationConfig = ExplorationConfig()
     optim: OptimConfig = OptimConfig()
+    validation: ValidationConfig = ValidationConfig()
 
     def __post_init__(self):
         if self.seed < 0 or self.workers < 1 or self.threads < 0:

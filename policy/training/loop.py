@@ -7,7 +7,9 @@ line of metrics appended to ``metrics.jsonl``. Every ``checkpoint_every`` iterat
 the end) the run directory gets, each written atomically: the replay buffers, ``state.pt``
 (networks, targets, optimisers; the last file written, so a crash leaves the previous
 checkpoint whole), ``policy.pt`` (what ``gaddpg`` loads) and ``training.png``; at the end of
-each phase ``policy_<phase>.pt``, the actor as that phase left it. ``--resume``
+each phase ``policy_<phase>.pt``, the actor as that phase left it. With ``[validation]`` on
+(policy/training/validation.py) each validated actor is kept as ``snapshots/policy_NNNNN.pt``
+and ``policy.pt`` is the one that did best on the validation trials, not the last. ``--resume``
 continues after the last checkpoint. Every random choice of an iteration is seeded by the
 config's seed and the iteration, so a resumed run makes the choices the uninterrupted run would.
 """
@@ -20,6 +22,7 @@ import functools
 import json
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import sys
 import time
@@ -34,8 +37,9 @@ from policy.gaddpg import save_policy
 from policy.replay import ReplayBuffer
 from policy.training.agent import Agent
 from policy.training.config import SceneConfig, TrainConfig
-from policy.training.plot import plot_training
+from policy.training.plot import plot_training, read_metrics
 from policy.training.rollout import RolloutJob, RolloutResult, holdable, run_rollout, worker_init
+from policy.training.validation import best_row, due, validate
 from sim_handover.objects import HOUSEHOLD_OBJECTS, pool_split
 from sim_handover.trial import TrialKey
 
@@ -205,6 +209,9 @@ class RunFiles:
     def phase_policy(self, phase: str) -> Path:
         return self.out / f"policy_{phase}.pt"
 
+    def snapshot(self, iteration: int) -> Path:
+        return self.out / "snapshots" / f"policy_{iteration:05d}.pt"
+
     @property
     def rollout_actor(self) -> Path:
         return self.out / "rollout_actor.pt"
@@ -287,6 +294,9 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
             kept = [line for line in (files.metrics.read_text().splitlines() if files.metrics.exists() else [])
                     if line.strip() and json.loads(line)["iteration"] < start]
             _atomic_write_text(files.metrics, "".join(line + "\n" for line in kept))
+            best = best_row([json.loads(line) for line in kept])
+            if best is not None:  # a validation after the checkpoint may have replaced it
+                _select(files, best)
         elif files.metrics.exists():
             files.metrics.unlink()  # a fresh run in a directory without a checkpoint
         _atomic_write_text(files.out / "config.json", json.dumps(_plain(config), indent=1))
@@ -297,6 +307,8 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         rows = []
         for iteration in range(start, total):
             row = _iteration(config, iteration, agent, pool, objects, expert, onpolicy, files)
+            if due(config, iteration):
+                _validate(config, iteration, agent, pool, files, row)
             rows.append(row)
             with files.metrics.open("a") as f:
                 f.write(json.dumps(row) + "\n")
@@ -357,6 +369,26 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
             "errors": errors[:2]}
 
 
+def _validate(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutPool, files: RunFiles,
+              row: dict) -> None:
+    """Snapshot the actor, run the validation trials, add their figures to ``row``; the
+    snapshot becomes ``policy.pt`` if it did at least as well as every earlier one."""
+    snapshot = files.snapshot(iteration)
+    snapshot.parent.mkdir(exist_ok=True)
+    save_policy(snapshot, agent.acting_actor.eval(), config.policy,
+                meta={"iteration": iteration, "seed": config.seed, "updates": agent.updates})
+    row.update(validate(config, snapshot, pool.map))
+    if best_row(read_metrics(files.metrics) + [row]) is row:
+        _select(files, row)
+
+
+def _select(files: RunFiles, row: dict) -> None:
+    """``policy.pt``: the snapshot of the validated ``row``."""
+    tmp = files.policy.with_name(f".{files.policy.name}.{os.getpid()}.tmp")
+    shutil.copyfile(files.snapshot(row["iteration"]), tmp)
+    tmp.replace(files.policy)
+
+
 def _checkpoint(config: TrainConfig, iteration: int, agent: Agent, expert: ReplayBuffer, onpolicy: ReplayBuffer,
                 files: RunFiles) -> None:
     replay = {"expert": files.replay("expert", iteration).name, "onpolicy": files.replay("onpolicy", iteration).name}
@@ -367,6 +399,7 @@ def _checkpoint(config: TrainConfig, iteration: int, agent: Agent, expert: Repla
     for old in files.out.glob("replay_*.npz"):  # only the checkpoint's own buffers are kept
         if old.name not in replay.values():
             old.unlink()
-    save_policy(files.policy, agent.acting_actor, config.policy,
-                meta={"iteration": iteration, "seed": config.seed, "updates": agent.updates})
+    if not config.validation.every:  # with validation, policy.pt is the best snapshot
+        save_policy(files.policy, agent.acting_actor, config.policy,
+                    meta={"iteration": iteration, "seed": config.seed, "updates": agent.updates})
     plot_training(files.metrics, files.figure)

@@ -1,4 +1,4 @@
-"""Training curves from a run's metrics.jsonl: losses, rollout success and goal error per iteration."""
+"""Training curves from a run's metrics.jsonl: losses, rollout and validation success, goal error per iteration."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ def plot_training(metrics_path: Path, out_path: Path) -> Path:
     rows = read_metrics(metrics_path)
     # (title, metrics, log scale)
     panels = [("losses", ("bc_loss", "heldout_bc_loss", "goal_loss", "critic_loss"), True),
-              ("rollout success (bc: the DART expert)", ("success",), False),
+              ("success (bc rollouts: the DART expert)", ("success", "validation_success"), False),
               ("goal error (m)", ("goal_error_m",), False),
               ("actor gradient norm per term (td3)", ("actor_bc_grad_norm", "actor_q_grad_norm"), True)]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2))

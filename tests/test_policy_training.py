@@ -396,3 +396,26 @@ def test_validation_config_refuses_the_test_trials_and_unknown_scenes(field, val
 @pytest.mark.parametrize("path", sorted(TINY.parent.glob("*.toml")), ids=lambda p: p.name)
 def test_every_training_config_in_the_repository_loads(path):
     assert load_config(TrainConfig, path).schedule.iterations > 0
+
+
+def test_the_weight_average_gets_batchnorm_statistics_of_its_own_weights():
+    config = _tiny()
+    config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, actor_average=0.9))
+    agent = Agent(config.policy, config.optim, torch.device("cpu"))
+    for seed in range(3):
+        agent.bc_update(_synthetic_steps(config, 24, seed))
+    batch = _synthetic_steps(config, 64, seed=7)
+    b = agent.tensors(batch, with_next=False)
+    with torch.no_grad():
+        as_trained = agent._act(agent.actor_average.train(), b)[0]  # normalised by the batch itself
+        stale = agent._act(agent.actor_average.eval(), b)[0]  # the live actor's statistics
+        before = torch.get_rng_state()
+        agent.refresh_average_statistics([batch])
+        assert torch.equal(torch.get_rng_state(), before)
+        refreshed = agent._act(agent.actor_average, b)[0]
+    assert not agent.actor_average.training
+    # on the batch it was refreshed on, eval mode normalises as train mode does (up to the
+    # running variance's unbiased estimate), which the copied statistics do not
+    assert (refreshed - as_trained).abs().max() < 0.1 * (stale - as_trained).abs().max()
+    norms = [m for m in agent.actor_average.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    assert norms and all(m.momentum == 0.1 for m in norms)  # restored after the cumulative pass

@@ -117,9 +117,10 @@ class OptimConfig:
     # phase); the average is a policy that does not depend on which update came last. Measured
     # (session 10, 0.995 from the DAgger checkpoint of a candidate run, 8 more DAgger iterations
     # against the same continuation without it, the same rollout jobs): 30% rollout success
-    # against 60%, 98 timeouts of 256 against 14. The average runs with the live actor's
-    # BatchNorm statistics, which do not fit its weights: leave it off until they are
-    # recomputed for the averaged weights (as SWA does)
+    # against 60%, 98 timeouts of 256 against 14, when the average ran with the live actor's
+    # BatchNorm statistics, which do not fit its weights. Its statistics are now recomputed
+    # after every iteration's updates (as SWA does; Agent.refresh_average_statistics): not
+    # measured since, so off
     actor_average: float = 0.0
     target_noise: float = 0.2  # TD3 smoothing, fractions of the action bound
     target_noise_clip: float = 0.5

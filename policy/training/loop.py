@@ -46,6 +46,7 @@ from sim_handover.trial import TrialKey
 STATE_SCHEMA = "handover.train-state/1"
 SEARCHED_SCENES = ("objects", "pool_objects")  # the scene fields that decide the training objects
 MAX_ROLLOUTS_PER_ITERATION = 1000  # trial repeats are numbered iteration * this + index
+AVERAGE_STATISTICS_BATCHES = 8  # batches the weight average's BatchNorm statistics are recomputed on
 
 
 def scene_objects(scenes: SceneConfig, seed: int) -> tuple[list[str], list[str]]:
@@ -360,6 +361,10 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
                 else agent.bc_update(batch)
             for k, v in metrics.items():
                 sums[k].append(v)
+        # the average's own BatchNorm statistics, for what it does next (its own draws)
+        stats_rng = np.random.default_rng([config.seed, iteration, 3])
+        agent.refresh_average_statistics([mixed_batch(expert, onpolicy, config, stats_rng)
+                                          for _ in range(AVERAGE_STATISTICS_BATCHES)] if agent.actor_average else [])
     t2, cpu2 = time.perf_counter(), time.process_time()
     errors = [r.error for r in results if r.error]
     return {"iteration": iteration, "phase": phase, **_summarise_rollouts(results),

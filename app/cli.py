@@ -485,6 +485,8 @@ def train(config: Path, resume: bool = False, out: Path | None = None, progress:
     """
     from policy.training.config import TrainConfig
     from policy.training.loop import train as train_policy
+    from policy.training.plot import read_metrics
+    from policy.training.validation import best_row
 
     try:
         train_config = load_config(TrainConfig, config)
@@ -501,6 +503,10 @@ def train(config: Path, resume: bool = False, out: Path | None = None, progress:
         return
     print(f"trained to iteration {rows[-1]['iteration']}; policy {out / 'policy.pt'}, "
           f"curves {out / 'training.png'}, metrics {out / 'metrics.jsonl'}")
+    best = best_row(read_metrics(out / "metrics.jsonl"))
+    if best is not None:
+        print(f"policy.pt is the snapshot of iteration {best['iteration']} ({best['phase']}): validation success "
+              f"{best['validation_success']:.1%} of {best['validation_trials']} trials, the best of the run")
 
 
 def train_plot(run: tyro.conf.Positional[Path], out: Path | None = None) -> None:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import multiprocessing as mp
+import os
+import sys
 import traceback
 from collections import defaultdict
 from pathlib import Path
@@ -56,6 +58,17 @@ def run_job(job: BatchJob) -> TrialResult | dict:
         return {"key": job.key, "error": traceback.format_exc()}
 
 
+def one_core_per_trial() -> None:
+    """A trial worker's initializer: one thread for the numeric libraries. Batch-1 inference
+    gains nothing from a second thread that the other trial processes need: 10 trials of the
+    shipped policy on 2 workers (2 cores, a training run beside them) took 105 s with torch's
+    default of 2 threads per worker and 20 s with 1, with the same outcomes and times."""
+    os.environ.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")  # for a torch imported later
+    torch = sys.modules.get("torch")  # and one imported already
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
 def in_workers(fn: Callable, jobs: list, workers: int = 1, progress: bool = True, desc: str = "trials") -> Iterator:
     """``fn`` over ``jobs`` in order, in ``workers`` processes (in this one for 1), with a
     progress bar; each result is yielded as soon as it is in."""
@@ -67,7 +80,8 @@ def in_workers(fn: Callable, jobs: list, workers: int = 1, progress: bool = True
         else:
             # forkserver, not fork: a parent that loaded a torch policy (to check it before the
             # batch) has thread pools whose locks a forked child inherits held, and hangs on
-            pool = stack.enter_context(mp.get_context("forkserver").Pool(workers, maxtasksperchild=20))
+            pool = stack.enter_context(mp.get_context("forkserver").Pool(workers, initializer=one_core_per_trial,
+                                                                         maxtasksperchild=20))
             stream = pool.imap(fn, jobs)
         for result in stream:
             yield result

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -20,6 +21,7 @@ from sim_handover.batch import (
     BatchJob,
     expand_trials,
     format_table,
+    in_workers,
     run_batch,
     trials_document,
 )
@@ -363,3 +365,8 @@ def test_cli_unknown_object_fails(tmp_path):
     proc = cli("--policy", "expert", "--objects", "banana", "--no-progress", timeout=60)
     assert proc.returncode != 0
     assert "banana" in proc.stderr
+
+
+def test_trial_workers_run_the_numeric_libraries_on_one_thread(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert list(in_workers(os.getenv, ["OMP_NUM_THREADS"] * 2, workers=2, progress=False)) == ["1", "1"]

@@ -398,7 +398,7 @@ def test_every_training_config_in_the_repository_loads(path):
     assert load_config(TrainConfig, path).schedule.iterations > 0
 
 
-def test_the_weight_average_gets_batchnorm_statistics_of_its_own_weights():
+def test_the_acting_actor_gets_batchnorm_statistics_of_its_own_weights():
     config = _tiny()
     config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, actor_average=0.9))
     agent = Agent(config.policy, config.optim, torch.device("cpu"))
@@ -406,11 +406,12 @@ def test_the_weight_average_gets_batchnorm_statistics_of_its_own_weights():
         agent.bc_update(_synthetic_steps(config, 24, seed))
     batch = _synthetic_steps(config, 64, seed=7)
     b = agent.tensors(batch, with_next=False)
+    live = copy.deepcopy(agent.actor.state_dict())
     with torch.no_grad():
         as_trained = agent._act(agent.actor_average.train(), b)[0]  # normalised by the batch itself
         stale = agent._act(agent.actor_average.eval(), b)[0]  # the live actor's statistics
         before = torch.get_rng_state()
-        agent.refresh_average_statistics([batch])
+        agent.refresh_statistics([batch])
         assert torch.equal(torch.get_rng_state(), before)
         refreshed = agent._act(agent.actor_average, b)[0]
     assert not agent.actor_average.training
@@ -419,3 +420,17 @@ def test_the_weight_average_gets_batchnorm_statistics_of_its_own_weights():
     assert (refreshed - as_trained).abs().max() < 0.1 * (stale - as_trained).abs().max()
     norms = [m for m in agent.actor_average.modules() if isinstance(m, torch.nn.BatchNorm1d)]
     assert norms and all(m.momentum == 0.1 for m in norms)  # restored after the cumulative pass
+    assert all(torch.equal(v, agent.actor.state_dict()[k]) for k, v in live.items())  # the average's only
+    # without an average the live actor is the acting one and gets them
+    plain = Agent(config.policy, dataclasses.replace(config.optim, actor_average=0.0), torch.device("cpu"))
+    plain.bc_update(_synthetic_steps(config, 24))
+    means = [m.running_mean.clone() for m in plain.actor.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    plain.refresh_statistics([batch])
+    assert not any(torch.equal(a, m.running_mean) for a, m in
+                   zip(means, [m for m in plain.actor.modules() if isinstance(m, torch.nn.BatchNorm1d)]))
+
+
+def test_a_weight_average_needs_statistics_of_its_own():
+    config = _tiny()
+    with pytest.raises(ValueError, match="statistics_batches"):
+        dataclasses.replace(config, optim=dataclasses.replace(config.optim, actor_average=0.9, statistics_batches=0))

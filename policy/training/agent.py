@@ -55,24 +55,27 @@ class Agent:
             _polyak(self.actor_average, self.actor, 1.0 - self.optim.actor_average)
 
     @torch.no_grad()
-    def refresh_average_statistics(self, batches: list[dict[str, np.ndarray]]) -> None:
-        """Recompute the weight average's BatchNorm statistics on ``batches`` (as SWA's
-        ``update_bn``): the statistics the live actor ran with do not fit the averaged weights
-        (measured: 30% against 60% rollout success with them). Draws nothing from torch's
-        random stream (sampling and grouping are deterministic); no-op without an average."""
-        if self.actor_average is None or not batches:
+    def refresh_statistics(self, batches: list[dict[str, np.ndarray]]) -> None:
+        """Recompute the acting actor's BatchNorm statistics on ``batches``, an equal-weight
+        average (as SWA's ``update_bn``). Training leaves running averages with momentum 0.1,
+        about its last ten batches, and an eval-mode actor acts by them: a weight average has
+        none that fit its weights at all. Draws nothing from torch's random stream (sampling
+        and grouping are deterministic); updates in train mode read batch statistics only, so
+        training goes on as it would."""
+        actor = self.acting_actor
+        norms = [m for m in actor.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        if not batches or not norms:
             return
-        norms = [m for m in self.actor_average.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
         momenta = [m.momentum for m in norms]
         for m in norms:
             m.reset_running_stats()
             m.momentum = None  # a cumulative average over the batches
-        self.actor_average.train()
+        actor.train()
         for batch in batches:
-            self._act(self.actor_average, self.tensors(batch, with_next=False))
+            self._act(actor, self.tensors(batch, with_next=False))
         for m, momentum in zip(norms, momenta):
             m.momentum = momentum
-        self.actor_average.eval()
+        actor.eval()
 
     # ------------------------------------------------------------------ plumbing
 

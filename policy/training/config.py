@@ -118,10 +118,15 @@ class OptimConfig:
     # (session 10, 0.995 from the DAgger checkpoint of a candidate run, 8 more DAgger iterations
     # against the same continuation without it, the same rollout jobs): 30% rollout success
     # against 60%, 98 timeouts of 256 against 14, when the average ran with the live actor's
-    # BatchNorm statistics, which do not fit its weights. Its statistics are now recomputed
-    # after every iteration's updates (as SWA does; Agent.refresh_average_statistics): not
-    # measured since, so off
+    # BatchNorm statistics, which do not fit its weights; it needs statistics_batches (not
+    # measured with them yet, so off)
     actor_average: float = 0.0
+    # the acting actor's BatchNorm statistics recomputed on this many batches after every
+    # iteration's updates (Agent.refresh_statistics); 0 keeps the running averages training
+    # leaves (momentum 0.1: about its last ten batches). Session 11, snapshots of run s11
+    # (trained with 0) on its 50 validation trials: iteration 23 2% as trained, 50% with its
+    # statistics recomputed on 16 batches; iteration 27 6% and 52%
+    statistics_batches: int = 16
     target_noise: float = 0.2  # TD3 smoothing, fractions of the action bound
     target_noise_clip: float = 0.5
     smooth_l1: bool = True  # critic TD loss as in the original code
@@ -178,5 +183,10 @@ class TrainConfig:
                              f"got {self.seed}, {self.threads}, {self.workers}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.optim.actor_average and not self.optim.statistics_batches:
+            raise ValueError("optim.actor_average needs optim.statistics_batches >= 1: the average has no "
+                             "BatchNorm statistics of its own otherwise")
+        if self.optim.statistics_batches < 0:
+            raise ValueError(f"optim.statistics_batches must be >= 0, got {self.optim.statistics_batches}")
         if self.schedule.hindsight_iterations and not self.scenes.hindsight_objects:
             raise ValueError("schedule.hindsight_iterations > 0 needs scenes.hindsight_objects")

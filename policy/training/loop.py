@@ -46,7 +46,6 @@ from sim_handover.trial import TrialKey
 STATE_SCHEMA = "handover.train-state/1"
 SEARCHED_SCENES = ("objects", "pool_objects")  # the scene fields that decide the training objects
 MAX_ROLLOUTS_PER_ITERATION = 1000  # trial repeats are numbered iteration * this + index
-AVERAGE_STATISTICS_BATCHES = 8  # batches the weight average's BatchNorm statistics are recomputed on
 
 
 def scene_objects(scenes: SceneConfig, seed: int) -> tuple[list[str], list[str]]:
@@ -361,10 +360,11 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
                 else agent.bc_update(batch)
             for k, v in metrics.items():
                 sums[k].append(v)
-        # the average's own BatchNorm statistics, for what it does next (its own draws)
+        # the acting actor's BatchNorm statistics for what it does next (on draws of their own);
+        # not in hindsight, whose trunks stay frozen, statistics and all
         stats_rng = np.random.default_rng([config.seed, iteration, 3])
-        agent.refresh_average_statistics([mixed_batch(expert, onpolicy, config, stats_rng)
-                                          for _ in range(AVERAGE_STATISTICS_BATCHES)] if agent.actor_average else [])
+        agent.refresh_statistics([mixed_batch(expert, onpolicy, config, stats_rng)
+                                  for _ in range(config.optim.statistics_batches if phase != "hindsight" else 0)])
     t2, cpu2 = time.perf_counter(), time.process_time()
     errors = [r.error for r in results if r.error]
     return {"iteration": iteration, "phase": phase, **_summarise_rollouts(results),

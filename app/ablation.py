@@ -3,10 +3,11 @@ Tables 1-2 style), written as Markdown with the command that produced it.
 
 A row is ``label=policy`` (any name ``handover trials --policy`` takes). The default rows are
 the baselines and the snapshots the shipped training runs leave (``policy_<phase>.pt``, see
-policy/training/loop.py): the recipe without the goal auxiliary losses after BC and after BC +
-DAgger (``checkpoints/gaddpg_no_goal_aux``), the shipped recipe after BC, after BC + DAgger and
-after TD3 (``checkpoints/gaddpg``), and the shipped recipe without the hand points
-(``checkpoints/gaddpg_no_hand``).
+policy/training/loop.py): the session-6 recipe without the goal auxiliary losses after BC and
+after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``), the shipped recipe after BC, after BC +
+DAgger and after TD3 (``checkpoints/gaddpg``; its ``policy.pt`` is the best validated snapshot,
+here the TD3 output), the session-6 recipe's policy (``checkpoints/gaddpg_session6``) and that
+recipe without the hand points (``checkpoints/gaddpg_no_hand``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ DEFAULT_ROWS = (
     "BC + goal aux=checkpoints/gaddpg/policy_bc.pt",
     "BC + DAgger + goal aux=checkpoints/gaddpg/policy_dagger.pt",
     "GA-DDPG (TD3 + goal aux on actor and critic)=checkpoints/gaddpg/policy.pt",
+    "GA-DDPG, session 6 recipe=checkpoints/gaddpg_session6/policy.pt",
     "GA-DDPG without hand points=checkpoints/gaddpg_no_hand/policy.pt",
 )
 

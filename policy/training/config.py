@@ -123,9 +123,9 @@ class OptimConfig:
     actor_average: float = 0.0
     # the acting actor's BatchNorm statistics recomputed on this many batches after every
     # iteration's updates (Agent.refresh_statistics); 0 keeps the running averages training
-    # leaves (momentum 0.1: about its last ten batches). Session 11, snapshots of run s11
-    # (trained with 0) on its 50 validation trials: iteration 23 2% as trained, 50% with its
-    # statistics recomputed on 16 batches; iteration 27 6% and 52%
+    # leaves (momentum 0.1: about its last ten batches). Session 11, two runs with the same
+    # weights through BC: held-out BC loss at iteration 15 0.065 with 0, 0.033 with 16; DAgger
+    # rollout success 40% and 71% on average (README, Training the shipped policy)
     statistics_batches: int = 16
     target_noise: float = 0.2  # TD3 smoothing, fractions of the action bound
     target_noise_clip: float = 0.5

@@ -61,8 +61,9 @@ def run_job(job: BatchJob) -> TrialResult | dict:
 def one_core_per_trial() -> None:
     """A trial worker's initializer: one thread for the numeric libraries. Batch-1 inference
     gains nothing from a second thread that the other trial processes need: 10 trials of the
-    shipped policy on 2 workers (2 cores, a training run beside them) took 105 s with torch's
-    default of 2 threads per worker and 20 s with 1, with the same outcomes and times."""
+    session-6 policy on 2 workers (2 cores, a training run beside them) took 105 s with torch's
+    default of 2 threads per worker and 20 s with 1, with the same outcomes and times (its 150
+    trials too: the same as with 2 threads, in 2 min 18 s)."""
     os.environ.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")  # for a torch imported later
     torch = sys.modules.get("torch")  # and one imported already
     if torch is not None:

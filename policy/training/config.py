@@ -112,9 +112,8 @@ class OptimConfig:
     twin2_copy_every: int = 3000  # critic target twin 2: hard copy every this many updates
     policy_delay: int = 2
     # decay of an exponential average of the actor's weights, taken after every actor step;
-    # rollouts, the held-out loss and the saved policies use the average (0: the actor itself).
-    # The trained actor swings between iterations (rollout success 0.12 to 0.81 in one DAgger
-    # phase); the average is a policy that does not depend on which update came last. Measured
+    # rollouts, the held-out loss and the saved policies use the average (0: the actor itself):
+    # a policy that does not depend on which update came last. Measured
     # (session 10, 0.995 from the DAgger checkpoint of a candidate run, 8 more DAgger iterations
     # against the same continuation without it, the same rollout jobs): 30% rollout success
     # against 60%, 98 timeouts of 256 against 14, when the average ran with the live actor's

@@ -128,16 +128,19 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def _atomic_torch_save(obj, path: Path) -> None:
+def _atomic(path: Path, write) -> None:
+    """``write(tmp)`` beside ``path``, then the temporary file replaces it: never half a file."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(obj, tmp)
+    write(tmp)
     tmp.replace(path)
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    _atomic(path, functools.partial(torch.save, obj))
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    _atomic(path, lambda tmp: tmp.write_text(text))
 
 
 class RolloutPool:
@@ -362,9 +365,10 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
                 sums[k].append(v)
         # the acting actor's BatchNorm statistics for what it does next (on draws of their own);
         # not in hindsight, whose trunks stay frozen, statistics and all
-        stats_rng = np.random.default_rng([config.seed, iteration, 3])
-        agent.refresh_statistics([mixed_batch(expert, onpolicy, config, stats_rng)
-                                  for _ in range(config.optim.statistics_batches if phase != "hindsight" else 0)])
+        if phase != "hindsight":
+            stats_rng = np.random.default_rng([config.seed, iteration, 3])
+            agent.refresh_statistics([mixed_batch(expert, onpolicy, config, stats_rng)
+                                      for _ in range(config.optim.statistics_batches)])
     t2, cpu2 = time.perf_counter(), time.process_time()
     errors = [r.error for r in results if r.error]
     return {"iteration": iteration, "phase": phase, **_summarise_rollouts(results),
@@ -389,9 +393,7 @@ def _validate(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutPo
 
 def _select(files: RunFiles, row: dict) -> None:
     """``policy.pt``: the snapshot of the validated ``row``."""
-    tmp = files.policy.with_name(f".{files.policy.name}.{os.getpid()}.tmp")
-    shutil.copyfile(files.snapshot(row["iteration"]), tmp)
-    tmp.replace(files.policy)
+    _atomic(files.policy, functools.partial(shutil.copyfile, files.snapshot(row["iteration"])))
 
 
 def _checkpoint(config: TrainConfig, iteration: int, agent: Agent, expert: ReplayBuffer, onpolicy: ReplayBuffer,

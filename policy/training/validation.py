@@ -1,8 +1,8 @@
 """Model selection during training: the actor runs the evaluation's own trials on validation scenes.
 
-A run's actor swings from one iteration to the next (the rollout success of one DAgger phase
-went 0.81, 0.59, ... 0.12 within five iterations), so the last actor is a draw of that swing.
-Every ``validation.every`` iterations after the bc phase the actor is saved as a snapshot and
+The last actor of a run is one draw among its snapshots: with the BatchNorm statistics training
+leaves, the validation success of one run went 40, 2, 6, 64% at iterations 19-31 (mostly those
+statistics: recomputed, 58, 62, 60, 66%, then up to 74%). Every ``validation.every`` iterations after the bc phase the actor is saved as a snapshot and
 run through the trials ``handover trials --policy SNAPSHOT`` runs (lock-step, the safety layer
 on, no expert steps, no exploration noise, judged by the outcome judge) on the validation
 scenes: the evaluation's objects and settings under another batch seed, so never the trials a

@@ -21,10 +21,15 @@ class FeatureConfig:
     n_object_points: int = 1024
     hand_points: int = 0  # 0: object points only; else this many hand points with a label channel
     horizon_steps: int = 30  # the step budget of one grasp attempt (the paper's T)
+    # the points moved by the track's velocity times this (s): the object where it will be when
+    # the step's motion ends, where the expert aims (sim_handover/expert.py), which one frame of
+    # points does not show; 0: the points as seen
+    lead_s: float = 0.0
 
     def __post_init__(self):
-        if self.n_object_points < 1 or self.hand_points < 0 or self.horizon_steps < 1:
-            raise ValueError(f"features: n_object_points and horizon_steps must be >= 1, hand_points >= 0; got {self}")
+        if self.n_object_points < 1 or self.hand_points < 0 or self.horizon_steps < 1 or not self.lead_s >= 0:
+            raise ValueError("features: n_object_points and horizon_steps must be >= 1, hand_points and lead_s "
+                             f">= 0; got {self}")
 
     @property
     def n_points(self) -> int:
@@ -45,12 +50,14 @@ class PolicyInput:
 
 def policy_input(object_points_world: np.ndarray, T_world_ee: np.ndarray, remaining_steps: int,
                  config: FeatureConfig, rng: np.random.Generator,
-                 hand_points_world: np.ndarray | None = None) -> PolicyInput:
+                 hand_points_world: np.ndarray | None = None,
+                 object_velocity_world: np.ndarray | None = None) -> PolicyInput:
     """Network input from world-frame points and the hand pose.
 
     Point sets of the wrong size are resampled with ``rng`` (perception already delivers
     exactly 1024 object points). Without any hand point in view the hand rows repeat object
-    points, labelled as object: the network sees no invented hand.
+    points, labelled as object: the network sees no invented hand. With ``config.lead_s`` all
+    points move by ``object_velocity_world * lead_s`` (the hand carries the object).
     """
     if len(object_points_world) == 0:
         raise ValueError("policy_input: no object points (wait for a track before asking the policy)")
@@ -62,6 +69,8 @@ def policy_input(object_points_world: np.ndarray, T_world_ee: np.ndarray, remain
         hand = _exactly(hand_points_world if have_hand else objects, config.hand_points, rng)
         labels[config.n_object_points:] = 1 if have_hand else 0
         world = np.concatenate([objects, hand])
+    if config.lead_s and object_velocity_world is not None:
+        world = world + np.asarray(object_velocity_world, dtype=np.float64) * config.lead_s
     points = transform_points(invert(T_world_ee), np.asarray(world, dtype=np.float64)).astype(np.float32)
     remaining = float(np.clip(remaining_steps / config.horizon_steps, 0.0, 1.0))
     return PolicyInput(points, labels, remaining)

@@ -135,7 +135,7 @@ class PolicyObserver:
         if track is None:
             return Observed(None, remaining, None)
         x = policy_input(track.object_points, obs.T_world_ee, remaining, self.config.features, self.rng,
-                         hand_points_world=track.hand_points)
+                         hand_points_world=track.hand_points, object_velocity_world=track.velocity)
         return Observed(track, remaining, x)
 
 

@@ -59,6 +59,19 @@ def test_features_put_the_points_where_the_hand_sees_them():
     assert not no_hand.labels.any()  # no hand in view: no row claims to be one
 
 
+
+def test_a_lead_moves_object_and_hand_points_where_the_track_will_have_them():
+    T_world_ee = make_pose((0.5, 0.0, 0.4))
+    objects, hand, velocity = np.array([[0.5, 0.0, 0.5]]), np.array([[0.6, 0.0, 0.5]]), np.array([0.0, 0.2, 0.0])
+    seen = FeatureConfig(n_object_points=1, hand_points=1)
+    led = FeatureConfig(n_object_points=1, hand_points=1, lead_s=0.15)
+    x = policy_input(objects, T_world_ee, 3, led, np.random.default_rng(0), hand, object_velocity_world=velocity)
+    np.testing.assert_allclose(x.points, [[0.0, 0.03, 0.1], [0.1, 0.03, 0.1]], atol=1e-6)
+    as_seen = policy_input(objects, T_world_ee, 3, seen, np.random.default_rng(0), hand, object_velocity_world=velocity)
+    np.testing.assert_allclose(as_seen.points, [[0.0, 0.0, 0.1], [0.1, 0.0, 0.1]], atol=1e-6)
+    with pytest.raises(ValueError, match="lead_s"):
+        FeatureConfig(lead_s=-0.1)
+
 def _episode(n: int, start: float) -> dict:
     fields = {"points": np.full((n, 4, 3), start) + np.arange(n)[:, None, None], "labels": np.zeros((n, 4)),
               "remaining": np.linspace(1, 0, n), "action": np.zeros((n, 6)), "expert_action": np.zeros((n, 6)),

@@ -80,9 +80,10 @@ def test_realtime_trials_agree_with_lockstep_in_outcome_on_static_settings():
     for r in realtime:
         # in wall-clock time a scheduling hiccup on a loaded 2-core machine can trip a stale-input
         # watchdog (a fresh clone of session 12 saw one, outcome unchanged): a stop is allowed,
-        # but every one is in the trial's record
+        # but every one is in the trial's record, and none is the arm's collision reflex
         stops = [e for e in r.events if e["kind"] == "protective_stop"]
         assert r.grasp_attempts >= 1 and r.protective_stops == len(stops)
+        assert not [e for e in stops if e.get("reason") == "collision_reflex"]
 
 
 def test_servo_runs_through_the_policy_node():

@@ -59,7 +59,6 @@ def test_features_put_the_points_where_the_hand_sees_them():
     assert not no_hand.labels.any()  # no hand in view: no row claims to be one
 
 
-
 def test_a_lead_moves_object_and_hand_points_where_the_track_will_have_them():
     T_world_ee = make_pose((0.5, 0.0, 0.4))
     objects, hand, velocity = np.array([[0.5, 0.0, 0.5]]), np.array([[0.6, 0.0, 0.5]]), np.array([0.0, 0.2, 0.0])
@@ -71,6 +70,7 @@ def test_a_lead_moves_object_and_hand_points_where_the_track_will_have_them():
     np.testing.assert_allclose(as_seen.points, [[0.0, 0.0, 0.1], [0.1, 0.0, 0.1]], atol=1e-6)
     with pytest.raises(ValueError, match="lead_s"):
         FeatureConfig(lead_s=-0.1)
+
 
 def _episode(n: int, start: float) -> dict:
     fields = {"points": np.full((n, 4, 3), start) + np.arange(n)[:, None, None], "labels": np.zeros((n, 4)),

@@ -4,10 +4,12 @@ Tables 1-2 style), written as Markdown with the command that produced it.
 A row is ``label=policy`` (any name ``handover trials --policy`` takes). The default rows are
 the baselines and the snapshots the shipped training runs leave (``policy_<phase>.pt``, see
 policy/training/loop.py): the session-6 recipe without the goal auxiliary losses after BC and
-after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``), the shipped recipe after BC, after BC +
-DAgger and after TD3 (``checkpoints/gaddpg``; its ``policy.pt`` is the best validated snapshot,
-here the TD3 output), the session-6 recipe's policy (``checkpoints/gaddpg_session6``) and that
-recipe without the hand points (``checkpoints/gaddpg_no_hand``).
+after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``); the shipped recipe after BC and its
+best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase); TD3 from the
+same run's iteration-43 state (``checkpoints/gaddpg_lead_td3``, the lead recipe's run, whose
+iterations 0-43 are the shipped run's); the policies of the session-11 and session-6 recipes
+(``checkpoints/gaddpg_session11``, ``checkpoints/gaddpg_session6``) and the session-6 recipe
+without the hand points (``checkpoints/gaddpg_no_hand``).
 """
 
 from __future__ import annotations
@@ -20,8 +22,9 @@ DEFAULT_ROWS = (
     "BC=checkpoints/gaddpg_no_goal_aux/policy_bc.pt",
     "BC + DAgger=checkpoints/gaddpg_no_goal_aux/policy.pt",
     "BC + goal aux=checkpoints/gaddpg/policy_bc.pt",
-    "BC + DAgger + goal aux=checkpoints/gaddpg/policy_dagger.pt",
-    "GA-DDPG (TD3 + goal aux on actor and critic)=checkpoints/gaddpg/policy.pt",
+    "BC + DAgger + goal aux=checkpoints/gaddpg/policy.pt",
+    "GA-DDPG (TD3 + goal aux on actor and critic)=checkpoints/gaddpg_lead_td3/policy.pt",
+    "GA-DDPG, session 11 recipe (no lead)=checkpoints/gaddpg_session11/policy.pt",
     "GA-DDPG, session 6 recipe=checkpoints/gaddpg_session6/policy.pt",
     "GA-DDPG without hand points=checkpoints/gaddpg_no_hand/policy.pt",
 )

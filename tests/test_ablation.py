@@ -58,3 +58,14 @@ def test_ablation_command_runs_every_row_on_the_same_trials(tmp_path, monkeypatc
     keys = [[(t["object"], t["setting"], t["repeat"], t["seed"]) for t in json.loads(d.read_text())["trials"]]
             for d in docs]
     assert keys[0] == keys[1] and len(keys[0]) == 1
+
+
+def test_every_default_row_names_a_committed_checkpoint_or_a_builtin_policy():
+    from pathlib import Path
+
+    from app.ablation import DEFAULT_ROWS
+    from app.policies import POLICY_NAMES
+
+    root = Path(__file__).resolve().parents[1]
+    for label, policy in parse_rows(DEFAULT_ROWS):
+        assert policy in POLICY_NAMES or (root / policy).is_file(), f"ablation row {label!r}: no {policy}"

@@ -447,3 +447,18 @@ def test_a_weight_average_needs_statistics_of_its_own():
     config = _tiny()
     with pytest.raises(ValueError, match="statistics_batches"):
         dataclasses.replace(config, optim=dataclasses.replace(config.optim, actor_average=0.9, statistics_batches=0))
+
+
+def test_training_figure_leaves_out_panels_without_data(tmp_path):
+    from policy.training.plot import PANELS, panels_with_data, plot_training
+
+    dagger_only = [{"iteration": 0, "phase": "bc", "bc_loss": 0.1, "success": 0.7, "goal_error_m": None},
+                   {"iteration": 1, "phase": "dagger", "bc_loss": 0.09, "success": 0.6, "goal_error_m": 0.05}]
+    assert [p[0] for p in panels_with_data(dagger_only)] == [p[0] for p in PANELS[:3]]
+    with_td3 = dagger_only + [{"iteration": 2, "phase": "td3", "bc_loss": 0.09, "actor_q_grad_norm": 1.5}]
+    assert panels_with_data(with_td3) == list(PANELS)
+    assert panels_with_data([]) == [PANELS[0]]  # an empty run still draws its (empty) losses
+    metrics = tmp_path / "metrics.jsonl"
+    metrics.write_text("".join(json.dumps(r) + "\n" for r in dagger_only))
+    out = plot_training(metrics, tmp_path / "training.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -12,6 +12,19 @@ def read_metrics(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+# (title, metrics, log scale)
+PANELS = (("losses", ("bc_loss", "heldout_bc_loss", "goal_loss", "critic_loss"), True),
+          ("success (bc rollouts: the DART expert)", ("success", "validation_success"), False),
+          ("goal error (m)", ("goal_error_m",), False),
+          ("actor gradient norm per term (td3)", ("actor_bc_grad_norm", "actor_q_grad_norm"), True))
+
+
+def panels_with_data(rows: list[dict]) -> list[tuple]:
+    """The panels to draw: the losses always, the others only where a row has one of their
+    metrics (a run without td3 has no gradient norms, and an empty panel says nothing)."""
+    return [PANELS[0]] + [p for p in PANELS[1:] if any(r.get(k) is not None for r in rows for k in p[1])]
+
+
 def plot_training(metrics_path: Path, out_path: Path) -> Path:
     """Write a PNG of the curves (matplotlib, no display); returns its path."""
     import matplotlib
@@ -20,12 +33,9 @@ def plot_training(metrics_path: Path, out_path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     rows = read_metrics(metrics_path)
-    # (title, metrics, log scale)
-    panels = [("losses", ("bc_loss", "heldout_bc_loss", "goal_loss", "critic_loss"), True),
-              ("success (bc rollouts: the DART expert)", ("success", "validation_success"), False),
-              ("goal error (m)", ("goal_error_m",), False),
-              ("actor gradient norm per term (td3)", ("actor_bc_grad_norm", "actor_q_grad_norm"), True)]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2))
+    panels = panels_with_data(rows)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
+    axes = axes[0]
     for ax, (title, keys, log) in zip(axes, panels):
         for key in keys:
             pts = [(r["iteration"], r[key]) for r in rows if r.get(key) is not None]

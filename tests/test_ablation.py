@@ -1,8 +1,11 @@
 """The ablation table's pure parts: rows, per-row figures, Markdown."""
 
+from pathlib import Path
+
 import pytest
 
-from app.ablation import ablation_markdown, parse_rows, row_summary
+from app.ablation import DEFAULT_ROWS, ablation_markdown, parse_rows, row_summary
+from app.policies import POLICY_NAMES
 from sim_handover.outcomes import summarize
 
 
@@ -61,11 +64,6 @@ def test_ablation_command_runs_every_row_on_the_same_trials(tmp_path, monkeypatc
 
 
 def test_every_default_row_names_a_committed_checkpoint_or_a_builtin_policy():
-    from pathlib import Path
-
-    from app.ablation import DEFAULT_ROWS
-    from app.policies import POLICY_NAMES
-
     root = Path(__file__).resolve().parents[1]
     for label, policy in parse_rows(DEFAULT_ROWS):
         assert policy in POLICY_NAMES or (root / policy).is_file(), f"ablation row {label!r}: no {policy}"

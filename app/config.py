@@ -36,11 +36,13 @@ def _coerce(path: Path, field: str, hint, value):
         if not isinstance(value, list):
             raise SpecError(path, field, "an array", value)
         args = typing.get_args(hint)
-        item = args[0]
-        if len(args) != 2 or args[1] is not Ellipsis:
+        if len(args) == 2 and args[1] is Ellipsis:
+            items = (args[0],) * len(value)
+        else:
             if len(value) != len(args):
                 raise SpecError(path, field, f"an array of {len(args)} values", value)
-        return tuple(_coerce(path, f"{field}[{i}]", item, v) for i, v in enumerate(value))
+            items = args
+        return tuple(_coerce(path, f"{field}[{i}]", item, v) for i, (item, v) in enumerate(zip(items, value)))
     if origin in (typing.Union, types.UnionType):
         options = [a for a in typing.get_args(hint) if a is not type(None)]
         return _coerce(path, field, options[0], value)

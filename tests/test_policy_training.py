@@ -19,8 +19,8 @@ from policy.gaddpg import build_actor, load_policy, network_inputs
 from policy.losses import bc_loss
 from policy.replay import ReplayBuffer
 from policy.training.agent import Agent
-from policy.training.config import TrainConfig
-from policy.training.loop import train
+from policy.training.config import SceneConfig, TrainConfig
+from policy.training.loop import iteration_jobs, scene_objects, train
 from sim_handover.transforms import make_pose, rotation_from_euler_xyz, transform_points
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.toml"
@@ -462,3 +462,46 @@ def test_training_figure_leaves_out_panels_without_data(tmp_path):
     metrics.write_text("".join(json.dumps(r) + "\n" for r in dagger_only))
     out = plot_training(metrics, tmp_path / "training.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+SHIPPED_CONFIG = TINY.parent / "gaddpg_cpu_lead_dagger.toml"
+
+
+def test_uniform_object_draws_are_the_ones_the_shipped_run_made():
+    config = load_config(TrainConfig, SHIPPED_CONFIG)
+    objects = scene_objects(config.scenes, config.seed)
+    drawn = {it: [(j.key.object, j.key.setting) for j in iteration_jobs(config, it, None, objects)[:4]]
+             for it in (0, 16)}
+    assert drawn == {  # golden: printed before object weights existed
+        0: [("pool_559", "middle"), ("medicine_box", "left"), ("pool_653", "right_to_left"),
+            ("pool_967", "left_to_right")],
+        16: [("pool_256", "right"), ("pool_728", "right_to_left"), ("towel", "left"), ("spoon", "left_to_right")],
+    }
+
+
+def test_object_weights_set_an_objects_share_of_its_groups_draws(tmp_path):
+    spec = tmp_path / "weighted.toml"
+    spec.write_text(f'extends = "{SHIPPED_CONFIG}"\n[scenes]\nobject_weights = [["mug", 4.0]]\n')
+    config = load_config(TrainConfig, spec)
+    assert config.scenes.object_weights == (("mug", 4.0),)
+    library, pool = objects = scene_objects(config.scenes, config.seed)
+    drawn = [j.key.object for it in range(16, 56) for j in iteration_jobs(config, it, None, objects)]
+    from_library = [n for n in drawn if n in library]
+    # 4 of 13 library draws (the nine others weigh 1; uniform: 1 of 10), within 3 binomial sigmas
+    share, expected = from_library.count("mug") / len(from_library), 4 / 13
+    assert abs(share - expected) < 3 * np.sqrt(expected * (1 - expected) / len(from_library))
+    assert set(from_library) == set(library) and len(set(drawn) & set(pool)) > 100  # the others still drawn
+
+
+@pytest.mark.parametrize("weights, message", [
+    ((("mug", 0.0),), "weight > 0"),
+    ((("mug", 2.0), ("mug", 3.0)), "each object once"),
+])
+def test_object_weights_refuse_repeats_and_weights_that_are_not_positive(weights, message):
+    with pytest.raises(ValueError, match=message):
+        SceneConfig(object_weights=weights)
+
+
+def test_object_weights_refuse_an_object_the_scenes_do_not_train_on():
+    with pytest.raises(ValueError, match="pool_559 not among the training objects"):
+        scene_objects(SceneConfig(objects=("library",), object_weights=(("pool_559", 2.0),)), 0)

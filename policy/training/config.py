@@ -32,6 +32,10 @@ class SceneConfig:
     settings: tuple[str, ...] = SETTINGS
     library_fraction: float = 0.5  # of the rollouts, when both library and pool objects are in
     pool_objects: int = 0  # use only this many pool_train objects (seeded pick); 0: all
+    # [name, weight] pairs: an object's share of the draws within its group (library or pool) is
+    # its weight over the group's sum, unnamed objects weighing 1 (more rollouts of the objects
+    # the learner fails); none: uniform draws, the same draws as every run made before weights
+    object_weights: tuple[tuple[str, float], ...] = ()
     # the hindsight phase's objects, which no expert sees: library names, pool_NNN (test ones
     # too: fine-tuning on the objects the robot meets) or object spec files (*.toml)
     hindsight_objects: tuple[str, ...] = ()
@@ -44,6 +48,10 @@ class SceneConfig:
             raise ValueError("scenes.objects: empty")
         if not 0.0 <= self.library_fraction <= 1.0:
             raise ValueError(f"scenes.library_fraction must be in [0, 1], got {self.library_fraction}")
+        names = [name for name, _ in self.object_weights]
+        if len(set(names)) < len(names) or any(not w > 0 for _, w in self.object_weights):
+            raise ValueError("scenes.object_weights: each object once, with a weight > 0; "
+                             f"got {list(self.object_weights)}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -66,6 +66,10 @@ def scene_objects(scenes: SceneConfig, seed: int) -> tuple[list[str], list[str]]
         else:
             raise ValueError(f"scenes.objects: unknown {name!r}; library names, pool_NNN, 'library' or 'pool_train'")
     library, pool = list(dict.fromkeys(library)), list(dict.fromkeys(pool))
+    unknown = [name for name, _ in scenes.object_weights if name not in library + pool]
+    if unknown:
+        raise ValueError(f"scenes.object_weights: {', '.join(unknown)} not among the training objects "
+                         "of scenes.objects")
     if scenes.pool_objects and len(pool) > scenes.pool_objects:
         pick = np.random.default_rng([seed, 7]).choice(len(pool), scenes.pool_objects, replace=False)
         pool = [pool[i] for i in sorted(pick)]
@@ -90,7 +94,8 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
         if phase == "hindsight":
             names = list(config.scenes.hindsight_objects)
         settings = config.scenes.settings
-        key = TrialKey(str(names[rng.integers(len(names))]), str(settings[rng.integers(len(settings))]),
+        name = _draw_object(names, dict(config.scenes.object_weights), rng)
+        key = TrialKey(name, str(settings[rng.integers(len(settings))]),
                        iteration * MAX_ROLLOUTS_PER_ITERATION + j, config.seed)
         if phase == "bc":
             jobs.append(RolloutJob(key, "expert", config.policy, config.trial,
@@ -107,6 +112,13 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
                                    noise=noise, expert_steps=int(rng.integers(0, e.expert_init_max_steps + 1)),
                                    safety_layer=config.safety_layer))
     return jobs
+
+
+def _draw_object(names: list[str], weights: dict[str, float], rng: np.random.Generator) -> str:
+    w = np.array([weights.get(name, 1.0) for name in names])
+    if np.all(w == 1.0):  # uniform: the draw runs made before weights existed
+        return str(names[rng.integers(len(names))])
+    return str(names[rng.choice(len(names), p=w / w.sum())])
 
 
 def mixed_batch(expert: ReplayBuffer, onpolicy: ReplayBuffer, config: TrainConfig,

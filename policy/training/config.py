@@ -35,8 +35,9 @@ class SceneConfig:
     # [name, weight] pairs: an object's share of the draws within its group (library or pool) is
     # its weight over the group's sum, unnamed objects weighing 1 (more rollouts of the objects
     # the learner fails); none: uniform draws, the same draws as every run made before weights.
-    # Measured once (session 14, README): mug 3 and medicine box 2 for 8 more DAgger iterations
-    # of the session-13 run, 76.7% of the validation scenes against 80.7% without
+    # Measured once (session 14, configs/train/gaddpg_cpu_lead_dagger_48_weighted.toml): mug 3
+    # and medicine box 2 for 8 more DAgger iterations of the session-13 run, 76.7% of the
+    # validation scenes against 80.7% without
     object_weights: tuple[tuple[str, float], ...] = ()
     # the hindsight phase's objects, which no expert sees: library names, pool_NNN (test ones
     # too: fine-tuning on the objects the robot meets) or object spec files (*.toml)

@@ -87,6 +87,7 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
     count = s.demos_per_iteration if phase == "bc" else s.rollouts_per_iteration
     if count > MAX_ROLLOUTS_PER_ITERATION:
         raise ValueError(f"schedule: at most {MAX_ROLLOUTS_PER_ITERATION} rollouts per iteration, got {count}")
+    weights = dict(config.scenes.object_weights)
     jobs = []
     for j in range(count):
         from_library = bool(library) and (not pool or rng.random() < config.scenes.library_fraction)
@@ -94,7 +95,7 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
         if phase == "hindsight":
             names = list(config.scenes.hindsight_objects)
         settings = config.scenes.settings
-        name = _draw_object(names, dict(config.scenes.object_weights), rng)
+        name = _draw_object(names, weights, rng)
         key = TrialKey(name, str(settings[rng.integers(len(settings))]),
                        iteration * MAX_ROLLOUTS_PER_ITERATION + j, config.seed)
         if phase == "bc":

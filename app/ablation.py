@@ -5,10 +5,11 @@ A row is ``label=policy`` (any name ``handover trials --policy`` takes). The def
 the baselines and the snapshots the shipped training runs leave (``policy_<phase>.pt``, see
 policy/training/loop.py): the session-6 recipe without the goal auxiliary losses after BC and
 after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``); the shipped recipe after BC and its
-best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase); the same
-recipe with half the rollouts per iteration (``checkpoints/gaddpg_session13``, shipped in
-session 13) and TD3 from that run's iteration-43 state (``checkpoints/gaddpg_lead_td3``, the
-lead recipe's run, whose iterations 0-43 are the session-13 run's); the policies of the
+best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase); the same run
+8 DAgger iterations earlier (``checkpoints/gaddpg_session13``, shipped in session 13); the
+recipe with twice the rollouts per iteration (``checkpoints/gaddpg_session14``, shipped in
+session 14); TD3 from the shipped run's iteration-43 state (``checkpoints/gaddpg_lead_td3``,
+the lead recipe's run, whose iterations 0-43 are the shipped run's); the policies of the
 session-11 and session-6 recipes (``checkpoints/gaddpg_session11``,
 ``checkpoints/gaddpg_session6``) and the session-6 recipe without the hand points
 (``checkpoints/gaddpg_no_hand``).
@@ -25,7 +26,8 @@ DEFAULT_ROWS = (
     "BC + DAgger=checkpoints/gaddpg_no_goal_aux/policy.pt",
     "BC + goal aux=checkpoints/gaddpg/policy_bc.pt",
     "BC + DAgger + goal aux=checkpoints/gaddpg/policy.pt",
-    "BC + DAgger + goal aux, half the rollouts (session 13)=checkpoints/gaddpg_session13/policy.pt",
+    "BC + DAgger + goal aux, 8 fewer DAgger iterations (session 13)=checkpoints/gaddpg_session13/policy.pt",
+    "BC + DAgger + goal aux, twice the rollouts (session 14)=checkpoints/gaddpg_session14/policy.pt",
     "GA-DDPG (TD3 + goal aux on actor and critic)=checkpoints/gaddpg_lead_td3/policy.pt",
     "GA-DDPG, session 11 recipe (no lead)=checkpoints/gaddpg_session11/policy.pt",
     "GA-DDPG, session 6 recipe=checkpoints/gaddpg_session6/policy.pt",

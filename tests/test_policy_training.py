@@ -505,3 +505,16 @@ def test_object_weights_refuse_repeats_and_weights_that_are_not_positive(weights
 def test_object_weights_refuse_an_object_the_scenes_do_not_train_on():
     with pytest.raises(ValueError, match="pool_559 not among the training objects"):
         scene_objects(SceneConfig(objects=("library",), object_weights=(("pool_559", 2.0),)), 0)
+
+
+def test_the_shipped_checkpoint_is_what_the_readmes_training_command_makes():
+    import re
+
+    from policy.training.loop import _plain
+
+    root = TINY.parents[2]
+    commands = set(re.findall(r"handover train --config (\S+) --out checkpoints/gaddpg\b", (root / "README.md").read_text()))
+    assert len(commands) == 1, f"README: one shipped training command expected, got {commands}"
+    recipe = load_config(TrainConfig, root / commands.pop())
+    recorded = json.loads((root / "checkpoints" / "gaddpg" / "config.json").read_text())
+    assert _plain(recipe) == recorded

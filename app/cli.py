@@ -598,11 +598,57 @@ def gate_trials(policies: str = "servo,servo+gate", objects: str = "all", settin
         print(f"wrote {out}")
 
 
+def trace(policy: str, object: str, setting: str, repeat: int = 0, seed: int = 0, out: Path = Path("trace.json"),
+          plot: Path | None = None, config: Path | None = None) -> None:
+    """One lock-step trial followed step by step beside the expert: distances of the hand and
+    of the policy's goal head to the grasps, step sizes, closes; a JSON file and a figure.
+
+    Args:
+        policy: as for `handover trials`.
+        object: a library name, pool_NNN, or the TOML file of a user object.
+        setting: left, middle, right, left_to_right or right_to_left.
+        repeat: the trial's repeat index (with --seed: the same trial as `handover trials`).
+        seed: batch seed.
+        out: the trace JSON (schema handover.trace/1).
+        plot: the figure (PNG); default: beside --out.
+        config: TOML overriding the trial configuration.
+    """
+    from app.lockstep import LockstepSafety
+    from app.trace import TracingPolicy, plot_trace, trace_document
+    from sim_handover.objects import resolve_object
+    from sim_handover.trial import TrialKey, TrialRunner
+
+    if seed < 0 or repeat < 0:
+        raise SystemExit(f"--seed and --repeat must be >= 0 (got {seed}, {repeat})")
+    _check_policy(policy)
+    if setting not in SETTINGS:
+        raise SystemExit(f"unknown setting {setting!r}; choose one of: {', '.join(SETTINGS)}")
+    try:
+        if object.endswith(".toml"):
+            load_object_spec(Path(object))
+        elif object == "all" or len(_choose(object, HOUSEHOLD_OBJECTS, "object")) != 1:
+            raise SystemExit(f"trace follows one trial: one object, not {object!r}")
+        trial_config = load_config(TrialConfig, config)
+    except SpecError as e:
+        raise SystemExit(f"error: {e}") from None
+    key = TrialKey(object, setting, repeat, seed)
+    tracer = TracingPolicy(make_policy(policy))
+    result = TrialRunner(key, tracer, trial_config, model=resolve_object(object), to_joints=LockstepSafety()).run()
+    doc = trace_document(result.to_json(), tracer.rows, policy, checkpoint_of(policy), software_version(),
+                         as_dict(trial_config))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=1))
+    figure = plot_trace(doc, plot or out.with_suffix(".png"))
+    print(f"{object} / {setting} / repeat {repeat}: {result.outcome}, closes {result.close_reasons}; "
+          f"wrote {out} and {figure}")
+
+
 def main() -> None:
     tyro.extras.subcommand_cli_from_dict(
         {"trials": trials, "compare": compare, "bench": bench, "run": run, "node": node, "replay": replay,
          "export": export, "train": train, "train-plot": train_plot,
-         "train-grasp-score": train_grasp_score, "gate-trials": gate_trials, "ablation": ablation},
+         "train-grasp-score": train_grasp_score, "gate-trials": gate_trials, "ablation": ablation,
+         "trace": trace},
         description="Human-to-robot handover: simulation, evaluation and live sessions.",
     )
 

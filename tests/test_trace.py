@@ -1,0 +1,64 @@
+"""`handover trace`: the per-step distances and step agreement, and that tracing leaves the trial as it was."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from app.lockstep import LockstepSafety
+from app.policies import make_policy
+from app.trace import TracingPolicy, plot_trace, trace_document, trace_row
+from sim_handover.interface import Action, Observation, PrivilegedState
+from sim_handover.judge import JudgeConfig
+from sim_handover.transforms import make_pose
+from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
+
+
+def _obs(T_world_ee: np.ndarray) -> Observation:
+    return Observation(time_s=0.3, step=2, remaining_steps=10, T_world_ee=T_world_ee, joint_positions=np.zeros(7),
+                       finger_width_m=0.08, gripper_closed=False, frames=[],
+                       privileged=PrivilegedState(np.eye(4), np.zeros(3), np.zeros((0, 4, 4)), lambda T: True))
+
+
+def test_trace_row_measures_distances_to_the_grasps_and_the_expert():
+    hand = make_pose((0.4, 0.0, 0.3))
+    grasp = make_pose((0.5, 0.0, 0.3))
+    ahead = np.linalg.inv(hand) @ grasp  # the grasp relative to the hand: 10 cm ahead
+    policy = Action(np.array([0.02, 0.0, 0.0, 0, 0, 0]), T_ee_goal=ahead)
+    expert = Action(np.array([0.04, 0.0, 0.0, 0, 0, 0]), T_ee_goal=ahead)
+    row = trace_row(_obs(hand), policy, expert, grasp[None])
+    assert row["hand_to_grasp_m"] == pytest.approx(0.1)  # a translation moves every keypoint by it
+    assert row["goal_to_grasp_m"] == pytest.approx(0.0, abs=1e-12)
+    assert row["goal_to_expert_m"] == pytest.approx(0.0, abs=1e-12)
+    assert row["goal_ahead_m"] == pytest.approx(0.1)
+    assert (row["policy_step_m"], row["expert_step_m"]) == pytest.approx((0.02, 0.04))
+    assert row["step_cosine"] == pytest.approx(1.0)
+    backwards = dataclasses.replace(expert, delta=-expert.delta, T_ee_goal=make_pose((0.0, 0.05, 0.0)))
+    row = trace_row(_obs(hand), policy, backwards, grasp[None])
+    assert row["step_cosine"] == pytest.approx(-1.0)
+    assert row["goal_to_expert_m"] == pytest.approx(0.1 + 0.05)  # eq. 2 sums the axes' absolute offsets
+
+
+def test_trace_row_leaves_out_what_a_step_does_not_have():
+    hand = make_pose((0.4, 0.0, 0.3))
+    still = Action(np.zeros(6))  # no goal head (servo, expert without a grasp), no motion
+    row = trace_row(_obs(hand), still, Action(np.array([0.03, 0, 0, 0, 0, 0])), np.zeros((0, 4, 4)))
+    assert row["hand_to_grasp_m"] is None and row["goal_to_grasp_m"] is None and row["goal_ahead_m"] is None
+    assert row["step_cosine"] is None and row["policy_step_m"] == 0.0
+
+
+def test_a_traced_trial_ends_as_the_same_trial_untraced(tmp_path):
+    config = TrialConfig(judge=dataclasses.replace(JudgeConfig(), timeout_s=3.0))
+    key = TrialKey("medicine_box", "middle", 0, 0)
+    plain = TrialRunner(key, make_policy("servo"), config, to_joints=LockstepSafety()).run()
+    tracer = TracingPolicy(make_policy("servo"))
+    traced = TrialRunner(key, tracer, config, to_joints=LockstepSafety()).run()
+    assert traced.to_json() == plain.to_json()
+    assert [r["step"] for r in tracer.rows] == list(range(len(tracer.rows))) and len(tracer.rows) >= 15
+    assert all(r["hand_to_grasp_m"] > 0 for r in tracer.rows)
+    doc = trace_document(traced.to_json(), tracer.rows, "servo", None, "test", {})
+    json.dumps(doc)  # plain JSON values only
+    assert plot_trace(doc, tmp_path / "trace.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

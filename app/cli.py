@@ -598,49 +598,116 @@ def gate_trials(policies: str = "servo,servo+gate", objects: str = "all", settin
         print(f"wrote {out}")
 
 
-def trace(policy: str, object: str, setting: str, repeat: int = 0, seed: int = 0, out: Path = Path("trace.json"),
-          plot: Path | None = None, config: Path | None = None) -> None:
-    """One lock-step trial followed step by step beside the expert: distances of the hand and
-    of the policy's goal head to the grasps, step sizes, closes; a JSON file and a figure.
+def trace(policy: str, object: str | None = None, setting: str | None = None, repeat: int = 0, seed: int = 0,
+          trials: Path | None = None, outcome: Literal["all", "success", "failure"] = "failure",
+          out: Path = Path("traces"), config: Path | None = None, progress: bool = True) -> None:
+    """Trials followed step by step beside the expert re-planning from the same states: the
+    hand's and the goal head's distances to the grasps, step sizes and directions, closes.
 
     Args:
         policy: as for `handover trials`.
-        object: a library name, pool_NNN, or the TOML file of a user object.
-        setting: left, middle, right, left_to_right or right_to_left.
-        repeat: the trial's repeat index (with --seed: the same trial as `handover trials`).
-        seed: batch seed.
-        out: the trace JSON (schema handover.trace/1).
-        plot: the figure (PNG); default: beside --out.
+        object: one trial's object: a library name, pool_NNN, or the TOML file of a user object.
+        setting: one trial's setting: left, middle, right, left_to_right or right_to_left.
+        repeat: one trial's repeat index (with --seed: the same trial as `handover trials`).
+        seed: batch seed of the one trial.
+        trials: a Trials JSON (`handover trials --out`) whose trials to trace, in place of --object
+            and --setting, under the file's seed (and --config as the file's trials ran).
+        outcome: with --trials: the trials to trace by outcome.
+        out: folder for one trace JSON (schema handover.trace/1) and figure per trial, and
+            summary.json with the approach figures per outcome group.
         config: TOML overriding the trial configuration.
+        progress: show the progress bar.
     """
-    from app.lockstep import LockstepSafety
-    from app.trace import TracingPolicy, plot_trace, trace_document
-    from sim_handover.objects import resolve_object
-    from sim_handover.trial import TrialKey, TrialRunner
+    from tqdm import tqdm
 
-    if seed < 0 or repeat < 0:
-        raise SystemExit(f"--seed and --repeat must be >= 0 (got {seed}, {repeat})")
+    from app.lockstep import LockstepSafety
+    from app.trace import TracingPolicy, format_group_summary, group_summary, plot_trace, trace_document
+    from sim_handover.objects import resolve_object
+    from sim_handover.trial import TrialRunner
+
     _check_policy(policy)
-    if setting not in SETTINGS:
-        raise SystemExit(f"unknown setting {setting!r}; choose one of: {', '.join(SETTINGS)}")
+    trial_config = _trial_config(config)
+    if trials is not None:
+        if object is not None or setting is not None:
+            raise SystemExit("--trials takes its trials from the file: no --object or --setting")
+        keys = _trials_to_trace(trials, outcome, trial_config)
+    else:
+        keys = [_one_trial_key(object, setting, repeat, seed)]
+    make = functools.partial(make_policy, policy)
+    make()  # fail early on a missing or unreadable checkpoint
+    out.mkdir(parents=True, exist_ok=True)
+    docs = []
+    for key in tqdm(keys, desc="traces", disable=not progress or len(keys) == 1):
+        tracer = TracingPolicy(make())
+        result = TrialRunner(key, tracer, trial_config, model=resolve_object(key.object), to_joints=LockstepSafety()).run()
+        doc = trace_document(result.to_json(), tracer.rows, policy, checkpoint_of(policy), software_version(),
+                             as_dict(trial_config))
+        name = f"{Path(key.object).stem}_{key.setting}_r{key.repeat}"
+        (out / f"{name}.json").write_text(json.dumps(doc, indent=1))
+        plot_trace(doc, out / f"{name}.png")
+        docs.append(doc)
+        if len(keys) == 1:
+            print(f"{key.object} / {key.setting} / repeat {key.repeat}: {result.outcome}, closes {result.close_reasons}")
+    groups = group_summary(docs)
+    (out / "summary.json").write_text(json.dumps({"policy": policy, "version": software_version(), "groups": groups,
+                                                  "trials": [d["trial"] | {"approach": d["approach"]} for d in docs]},
+                                                 indent=1))
+    print(format_group_summary(groups))
+    print(f"wrote {len(docs)} traces and summary.json to {out}")
+
+
+def _trial_config(config: Path | None) -> TrialConfig:
     try:
-        if object.endswith(".toml"):
-            load_object_spec(Path(object))
-        elif object == "all" or len(_choose(object, HOUSEHOLD_OBJECTS, "object")) != 1:
-            raise SystemExit(f"trace follows one trial: one object, not {object!r}")
-        trial_config = load_config(TrialConfig, config)
+        return load_config(TrialConfig, config)
     except SpecError as e:
         raise SystemExit(f"error: {e}") from None
-    key = TrialKey(object, setting, repeat, seed)
-    tracer = TracingPolicy(make_policy(policy))
-    result = TrialRunner(key, tracer, trial_config, model=resolve_object(object), to_joints=LockstepSafety()).run()
-    doc = trace_document(result.to_json(), tracer.rows, policy, checkpoint_of(policy), software_version(),
-                         as_dict(trial_config))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=1))
-    figure = plot_trace(doc, plot or out.with_suffix(".png"))
-    print(f"{object} / {setting} / repeat {repeat}: {result.outcome}, closes {result.close_reasons}; "
-          f"wrote {out} and {figure}")
+
+
+def _one_trial_key(object: str | None, setting: str | None, repeat: int, seed: int):
+    from sim_handover.trial import TrialKey
+
+    if object is None or setting is None:
+        raise SystemExit("give --object and --setting (one trial), or --trials FILE")
+    if seed < 0 or repeat < 0:
+        raise SystemExit(f"--seed and --repeat must be >= 0 (got {seed}, {repeat})")
+    if setting not in SETTINGS:
+        raise SystemExit(f"unknown setting {setting!r}; choose one of: {', '.join(SETTINGS)}")
+    if object.endswith(".toml"):
+        try:
+            load_object_spec(Path(object))
+        except SpecError as e:
+            raise SystemExit(f"error: {e}") from None
+    elif object == "all" or len(_choose(object, HOUSEHOLD_OBJECTS, "object")) != 1:
+        raise SystemExit(f"trace: one object per trial, not {object!r} (or --trials FILE)")
+    return TrialKey(object, setting, repeat, seed)
+
+
+def _trials_to_trace(path: Path, outcome: str, trial_config: TrialConfig) -> list:
+    """The keys of a Trials JSON's trials of the wanted outcome; the file's trials must have run
+    under ``trial_config``, or the traces would be other trials."""
+    from sim_handover.trial import TrialKey
+
+    try:
+        doc = json.loads(path.read_text())
+        seed, recorded = int(doc["seed"]), doc["config"]
+        wanted = [t for t in doc["trials"] if t["outcome"] != "error" and (
+            outcome == "all" or (t["outcome"] == "success") == (outcome == "success"))]
+        keys = [TrialKey(t["object"], t["setting"], t["repeat"], seed) for t in wanted]
+    except FileNotFoundError:
+        raise SystemExit(f"--trials {path}: no such file") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise SystemExit(f"--trials {path}: not a Trials JSON of `handover trials --out` ({type(e).__name__}: {e})") from None
+    ours = json.loads(json.dumps(as_dict(trial_config)))
+    if recorded != ours:
+        differ = sorted(k for k in ours.keys() | recorded.keys() if ours.get(k) != recorded.get(k))
+        raise SystemExit(f"--trials {path}: its trials ran under another trial configuration ({', '.join(differ)} "
+                         "differ); pass the --config they ran with")
+    if not keys:
+        raise SystemExit(f"--trials {path}: no {outcome} trials to trace")
+    motions = sorted({k.setting for k in keys} - set(SETTINGS))
+    if motions:
+        raise SystemExit(f"--trials {path}: trials of a user motion ({', '.join(motions)}) cannot be traced yet")
+    return keys
 
 
 def main() -> None:

@@ -1,13 +1,14 @@
-"""``handover trace``: one trial followed step by step beside the expert, to see why it failed.
+"""``handover trace``: trials followed step by step beside the expert, to see why they fail.
 
 Each policy step records, from the simulator's poses: how far the hand is from the nearest
 grasp of the trial's grasp set, how far the policy's predicted grasp (its goal head; none for
 policies without one) is from the nearest grasp and from the grasp the expert re-plans from the
-same state (what DAgger would label there), and how far the policy and the expert would move
-the hand, and in which direction (the cosine between the two translations). The expert here plans with the trial's remaining steps, not a learner's attempt
-budget, so near an attempt's end it may head for the standoff where training's labels go
-straight for the grasp. Planning reads the simulator but changes nothing in it: a traced trial
-ends as the same trial untraced.
+same state (what DAgger would label there), how far the policy and the expert would move the
+hand, and how alike the two directions are (the cosine between the translations). The expert
+here plans with the trial's remaining steps, not a learner's attempt budget, so near an
+attempt's end it may head for the standoff where training's labels go straight for the
+grasp. Planning reads the simulator but changes nothing in it: a traced trial ends as the
+same trial untraced.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from sim_handover.transforms import point_matching_distances
 
 SCHEMA = "handover.trace/1"
 MIN_STEP_M = 1e-3
+NEAR_M = 0.1  # the approach splits here: about the expert's standoff plus a step
 
 
 def trace_row(obs: Observation, action: Action, expert: Action, grasps_world: np.ndarray) -> dict:
@@ -43,6 +45,28 @@ def trace_row(obs: Observation, action: Action, expert: Action, grasps_world: np
         if expert.T_ee_goal is not None:
             row["goal_to_expert_m"] = float(point_matching_distances(goal_world, (T @ expert.T_ee_goal)[None])[0])
     return row
+
+
+def _median(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.median(values)) if values else None
+
+
+def approach_summary(rows: list[dict], near_m: float = NEAR_M) -> dict:
+    """Medians of the approach steps (fingers open, not closing, after the first), split at
+    ``near_m`` from the nearest grasp: how well the policy follows the expert far from and near
+    the grasp (direction cosine, its step over the expert's) and the goal head's distance to the
+    nearest grasp."""
+    approach = [r for r in rows if not r["gripper_closed"] and not r["close"] and r["step"] > 0
+                and r["hand_to_grasp_m"] is not None]
+    summary = {}
+    for part, steps in (("far", [r for r in approach if r["hand_to_grasp_m"] >= near_m]),
+                        ("near", [r for r in approach if r["hand_to_grasp_m"] < near_m])):
+        summary[part] = {
+            "steps": len(steps), "step_cosine": _median(r["step_cosine"] for r in steps),
+            "step_ratio": _median(r["policy_step_m"] / r["expert_step_m"] for r in steps if r["expert_step_m"] > MIN_STEP_M),
+            "goal_to_grasp_m": _median(r["goal_to_grasp_m"] for r in steps)}
+    return summary
 
 
 class TracingPolicy:
@@ -71,7 +95,27 @@ class TracingPolicy:
 def trace_document(result: dict, rows: list[dict], policy: str, checkpoint: str | None, version: str,
                    config: dict) -> dict:
     return {"schema": SCHEMA, "policy": policy, "checkpoint": checkpoint, "version": version, "config": config,
-            "trial": result, "steps": rows}
+            "trial": result, "approach": approach_summary(rows), "steps": rows}
+
+
+def group_summary(docs: list[dict]) -> dict:
+    """Per outcome group (success, failure): the medians over trials of each trial's approach figures."""
+    groups = {}
+    for name in ("success", "failure"):
+        members = [d["approach"] for d in docs if (d["trial"]["outcome"] == "success") == (name == "success")]
+        groups[name] = {"trials": len(members)} | {
+            f"{part}_{key}": _median(m[part][key] for m in members)
+            for part in ("far", "near") for key in ("steps", "step_cosine", "step_ratio", "goal_to_grasp_m")}
+    return groups
+
+
+def format_group_summary(groups: dict) -> str:
+    keys = [k for k in next(iter(groups.values())) if k != "trials"]
+    lines = [f"{'':8} {'trials':>6} " + " ".join(f"{k:>20}" for k in keys)]
+    for name, g in groups.items():
+        cells = " ".join(f"{'-' if g[k] is None else format(g[k], '.3g'):>20}" for k in keys)
+        lines.append(f"{name:8} {g['trials']:>6} {cells}")
+    return "\n".join(lines)
 
 
 def plot_trace(doc: dict, out: Path) -> Path:

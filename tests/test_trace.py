@@ -62,3 +62,51 @@ def test_a_traced_trial_ends_as_the_same_trial_untraced(tmp_path):
     doc = trace_document(traced.to_json(), tracer.rows, "servo", None, "test", {})
     json.dumps(doc)  # plain JSON values only
     assert plot_trace(doc, tmp_path / "trace.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_trace_follows_the_trials_of_a_trials_file_under_their_configuration(tmp_path, capsys):
+    from app.cli import trace, trials
+
+    config = tmp_path / "short.toml"
+    config.write_text("[judge]\ntimeout_s = 3.0\n")
+    trials_json = tmp_path / "trials.json"
+    trials("servo", objects="medicine_box,plate", settings="middle", config=config, out=trials_json, progress=False)
+    with pytest.raises(SystemExit, match=r"another trial configuration \(judge differ\)"):
+        trace("servo", trials=trials_json, outcome="all", out=tmp_path / "refused")
+    with pytest.raises(SystemExit, match="no --object or --setting"):
+        trace("servo", trials=trials_json, object="mug", config=config, out=tmp_path / "refused")
+    trace("servo", trials=trials_json, outcome="all", config=config, out=tmp_path / "traces", progress=False)
+    summary = json.loads((tmp_path / "traces" / "summary.json").read_text())
+    listed = json.loads(trials_json.read_text())["trials"]
+    assert [(t["object"], t["outcome"], t["seed"]) for t in summary["trials"]] == \
+        [(t["object"], t["outcome"], t["seed"]) for t in listed]
+    assert sum(g["trials"] for g in summary["groups"].values()) == 2
+    assert sorted(p.name for p in (tmp_path / "traces").iterdir()) == [
+        "medicine_box_middle_r0.json", "medicine_box_middle_r0.png", "plate_middle_r0.json", "plate_middle_r0.png",
+        "summary.json"]
+    assert "success" in capsys.readouterr().out
+
+
+def test_trace_refuses_what_is_not_one_trial(tmp_path):
+    from app.cli import trace
+
+    for kwargs, message in (({"object": "all", "setting": "left"}, "one object per trial"),
+                            ({"object": "mug", "setting": "sideways"}, "unknown setting"),
+                            ({"object": "mug"}, "give --object and --setting"),
+                            ({"trials": tmp_path / "missing.json"}, "no such file")):
+        with pytest.raises(SystemExit, match=message):
+            trace("servo", out=tmp_path / "t", **kwargs)
+
+
+def test_approach_summary_splits_the_approach_at_the_standoff():
+    from app.trace import approach_summary
+
+    def row(step, hand, cosine, ratio, **extra):
+        return {"step": step, "gripper_closed": False, "close": False, "hand_to_grasp_m": hand, "step_cosine": cosine,
+                "policy_step_m": 0.04 * ratio, "expert_step_m": 0.04, "goal_to_grasp_m": 0.02} | extra
+    rows = [row(0, 0.3, None, 0.0), row(1, 0.25, 0.9, 1.0), row(2, 0.15, 0.7, 0.5), row(3, 0.05, -0.2, 0.25),
+            row(4, 0.04, 0.0, 0.25), row(5, 0.03, 0.0, 0.0, close=True), row(6, 0.03, 0.0, 0.0, gripper_closed=True)]
+    summary = approach_summary(rows)
+    assert summary["far"] == {"steps": 2, "step_cosine": pytest.approx(0.8), "step_ratio": pytest.approx(0.75),
+                              "goal_to_grasp_m": pytest.approx(0.02)}
+    assert summary["near"]["steps"] == 2 and summary["near"]["step_cosine"] == pytest.approx(-0.1)

@@ -11,7 +11,7 @@ from typing import Literal
 
 import tyro
 
-from app.config import as_dict, load_config
+from app.config import as_dict, differing_fields, load_config
 from app.policies import POLICY_NAMES, checkpoint_of, is_policy, make_policy
 from app.version import software_version
 from sim_handover.motions import SETTINGS, load_trial_spec
@@ -134,7 +134,8 @@ def _lockstep_trials(keys, policy: str, trial_config: TrialConfig, spec=None, vi
     from app.lockstep import LockstepSafety
     from sim_handover.batch import BatchJob, run_batch
 
-    jobs = [BatchJob(k, functools.partial(make_policy, policy), trial_config, spec, video, LockstepSafety) for k in keys]
+    make = functools.partial(make_policy, policy, expert=trial_config.expert)
+    jobs = [BatchJob(k, make, trial_config, spec, video, LockstepSafety) for k in keys]
     return run_batch(jobs, workers=workers, progress=progress, on_result=record)
 
 
@@ -205,7 +206,8 @@ def _realtime_trials(keys, policy: str, trial_config: TrialConfig, config: Path 
             record(result)
 
     try:
-        results, stats = run_realtime_trials(keys, policy, functools.partial(make_policy, policy), trial_config,
+        results, stats = run_realtime_trials(keys, policy, functools.partial(make_policy, policy, expert=trial_config.expert),
+                                             trial_config,
                                              config_file=config, on_result=on_result)
     except RuntimeError as e:
         raise SystemExit(f"error: {e}") from None
@@ -387,7 +389,8 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
         from sim_handover.objects import HOUSEHOLD_OBJECTS
 
         _check_policy(policy)
-        stats = run_sim_node(transport, trial_config, policy=policy, make_policy=functools.partial(make_policy, policy),
+        stats = run_sim_node(transport, trial_config, policy=policy,
+                             make_policy=functools.partial(make_policy, policy, expert=trial_config.expert),
                              objects=_choose(objects, HOUSEHOLD_OBJECTS, "object"),
                              settings=_choose(settings, SETTINGS, "setting"), seed=seed, wait_for=wait_for,
                              duration_s=duration_s)
@@ -633,12 +636,12 @@ def trace(policy: str, object: str | None = None, setting: str | None = None, re
         keys = _trials_to_trace(trials, outcome, trial_config)
     else:
         keys = [_one_trial_key(object, setting, repeat, seed)]
-    make = functools.partial(make_policy, policy)
+    make = functools.partial(make_policy, policy, expert=trial_config.expert)
     make()  # fail early on a missing or unreadable checkpoint
     out.mkdir(parents=True, exist_ok=True)
     docs = []
     for key in tqdm(keys, desc="traces", disable=not progress or len(keys) == 1):
-        tracer = TracingPolicy(make())
+        tracer = TracingPolicy(make(), trial_config.expert)
         result = TrialRunner(key, tracer, trial_config, model=resolve_object(key.object), to_joints=LockstepSafety()).run()
         doc = trace_document(result.to_json(), tracer.rows, policy, checkpoint_of(policy), software_version(),
                              as_dict(trial_config))
@@ -697,9 +700,8 @@ def _trials_to_trace(path: Path, outcome: str, trial_config: TrialConfig) -> lis
         raise SystemExit(f"--trials {path}: no such file") from None
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise SystemExit(f"--trials {path}: not a Trials JSON of `handover trials --out` ({type(e).__name__}: {e})") from None
-    ours = json.loads(json.dumps(as_dict(trial_config)))
-    if recorded != ours:
-        differ = sorted(k for k in ours.keys() | recorded.keys() if ours.get(k) != recorded.get(k))
+    differ = differing_fields(recorded, trial_config) if isinstance(recorded, dict) else ["<the whole config>"]
+    if differ:
         raise SystemExit(f"--trials {path}: its trials ran under another trial configuration ({', '.join(differ)} "
                          "differ); pass the --config they ran with")
     if not keys:

@@ -7,6 +7,7 @@ wrongly typed values fail with the file, the dotted field and what was expected.
 from __future__ import annotations
 
 import dataclasses
+import json
 import types
 import typing
 from pathlib import Path
@@ -105,3 +106,29 @@ def _merged(base: dict, top: dict) -> dict:
 def as_dict(config) -> dict:
     """JSON-ready form of a config, recorded next to every result."""
     return dataclasses.asdict(config)
+
+
+def differing_fields(recorded: dict, config) -> list[str]:
+    """Dotted names of the fields where a recorded config (``as_dict``, through JSON) differs from
+    ``config``. A field the record lacks counts as recorded at its default: it was added after the
+    record was written, with the behaviour before it as its default; a field unknown here differs."""
+    return _differing(recorded, _as_json(config), _as_json(type(config)()), "")
+
+
+def _as_json(config) -> dict:
+    return json.loads(json.dumps(as_dict(config)))  # tuples become lists, as in a record
+
+
+def _differing(recorded: dict, ours: dict, defaults: dict, prefix: str) -> list[str]:
+    out = []
+    for key in sorted(ours.keys() | recorded.keys()):
+        name = prefix + key
+        if key not in ours:
+            out.append(name)
+        elif key not in recorded:
+            out += [name] if ours[key] != defaults[key] else []
+        elif isinstance(ours[key], dict) and isinstance(recorded[key], dict):
+            out += _differing(recorded[key], ours[key], defaults[key], name + ".")
+        elif ours[key] != recorded[key]:
+            out.append(name)
+    return out

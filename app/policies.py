@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from policy.servo import ServoPolicy
-from sim_handover.expert import ExpertPlanner
+from sim_handover.expert import ExpertConfig, ExpertPlanner
 from sim_handover.interface import Policy
 
 POLICY_NAMES = ("expert", "servo", "gaddpg", "servo+gate", "gaddpg+gate")
@@ -28,9 +28,10 @@ def checkpoint_of(name: str) -> str | None:
     return name if name.endswith(".pt") else None
 
 
-def make_policy(name: str) -> Policy:
+def make_policy(name: str, expert: ExpertConfig = ExpertConfig()) -> Policy:
+    """The policy of a name; ``expert`` configures the privileged planner (the trial configuration's)."""
     if name == "expert":
-        return ExpertPlanner()
+        return ExpertPlanner(expert)
     if name == "servo":
         return ServoPolicy()
     if name == "servo+gate":

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_handover.expert import ExpertPlanner
+from sim_handover.expert import ExpertConfig, ExpertPlanner
 from sim_handover.grasps import with_finger_swaps
 from sim_handover.interface import Action, Observation, Policy
 from sim_handover.transforms import point_matching_distances
@@ -72,11 +72,11 @@ def approach_summary(rows: list[dict], near_m: float = NEAR_M) -> dict:
 class TracingPolicy:
     """Acts as the wrapped policy; records each step beside a privileged expert's plan."""
 
-    def __init__(self, policy: Policy):
+    def __init__(self, policy: Policy, expert: ExpertConfig = ExpertConfig()):
         self.policy = policy
         self.name = f"trace-{policy.name}"
         self.needs_camera = policy.needs_camera
-        self.expert = ExpertPlanner()
+        self.expert = ExpertPlanner(expert)
         self.rows: list[dict] = []
 
     def reset(self, seed: int) -> None:

@@ -19,6 +19,7 @@ import numpy as np
 
 from sim_handover.camera import CameraConfig, Label, RaycastCamera
 from sim_handover.executive import ArmCommand, ExecutiveConfig, GraspExecutive, RobotSnapshot
+from sim_handover.expert import ExpertConfig
 from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps, with_finger_swaps
 from sim_handover.hand import Grip, candidate_grips, hand_parts_for, sample_hold
 from sim_handover.interface import Action, JointCommand, JointLimits, Observation, Policy, PrivilegedState
@@ -43,6 +44,8 @@ class TrialConfig:
     camera: CameraConfig = CameraConfig(focus_labels=(Label.OBJECT, Label.HAND))
     grasps: GraspConfig = GraspConfig()
     executive: ExecutiveConfig = ExecutiveConfig()
+    # the privileged planner: `--policy expert`, training's demonstrations and DAgger labels
+    expert: ExpertConfig = ExpertConfig()
     policy_dt_s: float = 0.15
     camera_on: bool | None = None  # None: only when the policy needs it
     metrics_every: int = 8  # physics steps between hand-distance and speed samples (30 Hz)

@@ -269,6 +269,37 @@ def test_config_override_reaches_the_world(tmp_path):
         world.close()
 
 
+def test_the_expert_section_reaches_the_expert_and_the_training_teacher(tmp_path):
+    from app.policies import make_policy
+    from policy.training.config import TrainConfig
+    from policy.training.rollout import RecordingPolicy, RolloutJob
+    from sim_handover.trial import TrialKey
+
+    cfg = load_config(TrialConfig, write(tmp_path, "e.toml", "[expert]\napproach_blend = 5.0\n"))
+    assert make_policy("expert", expert=cfg.expert).config.approach_blend == 5.0
+    assert make_policy("expert").config == TrialConfig().expert  # the default planner otherwise
+    train = load_config(TrainConfig, write(tmp_path, "t.toml", "[trial.expert]\non_line = 1.0\n"))
+    job = RolloutJob(TrialKey("pen", "middle", 0, 0), "expert", train.policy, train.trial)
+    assert RecordingPolicy(job, None).expert.config.on_line == 1.0
+
+
+def test_differing_fields_names_what_a_record_ran_otherwise():
+    import json
+
+    from app.config import differing_fields
+
+    record = json.loads(json.dumps(as_dict(TrialConfig())))
+    assert differing_fields(record, TrialConfig()) == []
+    changed = dataclasses.replace(TrialConfig(), policy_dt_s=0.1,
+                                  judge=dataclasses.replace(TrialConfig().judge, goal_position_m=(0.3, 0.1, 0.5)))
+    assert differing_fields(record, changed) == ["judge.goal_position_m", "policy_dt_s"]
+    del record["expert"]  # a record from before the field: at its default, or not
+    assert differing_fields(record, TrialConfig()) == []
+    expert = dataclasses.replace(TrialConfig(), expert=dataclasses.replace(TrialConfig().expert, on_line=1.0))
+    assert differing_fields(record, expert) == ["expert"]
+    assert differing_fields(record | {"bogus": 1}, TrialConfig()) == ["bogus"]
+
+
 def test_load_config_int_for_float_and_optional_bool(tmp_path):
     cfg = load_config(TrialConfig, write(tmp_path, "c.toml", "camera_on = true\n[judge]\ntimeout_s = 7\n"))
     assert cfg.judge.timeout_s == 7.0 and isinstance(cfg.judge.timeout_s, float)

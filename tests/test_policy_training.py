@@ -510,11 +510,12 @@ def test_object_weights_refuse_an_object_the_scenes_do_not_train_on():
 def test_the_shipped_checkpoint_is_what_the_readmes_training_command_makes():
     import re
 
-    from policy.training.loop import _plain
+    from app.config import differing_fields
 
     root = TINY.parents[2]
     commands = set(re.findall(r"handover train --config (\S+) --out checkpoints/gaddpg\b", (root / "README.md").read_text()))
     assert len(commands) == 1, f"README: one shipped training command expected, got {commands}"
     recipe = load_config(TrainConfig, root / commands.pop())
     recorded = json.loads((root / "checkpoints" / "gaddpg" / "config.json").read_text())
-    assert _plain(recipe) == recorded
+    assert differing_fields(recorded, recipe) == []  # fields added since: at their defaults
+    assert differing_fields(recorded, load_config(TrainConfig, TINY))  # and it can tell a recipe apart

@@ -71,7 +71,7 @@ def test_trace_follows_the_trials_of_a_trials_file_under_their_configuration(tmp
     config.write_text("[judge]\ntimeout_s = 3.0\n")
     trials_json = tmp_path / "trials.json"
     trials("servo", objects="medicine_box,plate", settings="middle", config=config, out=trials_json, progress=False)
-    with pytest.raises(SystemExit, match=r"another trial configuration \(judge differ\)"):
+    with pytest.raises(SystemExit, match=r"another trial configuration \(judge.timeout_s differ\)"):
         trace("servo", trials=trials_json, outcome="all", out=tmp_path / "refused")
     with pytest.raises(SystemExit, match="no --object or --setting"):
         trace("servo", trials=trials_json, object="mug", config=config, out=tmp_path / "refused")

@@ -85,7 +85,7 @@ class RecordingPolicy:
         self.name = f"record-{job.behaviour}"
         self.learner = learner
         self.observer = learner.observer if learner is not None else PolicyObserver(job.policy)
-        self.expert = ExpertPlanner()
+        self.expert = ExpertPlanner(job.trial.expert)
         self.bound = job.policy.network.bounds.scale().double().numpy()
         self.reset(job.key.trial_seed)
 

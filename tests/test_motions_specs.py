@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -281,6 +282,12 @@ def test_the_expert_section_reaches_the_expert_and_the_training_teacher(tmp_path
     train = load_config(TrainConfig, write(tmp_path, "t.toml", "[trial.expert]\non_line = 1.0\n"))
     job = RolloutJob(TrialKey("pen", "middle", 0, 0), "expert", train.policy, train.trial)
     assert RecordingPolicy(job, None).expert.config.on_line == 1.0
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[1] / "configs" / "trial").glob("*.toml")),
+                         ids=lambda p: p.name)
+def test_every_trial_config_in_the_repository_loads_and_changes_something(path):
+    assert load_config(TrialConfig, path) != TrialConfig()
 
 
 def test_differing_fields_names_what_a_record_ran_otherwise():

@@ -688,13 +688,13 @@ def _one_trial_key(object: str | None, setting: str | None, repeat: int, seed: i
 def _trials_to_trace(path: Path, outcome: str, trial_config: TrialConfig) -> list:
     """The keys of a Trials JSON's trials of the wanted outcome; the file's trials must have run
     under ``trial_config``, or the traces would be other trials."""
+    from app.trace import outcome_group
     from sim_handover.trial import TrialKey
 
     try:
         doc = json.loads(path.read_text())
         seed, recorded = int(doc["seed"]), doc["config"]
-        wanted = [t for t in doc["trials"] if t["outcome"] != "error" and (
-            outcome == "all" or (t["outcome"] == "success") == (outcome == "success"))]
+        wanted = [t for t in doc["trials"] if t["outcome"] != "error" and outcome in ("all", outcome_group(t["outcome"]))]
         keys = [TrialKey(t["object"], t["setting"], t["repeat"], seed) for t in wanted]
     except FileNotFoundError:
         raise SystemExit(f"--trials {path}: no such file") from None

@@ -87,8 +87,7 @@ class TracingPolicy:
     def act(self, obs: Observation) -> Action:
         action = self.policy.act(obs)
         s = obs.privileged
-        grasps_world = s.T_world_obj @ with_finger_swaps(s.grasps_obj) if len(s.grasps_obj) else np.zeros((0, 4, 4))
-        self.rows.append(trace_row(obs, action, self.expert.act(obs), grasps_world))
+        self.rows.append(trace_row(obs, action, self.expert.act(obs), s.T_world_obj @ with_finger_swaps(s.grasps_obj)))
         return action
 
 
@@ -98,11 +97,16 @@ def trace_document(result: dict, rows: list[dict], policy: str, checkpoint: str 
             "trial": result, "approach": approach_summary(rows), "steps": rows}
 
 
+def outcome_group(outcome: str) -> str:
+    """``success``, or ``failure`` for every other outcome of a trial."""
+    return "success" if outcome == "success" else "failure"
+
+
 def group_summary(docs: list[dict]) -> dict:
     """Per outcome group (success, failure): the medians over trials of each trial's approach figures."""
     groups = {}
     for name in ("success", "failure"):
-        members = [d["approach"] for d in docs if (d["trial"]["outcome"] == "success") == (name == "success")]
+        members = [d["approach"] for d in docs if outcome_group(d["trial"]["outcome"]) == name]
         groups[name] = {"trials": len(members)} | {
             f"{part}_{key}": _median(m[part][key] for m in members)
             for part in ("far", "near") for key in ("steps", "step_cosine", "step_ratio", "goal_to_grasp_m")}

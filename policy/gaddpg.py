@@ -4,8 +4,10 @@ Each step: perception on the new frames, the object points in the current hand f
 (``policy.features``), the actor's delta pose (clipped to the action bounds) and grasp goal.
 Closing is not learned: the cage test of the original system, or the goal head saying the
 hand is at the grasp with a few points caged, or the attempt's step budget running out; with a
-grasp-score gate (``gaddpg+gate``) the gate decides, those rules its cage fallback.
-While the fingers close it steps toward the predicted grasp (the trial limits that motion).
+grasp-score gate (``gaddpg+gate``) the gate decides, those rules its cage fallback. With a
+final approach (``final_approach_steps``) a cage or budget close first steps toward the predicted
+grasp while that is still ahead. While the fingers close it steps toward the predicted grasp (the
+trial limits that motion).
 
 Inference only: imports no simulator internals beyond the observation types.
 """
@@ -54,6 +56,10 @@ class GADDPGConfig:
     # air and cost the fingers' close and reopen, so a new attempt starts instead (while the
     # trial has steps left)
     cage_points_at_budget_end: int = 0
+    # a cage or budget close with the goal head's grasp still more than at_goal_m ahead first steps
+    # toward that grasp, at most this many steps per attempt: the fingers would otherwise close
+    # short of it (drops in the trace are closes 1-2 cm short of the predicted grasp)
+    final_approach_steps: int = 0
 
 
 def build_actor(config: GADDPGConfig) -> Actor:
@@ -155,6 +161,7 @@ class GADDPGPolicy:
         self.close_gate = close_gate
         if close_gate is not None:
             self.name = "gaddpg+gate"
+        self._final_approach_taken = 0
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: torch.device | None = None, close_gate=None) -> "GADDPGPolicy":
@@ -163,6 +170,7 @@ class GADDPGPolicy:
 
     def reset(self, seed: int) -> None:
         self.observer.reset(seed)
+        self._final_approach_taken = 0
         if self.close_gate is not None:
             self.close_gate.reset(seed)
 
@@ -182,9 +190,11 @@ class GADDPGPolicy:
         c = self.config
         bound = c.network.bounds.scale().double().numpy()
         if obs.gripper_closed:  # fingers closing: follow the grasp (the trial limits this motion)
+            self._final_approach_taken = 0  # the next attempt has its own final approach
             return Action(np.clip(delta_from_pose(T_ee_goal), -bound, bound), T_ee_goal=T_ee_goal)
         caged = cage_count(seen.track.object_points, obs.T_world_ee)
-        at_goal = np.linalg.norm(T_ee_goal[:3, 3]) < c.at_goal_m and caged >= c.cage_points_at_goal
+        goal_distance = np.linalg.norm(T_ee_goal[:3, 3])
+        at_goal = goal_distance < c.at_goal_m and caged >= c.cage_points_at_goal
         # what the cage fallback would close for: points between the fingers, or the goal head
         cage_reason = "cage" if caged >= c.cage_points else "at_goal" if at_goal else None
         out_of_budget = seen.remaining == 0
@@ -201,6 +211,12 @@ class GADDPGPolicy:
             reason = cage_reason
         if reason is None and out_of_budget:
             reason = "budget"
+        if (reason in ("cage", "budget") and goal_distance >= c.at_goal_m
+                and self._final_approach_taken < c.final_approach_steps
+                and obs.remaining_steps > 1):
+            self._final_approach_taken += 1
+            return Action(np.clip(delta_from_pose(T_ee_goal), -bound, bound), close=False, T_ee_goal=T_ee_goal,
+                          grasp_score=score)
         if reason is not None:
             return Action(np.zeros(6), close=True, T_ee_goal=T_ee_goal, grasp_score=score, close_reason=reason)
         return Action(np.clip(delta, -bound, bound), close=False, T_ee_goal=T_ee_goal, grasp_score=score)

@@ -92,6 +92,26 @@ def test_out_of_budget_far_from_the_object_a_new_attempt_starts_instead_of_a_clo
     assert policy.decide(_seen(policy, far, last_step, 0), last_step, np.zeros(6), goal_far).close  # trial's end
 
 
+def test_final_approach_steps_to_the_predicted_grasp_before_a_cage_close(checkpoint):
+    policy = GADDPGPolicy.from_checkpoint(checkpoint, torch.device("cpu"))
+    policy.config = dataclasses.replace(policy.config, final_approach_steps=2)
+    obs = _observation()
+    rng = np.random.default_rng(0)
+    caged = transform_points(obs.T_world_ee, rng.uniform(CAGE_MIN + 1e-3, CAGE_MAX - 1e-3, (1024, 3)))
+    ahead = make_pose((0.0, 0.0, 0.02))  # the predicted grasp 2 cm further along the approach
+    actor_delta = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.0])
+    for _ in range(2):
+        step = policy.decide(_seen(policy, caged, obs, 10), obs, actor_delta, ahead)
+        assert not step.close and step.delta[:3] == pytest.approx([0.0, 0.0, 0.02])  # toward the goal, not the actor
+    assert policy.decide(_seen(policy, caged, obs, 10), obs, actor_delta, ahead).close  # the steps are spent
+    # at the predicted grasp the close is at once; a closing gripper starts the next attempt's count
+    policy.decide(_seen(policy, caged, obs, 10), _observation(gripper_closed=True), actor_delta, ahead)
+    assert policy.decide(_seen(policy, caged, obs, 10), obs, actor_delta, make_pose((0.0, 0.0, 0.005))).close
+    assert not policy.decide(_seen(policy, caged, obs, 10), obs, actor_delta, ahead).close
+    last_step = _observation(remaining_steps=1)
+    assert policy.decide(_seen(policy, caged, last_step, 10), last_step, actor_delta, ahead).close  # trial's end
+
+
 class _ScriptedGate:
     """A grasp-score gate that closes when told to, and records what the policy handed it."""
 

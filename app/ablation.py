@@ -26,6 +26,7 @@ DEFAULT_ROWS = (
     "BC + DAgger=checkpoints/gaddpg_no_goal_aux/policy.pt",
     "BC + goal aux=checkpoints/gaddpg/policy_bc.pt",
     "BC + DAgger + goal aux=checkpoints/gaddpg/policy.pt",
+    "BC + DAgger + goal aux, no final approach (session 15)=checkpoints/gaddpg_session15/policy.pt",
     "BC + DAgger + goal aux, 8 fewer DAgger iterations (session 13)=checkpoints/gaddpg_session13/policy.pt",
     "BC + DAgger + goal aux, twice the rollouts (session 14)=checkpoints/gaddpg_session14/policy.pt",
     "GA-DDPG (TD3 + goal aux on actor and critic)=checkpoints/gaddpg_lead_td3/policy.pt",

@@ -93,7 +93,8 @@ def goal_pose(goal: np.ndarray) -> np.ndarray:
 
 
 class AttemptBudget:
-    """Steps left in the current grasp attempt; a new attempt starts when the gripper reopens."""
+    """Steps left in the current grasp attempt, and its final-approach steps taken; a new
+    attempt starts when the gripper reopens."""
 
     def __init__(self, horizon_steps: int):
         self.horizon_steps = horizon_steps
@@ -101,12 +102,14 @@ class AttemptBudget:
 
     def reset(self) -> None:
         self.steps = 0
+        self.final_approach_steps = 0
         self._was_closed = False
 
     def tick(self, obs: Observation) -> int:
         """Remaining steps at this observation (then counts it, unless the gripper is closing)."""
         if self._was_closed and not obs.gripper_closed:
             self.steps = 0
+            self.final_approach_steps = 0
         self._was_closed = obs.gripper_closed
         remaining = min(max(self.horizon_steps - self.steps, 0), obs.remaining_steps)
         if not obs.gripper_closed:
@@ -161,7 +164,6 @@ class GADDPGPolicy:
         self.close_gate = close_gate
         if close_gate is not None:
             self.name = "gaddpg+gate"
-        self._final_approach_taken = 0
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: torch.device | None = None, close_gate=None) -> "GADDPGPolicy":
@@ -170,7 +172,6 @@ class GADDPGPolicy:
 
     def reset(self, seed: int) -> None:
         self.observer.reset(seed)
-        self._final_approach_taken = 0
         if self.close_gate is not None:
             self.close_gate.reset(seed)
 
@@ -190,7 +191,6 @@ class GADDPGPolicy:
         c = self.config
         bound = c.network.bounds.scale().double().numpy()
         if obs.gripper_closed:  # fingers closing: follow the grasp (the trial limits this motion)
-            self._final_approach_taken = 0  # the next attempt has its own final approach
             return Action(np.clip(delta_from_pose(T_ee_goal), -bound, bound), T_ee_goal=T_ee_goal)
         caged = cage_count(seen.track.object_points, obs.T_world_ee)
         goal_distance = np.linalg.norm(T_ee_goal[:3, 3])
@@ -211,10 +211,10 @@ class GADDPGPolicy:
             reason = cage_reason
         if reason is None and out_of_budget:
             reason = "budget"
+        budget = self.observer.budget
         if (reason in ("cage", "budget") and goal_distance >= c.at_goal_m
-                and self._final_approach_taken < c.final_approach_steps
-                and obs.remaining_steps > 1):
-            self._final_approach_taken += 1
+                and budget.final_approach_steps < c.final_approach_steps and obs.remaining_steps > 1):
+            budget.final_approach_steps += 1
             return Action(np.clip(delta_from_pose(T_ee_goal), -bound, bound), close=False, T_ee_goal=T_ee_goal,
                           grasp_score=score)
         if reason is not None:

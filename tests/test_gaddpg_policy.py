@@ -104,8 +104,9 @@ def test_final_approach_steps_to_the_predicted_grasp_before_a_cage_close(checkpo
         step = policy.decide(_seen(policy, caged, obs, 10), obs, actor_delta, ahead)
         assert not step.close and step.delta[:3] == pytest.approx([0.0, 0.0, 0.02])  # toward the goal, not the actor
     assert policy.decide(_seen(policy, caged, obs, 10), obs, actor_delta, ahead).close  # the steps are spent
-    # at the predicted grasp the close is at once; a closing gripper starts the next attempt's count
-    policy.decide(_seen(policy, caged, obs, 10), _observation(gripper_closed=True), actor_delta, ahead)
+    # at the predicted grasp the close is at once; the gripper reopening starts the next attempt's count
+    policy.observer.budget.tick(_observation(gripper_closed=True))
+    policy.observer.budget.tick(obs)
     assert policy.decide(_seen(policy, caged, obs, 10), obs, actor_delta, make_pose((0.0, 0.0, 0.005))).close
     assert not policy.decide(_seen(policy, caged, obs, 10), obs, actor_delta, ahead).close
     last_step = _observation(remaining_steps=1)

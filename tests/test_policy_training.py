@@ -385,6 +385,9 @@ def test_validation_is_due_every_so_many_iterations_after_bc_and_at_the_end():
                                  validation=ValidationConfig(every=4))
     assert [i for i in range(11) if due(config, i)] == [7, 10]  # 3 is bc; 10 is the last
     assert not any(due(dataclasses.replace(config, validation=ValidationConfig()), i) for i in range(11))
+    bc_only = dataclasses.replace(_tiny(bc_iterations=4, dagger_iterations=0, td3_iterations=0),
+                                  validation=ValidationConfig(every=4))
+    assert [i for i in range(4) if due(bc_only, i)] == [3]  # the last, though bc: policy.pt is written
     rows = [{"iteration": 5}, {"iteration": 6, "validation_success": 0.4}, {"iteration": 7, "validation_success": 0.4},
             {"iteration": 8, "validation_success": 0.2}]
     assert best_row(rows) is rows[2] and best_row(rows[:1]) is None

@@ -24,11 +24,14 @@ from sim_handover.outcomes import summarize
 
 
 def due(config: TrainConfig, iteration: int) -> bool:
-    """Whether this iteration's actor is validated: every ``every`` iterations after bc, and the last."""
+    """Whether this iteration's actor is validated: every ``every`` iterations after bc, and the
+    last, whatever its phase (a bc-only schedule would otherwise end without a ``policy.pt``)."""
     every, s = config.validation.every, config.schedule
-    if not every or s.phase(iteration) == "bc":
+    if not every:
         return False
-    return (iteration + 1) % every == 0 or iteration == s.iterations - 1
+    if iteration == s.iterations - 1:
+        return True
+    return s.phase(iteration) != "bc" and (iteration + 1) % every == 0
 
 
 def validation_jobs(config: TrainConfig, actor_path: Path) -> list[BatchJob]:

@@ -12,6 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+# candidate grasps kept per step for the goal loss over a set (the expert's goal first)
+GOAL_SET_SIZE = 8
+
 
 def _fields(n_points: int) -> dict[str, tuple[tuple[int, ...], type]]:
     """field -> (per-step shape, dtype)"""
@@ -24,9 +27,26 @@ def _fields(n_points: int) -> dict[str, tuple[tuple[int, ...], type]]:
         "has_expert": ((), np.bool_),
         "goal": ((7,), np.float32),  # the grasp the expert aimed at, [qw, qx, qy, qz, t]
         "has_goal": ((), np.bool_),
+        # the expert's goal, then the candidate grasps nearest the hand (same layout), where
+        # goal_set_mask is set: any of them is a right answer for OptimConfig.goal_loss = "set"
+        "goal_set": ((GOAL_SET_SIZE, 7), np.float32),
+        "goal_set_mask": ((GOAL_SET_SIZE,), np.bool_),
         "reward": ((), np.float32),
         "done": ((), np.bool_),
     }
+
+
+def with_goal_set(episode: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``episode`` with the goal-set fields; where it has none (hindsight goals, buffers written
+    before the fields existed), the set is the goal alone."""
+    if "goal_set" in episode:
+        return episode
+    n = len(episode["goal"])
+    goal_set = np.zeros((n, GOAL_SET_SIZE, 7), np.float32)
+    goal_set[:, 0] = episode["goal"]
+    mask = np.zeros((n, GOAL_SET_SIZE), bool)
+    mask[:, 0] = episode["has_goal"]
+    return {**episode, "goal_set": goal_set, "goal_set_mask": mask}
 
 
 class ReplayBuffer:
@@ -50,6 +70,7 @@ class ReplayBuffer:
         if n > self.capacity:
             raise ValueError(f"episode of {n} steps exceeds the replay capacity {self.capacity}")
         idx = (self.ptr + np.arange(n)) % self.capacity
+        episode = with_goal_set(episode)
         for key, array in self.data.items():
             array[idx] = episode[key]
         self.ptr = int((self.ptr + n) % self.capacity)
@@ -83,6 +104,7 @@ class ReplayBuffer:
                                  f"the config asks for {capacity} and {n_points}")
             buffer = cls(capacity, n_points)
             buffer.size, buffer.ptr = int(z["size"]), int(z["ptr"])
+            stored = with_goal_set({k: z[k] for k in z.files})
             for k, v in buffer.data.items():
-                v[: buffer.size] = z[k]
+                v[: buffer.size] = stored[k]
         return buffer

@@ -109,12 +109,25 @@ class ExpertPlanner:
         self._goal_obj = cand_obj[order[0]]
         return cand_world[order[0]]
 
+    def _object_after_step(self, T_world_obj: np.ndarray, object_velocity) -> np.ndarray:
+        """Where the object will be when this step's motion ends: where the expert aims."""
+        T_obj_next = T_world_obj.copy()
+        T_obj_next[:3, 3] += np.asarray(object_velocity) * self.config.policy_dt_s
+        return T_obj_next
+
+    def nearest_grasps(self, obs: Observation, k: int) -> np.ndarray:
+        """World poses ``(<= k, 4, 4)`` of the candidate grasps nearest the hand (point matching),
+        the set ``choose_grasp`` picks from (reachability unchecked), nearest first."""
+        s = obs.privileged
+        _, cand_world = self._candidates(self._object_after_step(s.T_world_obj, s.object_velocity), s.grasps_obj)
+        if len(cand_world) == 0:
+            return cand_world
+        return cand_world[np.argsort(point_matching_distances(obs.T_world_ee, cand_world))[:k]]
+
     def plan(self, T_world_ee, T_world_obj, object_velocity, grasps_obj, reachable, remaining_steps: int) -> Action:
         c = self.config
-        # aim where the object will be when this step's motion ends
-        T_obj_next = T_world_obj.copy()
-        T_obj_next[:3, 3] += np.asarray(object_velocity) * c.policy_dt_s
-        grasp = self.choose_grasp(T_world_ee, T_obj_next, grasps_obj, reachable)
+        grasp = self.choose_grasp(T_world_ee, self._object_after_step(T_world_obj, object_velocity), grasps_obj,
+                                  reachable)
         if grasp is None:
             return Action(np.zeros(6), close=False, T_ee_goal=None)
         T_ee_goal = invert(T_world_ee) @ grasp

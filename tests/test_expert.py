@@ -74,3 +74,26 @@ def test_the_action_is_continuous_along_the_approach_line():
     step = 5e-4
     for lateral in (0.003, 0.02):
         assert sweep([hand_at((lateral, 0.0, z)) for z in np.arange(-0.25, -0.005, step)]) <= 4 * step
+
+
+def test_nearest_grasps_are_the_candidates_nearest_the_hand_where_the_object_will_be():
+    from sim_handover.interface import Observation, PrivilegedState
+    from sim_handover.transforms import point_matching_distances
+
+    # three grasps along the approach line, 1, 5 and 20 cm further on; and one the filter drops
+    # (approach against +x: from the person's side)
+    grasps = np.stack([GRASP @ make_pose((0, 0, d)) for d in (0.20, 0.01, 0.05)]
+                      + [make_pose((0.6, 0.0, 0.3), rotation_about_axis([0, 1, 0], -np.pi / 2))])
+    hand = hand_at((0.0, 0.0, -0.1))
+    velocity = np.array([0.0, 0.1, 0.0])
+    obs = Observation(0.0, 0, 30, hand, np.zeros(7), 0.08, False, [],
+                      PrivilegedState(np.eye(4), velocity, grasps, lambda T: True))
+    nearest = ExpertPlanner().nearest_grasps(obs, 3)
+    assert len(nearest) == 3
+    distances = point_matching_distances(hand, nearest)
+    assert np.all(np.diff(distances) >= 0)  # nearest first
+    # the object moves 0.1 m/s for one policy step: the grasps move with it
+    shift = velocity * ExpertConfig().policy_dt_s
+    np.testing.assert_allclose(nearest[0][:3, 3], (GRASP @ make_pose((0, 0, 0.01)))[:3, 3] + shift, atol=1e-12)
+    assert all(min(point_matching_distances(g, nearest)) > 1e-6 for g in grasps[3:])  # filtered out
+    assert len(ExpertPlanner().nearest_grasps(obs, 1)) == 1

@@ -132,3 +132,33 @@ def test_critic_and_actor_loss_wrappers():
     assert float(l_bc) == pytest.approx(float(losses.bc_loss(a, torch.full((2, 6), 0.01))))
     l_rl = losses.actor_loss(a, q_of_pred=torch.tensor([[2.0], [4.0]]), action_expert=a, bc_weight=0.2)
     assert float(l_rl) == pytest.approx(-0.8 * 3.0)
+
+
+def test_goal_set_loss_is_the_distance_to_the_nearest_valid_pose_of_the_set():
+    rng = np.random.default_rng(5)
+    g = _t(rng.normal(size=(3, 7)))
+    near, far = _t(rng.normal(size=(3, 7))), _t(rng.normal(size=(3, 7)))
+    goal_set = torch.stack([far, near, g], dim=1)  # the prediction itself is the third pose
+    per_pose = [losses.point_matching_loss(losses.pose_from_goal(g), losses.pose_from_goal(p), reduction="none")
+                for p in (far, near)]
+    # the exact answer masked out: the nearer of the other two
+    mask = torch.tensor([[True, True, False]] * 3)
+    expected = torch.minimum(*per_pose).mean()
+    assert float(losses.goal_set_loss(g, goal_set, mask)) == pytest.approx(float(expected), abs=1e-12)
+    assert float(losses.goal_set_loss(g, goal_set, torch.ones(3, 3, dtype=torch.bool))) == pytest.approx(0.0, abs=1e-12)
+    # a set of one pose is goal_aux_loss; samples with no valid pose or no label are left out
+    one = torch.tensor([[True, False, False], [False, False, False], [True, False, False]])
+    labelled = torch.tensor([True, True, False])
+    assert float(losses.goal_set_loss(g, goal_set, one, labelled)) == pytest.approx(
+        float(losses.goal_aux_loss(g[:1], far[:1])), abs=1e-12)
+    none = losses.goal_set_loss(g, goal_set, torch.zeros(3, 3, dtype=torch.bool))
+    assert float(none) == 0.0 and torch.isfinite(none)
+
+
+def test_goal_set_loss_gradient_pulls_toward_the_nearest_pose_only():
+    g = torch.tensor([[1.0, 0, 0, 0, 0.0, 0.0, 0.0]], dtype=torch.float64, requires_grad=True)
+    near = torch.tensor([1.0, 0, 0, 0, 0.02, 0.0, 0.0], dtype=torch.float64)
+    far = torch.tensor([1.0, 0, 0, 0, 0.0, -0.3, 0.0], dtype=torch.float64)
+    losses.goal_set_loss(g, torch.stack([far, near])[None], torch.ones(1, 2, dtype=torch.bool)).backward()
+    assert torch.isfinite(g.grad).all()
+    assert g.grad[0, 4] < 0 and g.grad[0, 5] == 0  # toward +x (near), nothing toward -y (far)

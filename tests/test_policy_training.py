@@ -17,7 +17,7 @@ from app.config import load_config
 from policy.features import FeatureConfig, policy_input
 from policy.gaddpg import build_actor, load_policy, network_inputs
 from policy.losses import bc_loss
-from policy.replay import ReplayBuffer
+from policy.replay import GOAL_SET_SIZE, ReplayBuffer
 from policy.training.agent import Agent
 from policy.training.config import SceneConfig, TrainConfig
 from policy.training.loop import iteration_jobs, scene_objects, train
@@ -98,6 +98,22 @@ def test_replay_successors_stay_in_their_episode_across_the_ring(tmp_path):
                                   buffer.sample(50, np.random.default_rng(3))["points"])
     with pytest.raises(ValueError, match="end with done"):
         buffer.add_episode(dict(_episode(2, 0.0), done=np.zeros(2, bool)))
+
+
+def test_replay_without_goal_sets_gets_the_goal_alone_as_its_set(tmp_path):
+    """Episodes without candidate grasps (hindsight goals) and buffers saved before the goal-set
+    fields existed: the set is the goal, valid where the goal is."""
+    episode = dict(_episode(3, 0.0), goal=np.tile([1.0, 0, 0, 0, 0, 0, 0.1], (3, 1)),
+                   has_goal=np.array([True, False, True]))
+    buffer = ReplayBuffer(capacity=5, n_points=4)
+    buffer.add_episode(episode)
+    np.testing.assert_array_equal(buffer.data["goal_set_mask"][:3].sum(1), [1, 0, 1])
+    np.testing.assert_array_equal(buffer.data["goal_set"][:3, 0], episode["goal"].astype(np.float32))
+    old = {k: v[: buffer.size] for k, v in buffer.data.items() if not k.startswith("goal_set")}
+    np.savez(tmp_path / "old.npz", size=buffer.size, ptr=buffer.ptr, capacity=5, **old)
+    again = ReplayBuffer.load(tmp_path / "old.npz", 5, 4)
+    for k in ("goal_set", "goal_set_mask"):
+        np.testing.assert_array_equal(again.data[k], buffer.data[k])
 
 
 def _tiny(**schedule) -> TrainConfig:
@@ -194,6 +210,35 @@ def test_the_heldout_bc_loss_is_the_actors_loss_and_leaves_training_as_it_was():
     labelled = {k: v[steps["has_expert"]] for k, v in steps.items()}
     assert loss == pytest.approx(_bc_loss(agent.actor, labelled, config), rel=1e-5)
     assert agent.heldout_bc_loss(dict(steps, has_expert=np.zeros(n, bool))) is None
+
+
+def test_the_goal_set_loss_takes_the_nearest_pose_of_the_set_in_both_updates():
+    """Agents alike but for OptimConfig.goal_loss: with the expert's goal in a set whose other
+    poses are far away, "set" trains exactly as "expert"; with the goal out of the set, not."""
+    config = _tiny()
+    steps = _synthetic_steps(config, 24)
+    n = len(steps["goal"])
+    far = np.tile([0.0, 1, 0, 0, 2.0, 2.0, 2.0], (n, 1)).astype(np.float32)  # 3.5 m off, turned
+    goal_set = np.zeros((n, GOAL_SET_SIZE, 7), np.float32)
+    goal_set[:, 0], goal_set[:, 1], goal_set[:, 2] = far, far, steps["goal"]
+    mask = np.zeros((n, GOAL_SET_SIZE), bool)
+    mask[:, :3] = True
+    with_set = dict(steps, goal_set=goal_set, goal_set_mask=mask)
+
+    def run(goal_loss: str, batch) -> list[dict]:
+        torch.manual_seed(0)
+        optim = dataclasses.replace(config.optim, goal_loss=goal_loss, policy_delay=1)
+        agent = Agent(config.policy, optim, torch.device("cpu"))
+        return [agent.bc_update(batch), agent.td3_update(batch, use_q=True)]
+
+    expert, same = run("expert", steps), run("set", with_set)
+    for a, b in zip(expert, same):
+        for k in ("goal_loss", "critic_loss", "bc_loss"):
+            if k in a:
+                assert b[k] == pytest.approx(a[k], rel=1e-6), k
+    without_goal = run("set", dict(with_set, goal_set_mask=mask & (np.arange(GOAL_SET_SIZE) < 2)))
+    assert without_goal[0]["goal_loss"] > expert[0]["goal_loss"] + 1.0  # only the far poses left
+    assert without_goal[1]["critic_loss"] > expert[1]["critic_loss"] + 1.0
 
 
 def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss():
@@ -300,7 +345,9 @@ def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame():
     closes = [False, True, False, False, True]  # attempt 1 (steps 0-1) failed; attempt 2 closed at step 4
     recorder.steps = [{"points": np.zeros((n, 3), np.float32), "labels": np.zeros(n, np.uint8), "remaining": 1.0,
                        "action": np.zeros(6, np.float32), "expert_action": np.zeros(6, np.float32), "has_expert": False,
-                       "goal": np.zeros(7), "has_goal": False, "close": c, "T_world_ee": T} for T, c in zip(poses, closes)]
+                       "goal": np.zeros(7), "has_goal": False, "goal_set": np.zeros((GOAL_SET_SIZE, 7), np.float32),
+                       "goal_set_mask": np.zeros(GOAL_SET_SIZE, bool), "close": c, "T_world_ee": T}
+                      for T, c in zip(poses, closes)]
     failed = recorder.episode(success=False)
     assert not failed["has_goal"].any()
     episode = recorder.episode(success=True)
@@ -311,6 +358,9 @@ def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame():
         q = quat_from_rotation(relative[:3, :3])
         assert min(np.abs(episode["goal"][t][:4] - q).max(), np.abs(episode["goal"][t][:4] + q).max()) < 1e-9
     assert episode["reward"].tolist() == [0, 0, 0, 0, 1] and not episode["has_expert"].any()
+    # the hindsight goal is its state's whole goal set
+    assert episode["goal_set_mask"].sum(1).tolist() == [0, 0, 1, 1, 1]
+    np.testing.assert_array_equal(episode["goal_set"][2:, 0], episode["goal"][2:].astype(np.float32))
 
 
 def test_a_run_with_parallel_workers_finishes_and_exits(tmp_path):
@@ -450,6 +500,12 @@ def test_a_weight_average_needs_statistics_of_its_own():
     config = _tiny()
     with pytest.raises(ValueError, match="statistics_batches"):
         dataclasses.replace(config, optim=dataclasses.replace(config.optim, actor_average=0.9, statistics_batches=0))
+
+
+def test_an_unknown_goal_loss_is_refused_by_name():
+    config = _tiny()
+    with pytest.raises(ValueError, match="optim.goal_loss must be expert or set, got 'nearest'"):
+        dataclasses.replace(config, optim=dataclasses.replace(config.optim, goal_loss="nearest"))
 
 
 def test_training_figure_leaves_out_panels_without_data(tmp_path):

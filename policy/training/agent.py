@@ -11,7 +11,8 @@ import torch
 from torch import nn
 
 from policy.gaddpg import GADDPGConfig, build_actor, build_critic, network_inputs
-from policy.losses import actor_loss, bc_loss, critic_loss, goal_aux_loss, target_policy_smoothing, td3_target
+from policy.losses import (actor_loss, bc_loss, critic_loss, goal_aux_loss, goal_set_loss, target_policy_smoothing,
+                           td3_target)
 from policy.pointnet import sample_groups
 from policy.training.config import OptimConfig
 
@@ -93,10 +94,13 @@ class Agent:
             out[prefix + "points"], out[prefix + "channels"], out[prefix + "remaining"] = points, channels, remaining
             # sampling and grouping depend on the points only: once per batch for every network
             out[prefix + "groups"] = sample_groups(points, self.policy.network.trunk)
-        for k in ("action", "expert_action", "goal", "reward"):
-            out[k] = torch.as_tensor(batch[k], dtype=torch.float32, device=self.device)
-        for k in ("has_expert", "has_goal", "done"):
-            out[k] = torch.as_tensor(batch[k], dtype=torch.bool, device=self.device)
+        # the labels the batch has (held-out steps for the BC loss need only the expert's action)
+        for k in ("action", "expert_action", "goal", "goal_set", "reward"):
+            if k in batch:
+                out[k] = torch.as_tensor(batch[k], dtype=torch.float32, device=self.device)
+        for k in ("has_expert", "has_goal", "goal_set_mask", "done"):
+            if k in batch:
+                out[k] = torch.as_tensor(batch[k], dtype=torch.bool, device=self.device)
         return out
 
     def _set_lr(self) -> float:
@@ -105,6 +109,12 @@ class Agent:
             for group in opt.param_groups:
                 group["lr"] = group["base_lr"] * factor
         return self.optim.lr * factor
+
+    def _goal_loss(self, goal: torch.Tensor, b) -> torch.Tensor:
+        """A goal head's auxiliary loss against the configured label (OptimConfig.goal_loss)."""
+        if self.optim.goal_loss == "set":
+            return goal_set_loss(goal, b["goal_set"], b["goal_set_mask"], b["has_goal"])
+        return goal_aux_loss(goal, b["goal"], b["has_goal"])
 
     def _act(self, net: nn.Module, b, prefix: str = ""):
         with self._autocast():
@@ -133,7 +143,7 @@ class Agent:
         self._train_mode(freeze_trunks=False)
         action, goal = self._act(self.actor, b)
         bc = bc_loss(action, b["expert_action"], b["has_expert"])
-        aux = goal_aux_loss(goal, b["goal"], b["has_goal"])
+        aux = self._goal_loss(goal, b)
         self._actor_step(bc + aux if self.optim.goal_aux else bc)
         self.updates += 1
         return {"bc_loss": bc.item(), "goal_loss": aux.item(), "lr": lr}
@@ -187,8 +197,9 @@ class Agent:
             tq1, tq2, _, _ = self._critic(self.critic_target, b, next_action, "next_")
             y = td3_target(b["reward"].unsqueeze(-1), b["done"].unsqueeze(-1), tq1, tq2, o.gamma)
         q1, q2, g1, g2 = self._critic(self.critic, b, b["action"])
-        goal_target = b["goal"] if o.goal_aux else None
-        lc = critic_loss(q1, q2, y, g1, g2, goal_target, b["has_goal"], smooth_l1=o.smooth_l1)
+        lc = critic_loss(q1, q2, y, smooth_l1=o.smooth_l1)
+        if o.goal_aux:
+            lc = lc + self._goal_loss(g1, b) + self._goal_loss(g2, b)
         self._step(self.critic_opt, lc)
         metrics = {"critic_loss": lc.item(), "q": q1.mean().item(), "target_q": y.mean().item(), "lr": lr}
         if self.updates % o.policy_delay == 0:
@@ -197,8 +208,10 @@ class Agent:
             if use_q:
                 with self._autocast():
                     q = self.critic.q1(b["points"], b["channels"], action, b["remaining"], groups=b["groups"]).float()
-            la = actor_loss(action, q, b["expert_action"], b["has_expert"], goal if o.goal_aux else None,
-                            goal_target, b["has_goal"], bc_weight=o.bc_weight)
+            goal_loss = self._goal_loss(goal, b)
+            la = actor_loss(action, q, b["expert_action"], b["has_expert"], bc_weight=o.bc_weight)
+            if o.goal_aux:
+                la = la + goal_loss
             if q is not None:
                 metrics.update(self._action_term_grad_norms(action, q, b))
             self._actor_step(la)
@@ -206,7 +219,7 @@ class Agent:
             with torch.no_grad():
                 metrics.update(actor_loss=la.item(),
                                bc_loss=bc_loss(action, b["expert_action"], b["has_expert"]).item(),
-                               goal_loss=goal_aux_loss(goal, b["goal"], b["has_goal"]).item())
+                               goal_loss=goal_loss.item())
             _polyak(self.actor_target, self.actor, o.tau)
             _polyak(self.critic_target.twin1, self.critic.twin1, o.tau)
         self.updates += 1

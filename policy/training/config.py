@@ -117,6 +117,10 @@ class OptimConfig:
     lr_decay: float = 0.5  # step decay ...
     lr_decay_every: int = 2000  # ... every this many updates
     goal_aux: bool = True  # goal auxiliary losses on actor (and critic in td3)
+    # the goal heads' label: "expert", the grasp the expert aims at (chosen with hysteresis, so a
+    # function of the trajectory's history); "set", the nearest of the expert's goal and the
+    # candidate grasps nearest the hand (policy.replay.GOAL_SET_SIZE): any of them is right
+    goal_loss: str = "expert"
     bc_weight: float = 0.2  # lambda of the td3 actor loss
     gamma: float = 0.95
     tau: float = 0.001  # Polyak rate of the actor target and critic target twin 1 (0.999 kept)
@@ -196,6 +200,8 @@ class TrainConfig:
         if self.optim.actor_average and not self.optim.statistics_batches:
             raise ValueError("optim.actor_average needs optim.statistics_batches >= 1: the average has no "
                              "BatchNorm statistics of its own otherwise")
+        if self.optim.goal_loss not in ("expert", "set"):
+            raise ValueError(f"optim.goal_loss must be expert or set, got {self.optim.goal_loss!r}")
         if self.optim.statistics_batches < 0:
             raise ValueError(f"optim.statistics_batches must be >= 0, got {self.optim.statistics_batches}")
         if self.schedule.hindsight_iterations and not self.scenes.hindsight_objects:

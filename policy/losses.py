@@ -134,15 +134,15 @@ def goal_aux_loss(goal_pred: Tensor, goal_target: Tensor, mask: Optional[Tensor]
     return point_matching_loss(pose_from_goal(goal_pred), _as_pose(goal_target, "goal"), mask=mask)
 
 
-def goal_set_loss(goal_pred: Tensor, goal_set: Tensor, set_mask: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+def goal_set_loss(goal_pred: Tensor, goal_set: Tensor, set_mask: Tensor) -> Tensor:
     """L_AUX against the nearest of a set of right answers: per sample the point-matching
     distance from the predicted goal ``(B, 7)`` to the nearest valid pose of ``goal_set``
-    ``(B, K, 7)`` (``set_mask`` ``(B, K)``), mean over the samples with a valid pose (and
-    ``mask``). With one valid pose per sample it is ``goal_aux_loss``."""
+    ``(B, K, 7)`` (``set_mask`` ``(B, K)``), mean over the samples with a valid pose. With one
+    valid pose per sample it is ``goal_aux_loss``."""
     d = point_matching_loss(pose_from_goal(goal_pred).unsqueeze(-3), pose_from_goal(goal_set), reduction="none")
     valid = set_mask.to(torch.bool)
     nearest = d.masked_fill(~valid, torch.inf).min(-1).values
-    labelled = valid.any(-1) if mask is None else valid.any(-1) & mask.to(torch.bool).reshape(valid.shape[:-1])
+    labelled = valid.any(-1)
     return _reduce(torch.where(labelled, nearest, torch.zeros_like(nearest)), labelled, "mean")
 
 

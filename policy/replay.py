@@ -12,8 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-# candidate grasps kept per step for the goal loss over a set (the expert's goal first)
-GOAL_SET_SIZE = 8
+# candidate grasps kept per step besides the expert's goal, for the goal loss over a set
+GOAL_CANDIDATES = 7
+# fields an episode or a saved buffer may lack (hindsight goals, files from before the fields
+# existed): stored as zeros, i.e. no candidates
+_OPTIONAL = ("goal_candidates", "goal_candidates_mask")
 
 
 def _fields(n_points: int) -> dict[str, tuple[tuple[int, ...], type]]:
@@ -27,26 +30,18 @@ def _fields(n_points: int) -> dict[str, tuple[tuple[int, ...], type]]:
         "has_expert": ((), np.bool_),
         "goal": ((7,), np.float32),  # the grasp the expert aimed at, [qw, qx, qy, qz, t]
         "has_goal": ((), np.bool_),
-        # the expert's goal, then the candidate grasps nearest the hand (same layout), where
-        # goal_set_mask is set: any of them is a right answer for OptimConfig.goal_loss = "set"
-        "goal_set": ((GOAL_SET_SIZE, 7), np.float32),
-        "goal_set_mask": ((GOAL_SET_SIZE,), np.bool_),
+        # the candidate grasps nearest the hand (layout of goal), where goal_candidates_mask is
+        # set: with the goal, right answers for OptimConfig.goal_loss = "set"
+        "goal_candidates": ((GOAL_CANDIDATES, 7), np.float32),
+        "goal_candidates_mask": ((GOAL_CANDIDATES,), np.bool_),
         "reward": ((), np.float32),
         "done": ((), np.bool_),
     }
 
 
-def with_goal_set(episode: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """``episode`` with the goal-set fields; where it has none (hindsight goals, buffers written
-    before the fields existed), the set is the goal alone."""
-    if "goal_set" in episode:
-        return episode
-    n = len(episode["goal"])
-    goal_set = np.zeros((n, GOAL_SET_SIZE, 7), np.float32)
-    goal_set[:, 0] = episode["goal"]
-    mask = np.zeros((n, GOAL_SET_SIZE), bool)
-    mask[:, 0] = episode["has_goal"]
-    return {**episode, "goal_set": goal_set, "goal_set_mask": mask}
+def _stored(source, key: str):
+    """``source[key]``, or 0 for an optional field ``source`` lacks (a required one raises)."""
+    return 0 if key in _OPTIONAL and key not in source else source[key]
 
 
 class ReplayBuffer:
@@ -70,9 +65,8 @@ class ReplayBuffer:
         if n > self.capacity:
             raise ValueError(f"episode of {n} steps exceeds the replay capacity {self.capacity}")
         idx = (self.ptr + np.arange(n)) % self.capacity
-        episode = with_goal_set(episode)
         for key, array in self.data.items():
-            array[idx] = episode[key]
+            array[idx] = _stored(episode, key)
         self.ptr = int((self.ptr + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
 
@@ -104,7 +98,6 @@ class ReplayBuffer:
                                  f"the config asks for {capacity} and {n_points}")
             buffer = cls(capacity, n_points)
             buffer.size, buffer.ptr = int(z["size"]), int(z["ptr"])
-            stored = with_goal_set({k: z[k] for k in z.files})
             for k, v in buffer.data.items():
-                v[: buffer.size] = stored[k]
+                v[: buffer.size] = _stored(z, k)
         return buffer

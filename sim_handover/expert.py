@@ -120,8 +120,6 @@ class ExpertPlanner:
         the set ``choose_grasp`` picks from (reachability unchecked), nearest first."""
         s = obs.privileged
         _, cand_world = self._candidates(self._object_after_step(s.T_world_obj, s.object_velocity), s.grasps_obj)
-        if len(cand_world) == 0:
-            return cand_world
         return cand_world[np.argsort(point_matching_distances(obs.T_world_ee, cand_world))[:k]]
 
     def plan(self, T_world_ee, T_world_obj, object_velocity, grasps_obj, reachable, remaining_steps: int) -> Action:

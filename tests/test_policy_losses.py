@@ -146,10 +146,9 @@ def test_goal_set_loss_is_the_distance_to_the_nearest_valid_pose_of_the_set():
     expected = torch.minimum(*per_pose).mean()
     assert float(losses.goal_set_loss(g, goal_set, mask)) == pytest.approx(float(expected), abs=1e-12)
     assert float(losses.goal_set_loss(g, goal_set, torch.ones(3, 3, dtype=torch.bool))) == pytest.approx(0.0, abs=1e-12)
-    # a set of one pose is goal_aux_loss; samples with no valid pose or no label are left out
-    one = torch.tensor([[True, False, False], [False, False, False], [True, False, False]])
-    labelled = torch.tensor([True, True, False])
-    assert float(losses.goal_set_loss(g, goal_set, one, labelled)) == pytest.approx(
+    # a set of one pose is goal_aux_loss; samples with no valid pose are left out
+    one = torch.tensor([[True, False, False], [False, False, False], [False, False, False]])
+    assert float(losses.goal_set_loss(g, goal_set, one)) == pytest.approx(
         float(losses.goal_aux_loss(g[:1], far[:1])), abs=1e-12)
     none = losses.goal_set_loss(g, goal_set, torch.zeros(3, 3, dtype=torch.bool))
     assert float(none) == 0.0 and torch.isfinite(none)

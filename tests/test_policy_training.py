@@ -17,7 +17,7 @@ from app.config import load_config
 from policy.features import FeatureConfig, policy_input
 from policy.gaddpg import build_actor, load_policy, network_inputs
 from policy.losses import bc_loss
-from policy.replay import GOAL_SET_SIZE, ReplayBuffer
+from policy.replay import GOAL_CANDIDATES, ReplayBuffer
 from policy.training.agent import Agent
 from policy.training.config import SceneConfig, TrainConfig
 from policy.training.loop import iteration_jobs, scene_objects, train
@@ -100,20 +100,23 @@ def test_replay_successors_stay_in_their_episode_across_the_ring(tmp_path):
         buffer.add_episode(dict(_episode(2, 0.0), done=np.zeros(2, bool)))
 
 
-def test_replay_without_goal_sets_gets_the_goal_alone_as_its_set(tmp_path):
-    """Episodes without candidate grasps (hindsight goals) and buffers saved before the goal-set
-    fields existed: the set is the goal, valid where the goal is."""
-    episode = dict(_episode(3, 0.0), goal=np.tile([1.0, 0, 0, 0, 0, 0, 0.1], (3, 1)),
-                   has_goal=np.array([True, False, True]))
+def test_replay_without_goal_candidates_stores_none_and_needs_the_other_fields(tmp_path):
+    """Episodes without candidate grasps and buffers saved before those fields existed: no
+    candidates, also where the ring overwrites steps that had some; the other fields stay required."""
+    with_candidates = dict(_episode(3, 0.0), goal_candidates=np.ones((3, GOAL_CANDIDATES, 7)),
+                           goal_candidates_mask=np.ones((3, GOAL_CANDIDATES), bool))
     buffer = ReplayBuffer(capacity=5, n_points=4)
-    buffer.add_episode(episode)
-    np.testing.assert_array_equal(buffer.data["goal_set_mask"][:3].sum(1), [1, 0, 1])
-    np.testing.assert_array_equal(buffer.data["goal_set"][:3, 0], episode["goal"].astype(np.float32))
-    old = {k: v[: buffer.size] for k, v in buffer.data.items() if not k.startswith("goal_set")}
+    buffer.add_episode(with_candidates)
+    buffer.add_episode(_episode(3, 10.0))  # slots 3, 4, 0: slot 0 had candidates
+    assert buffer.data["goal_candidates_mask"].sum(1).tolist() == [0, GOAL_CANDIDATES, GOAL_CANDIDATES, 0, 0]
+    assert not buffer.data["goal_candidates"][[0, 3, 4]].any()
+    old = {k: v[: buffer.size] for k, v in buffer.data.items() if not k.startswith("goal_candidates")}
     np.savez(tmp_path / "old.npz", size=buffer.size, ptr=buffer.ptr, capacity=5, **old)
     again = ReplayBuffer.load(tmp_path / "old.npz", 5, 4)
-    for k in ("goal_set", "goal_set_mask"):
-        np.testing.assert_array_equal(again.data[k], buffer.data[k])
+    assert not again.data["goal_candidates_mask"].any() and not again.data["goal_candidates"].any()
+    np.testing.assert_array_equal(again.data["points"], buffer.data["points"])
+    with pytest.raises(KeyError, match="has_goal"):
+        buffer.add_episode({k: v for k, v in _episode(2, 0.0).items() if k != "has_goal"})
 
 
 def _tiny(**schedule) -> TrainConfig:
@@ -188,8 +191,9 @@ def _synthetic_steps(config: TrainConfig, n: int, seed: int = 0) -> dict[str, np
     steps = {"action": rng.uniform(-0.05, 0.05, (n, 6)).astype(np.float32),
              "expert_action": rng.uniform(-0.05, 0.05, (n, 6)).astype(np.float32),
              "has_expert": np.arange(n) % 3 != 0, "goal": np.tile([1, 0, 0, 0, 0, 0, 0.1], (n, 1)).astype(np.float32),
-             "has_goal": np.ones(n, bool), "reward": (np.arange(n) == n - 1).astype(np.float32),
-             "done": np.arange(n) == n - 1}
+             "has_goal": np.ones(n, bool), "goal_candidates": np.zeros((n, GOAL_CANDIDATES, 7), np.float32),
+             "goal_candidates_mask": np.zeros((n, GOAL_CANDIDATES), bool),
+             "reward": (np.arange(n) == n - 1).astype(np.float32), "done": np.arange(n) == n - 1}
     for prefix in ("", "next_"):
         steps[prefix + "points"] = rng.normal(scale=0.1, size=(n, n_points, 3)).astype(np.float32)
         steps[prefix + "labels"] = np.zeros((n, n_points), np.uint8)
@@ -213,17 +217,17 @@ def test_the_heldout_bc_loss_is_the_actors_loss_and_leaves_training_as_it_was():
 
 
 def test_the_goal_set_loss_takes_the_nearest_pose_of_the_set_in_both_updates():
-    """Agents alike but for OptimConfig.goal_loss: with the expert's goal in a set whose other
-    poses are far away, "set" trains exactly as "expert"; with the goal out of the set, not."""
+    """Agents alike but for OptimConfig.goal_loss: with candidates far away, "set" trains exactly
+    as "expert"; without a goal its candidates do not count; with the goal far away too, not."""
     config = _tiny()
     steps = _synthetic_steps(config, 24)
     n = len(steps["goal"])
     far = np.tile([0.0, 1, 0, 0, 2.0, 2.0, 2.0], (n, 1)).astype(np.float32)  # 3.5 m off, turned
-    goal_set = np.zeros((n, GOAL_SET_SIZE, 7), np.float32)
-    goal_set[:, 0], goal_set[:, 1], goal_set[:, 2] = far, far, steps["goal"]
-    mask = np.zeros((n, GOAL_SET_SIZE), bool)
-    mask[:, :3] = True
-    with_set = dict(steps, goal_set=goal_set, goal_set_mask=mask)
+    candidates = np.zeros((n, GOAL_CANDIDATES, 7), np.float32)
+    candidates[:, 0], candidates[:, 1] = far, far
+    mask = np.zeros((n, GOAL_CANDIDATES), bool)
+    mask[:, :2] = True
+    with_set = dict(steps, goal_candidates=candidates, goal_candidates_mask=mask)
 
     def run(goal_loss: str, batch) -> list[dict]:
         torch.manual_seed(0)
@@ -236,9 +240,11 @@ def test_the_goal_set_loss_takes_the_nearest_pose_of_the_set_in_both_updates():
         for k in ("goal_loss", "critic_loss", "bc_loss"):
             if k in a:
                 assert b[k] == pytest.approx(a[k], rel=1e-6), k
-    without_goal = run("set", dict(with_set, goal_set_mask=mask & (np.arange(GOAL_SET_SIZE) < 2)))
-    assert without_goal[0]["goal_loss"] > expert[0]["goal_loss"] + 1.0  # only the far poses left
-    assert without_goal[1]["critic_loss"] > expert[1]["critic_loss"] + 1.0
+    without_goal = run("set", dict(with_set, has_goal=np.zeros(n, bool), goal_candidates_mask=mask))
+    assert without_goal[0]["goal_loss"] == 0.0  # no goal: its candidates do not count either
+    far_goal = run("set", dict(with_set, goal=far))
+    assert far_goal[0]["goal_loss"] > expert[0]["goal_loss"] + 1.0  # only the far poses left
+    assert far_goal[1]["critic_loss"] > expert[1]["critic_loss"] + 1.0
 
 
 def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss():
@@ -345,8 +351,8 @@ def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame():
     closes = [False, True, False, False, True]  # attempt 1 (steps 0-1) failed; attempt 2 closed at step 4
     recorder.steps = [{"points": np.zeros((n, 3), np.float32), "labels": np.zeros(n, np.uint8), "remaining": 1.0,
                        "action": np.zeros(6, np.float32), "expert_action": np.zeros(6, np.float32), "has_expert": False,
-                       "goal": np.zeros(7), "has_goal": False, "goal_set": np.zeros((GOAL_SET_SIZE, 7), np.float32),
-                       "goal_set_mask": np.zeros(GOAL_SET_SIZE, bool), "close": c, "T_world_ee": T}
+                       "goal": np.zeros(7), "has_goal": False, "goal_candidates": np.zeros((GOAL_CANDIDATES, 7), np.float32),
+                       "goal_candidates_mask": np.zeros(GOAL_CANDIDATES, bool), "close": c, "T_world_ee": T}
                       for T, c in zip(poses, closes)]
     failed = recorder.episode(success=False)
     assert not failed["has_goal"].any()
@@ -358,9 +364,7 @@ def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame():
         q = quat_from_rotation(relative[:3, :3])
         assert min(np.abs(episode["goal"][t][:4] - q).max(), np.abs(episode["goal"][t][:4] + q).max()) < 1e-9
     assert episode["reward"].tolist() == [0, 0, 0, 0, 1] and not episode["has_expert"].any()
-    # the hindsight goal is its state's whole goal set
-    assert episode["goal_set_mask"].sum(1).tolist() == [0, 0, 1, 1, 1]
-    np.testing.assert_array_equal(episode["goal_set"][2:, 0], episode["goal"][2:].astype(np.float32))
+    assert not episode["goal_candidates_mask"].any()  # the hindsight goal is the only right answer
 
 
 def test_a_run_with_parallel_workers_finishes_and_exits(tmp_path):

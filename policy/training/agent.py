@@ -94,13 +94,10 @@ class Agent:
             out[prefix + "points"], out[prefix + "channels"], out[prefix + "remaining"] = points, channels, remaining
             # sampling and grouping depend on the points only: once per batch for every network
             out[prefix + "groups"] = sample_groups(points, self.policy.network.trunk)
-        # the labels the batch has (held-out steps for the BC loss need only the expert's action)
-        for k in ("action", "expert_action", "goal", "goal_set", "reward"):
-            if k in batch:
-                out[k] = torch.as_tensor(batch[k], dtype=torch.float32, device=self.device)
-        for k in ("has_expert", "has_goal", "goal_set_mask", "done"):
-            if k in batch:
-                out[k] = torch.as_tensor(batch[k], dtype=torch.bool, device=self.device)
+        for k in ("action", "expert_action", "goal", "goal_candidates", "reward"):
+            out[k] = torch.as_tensor(batch[k], dtype=torch.float32, device=self.device)
+        for k in ("has_expert", "has_goal", "goal_candidates_mask", "done"):
+            out[k] = torch.as_tensor(batch[k], dtype=torch.bool, device=self.device)
         return out
 
     def _set_lr(self) -> float:
@@ -113,7 +110,9 @@ class Agent:
     def _goal_loss(self, goal: torch.Tensor, b) -> torch.Tensor:
         """A goal head's auxiliary loss against the configured label (OptimConfig.goal_loss)."""
         if self.optim.goal_loss == "set":
-            return goal_set_loss(goal, b["goal_set"], b["goal_set_mask"], b["has_goal"])
+            has_goal = b["has_goal"].unsqueeze(-1)
+            return goal_set_loss(goal, torch.cat([b["goal"].unsqueeze(-2), b["goal_candidates"]], -2),
+                                 torch.cat([has_goal, b["goal_candidates_mask"] & has_goal], -1))
         return goal_aux_loss(goal, b["goal"], b["has_goal"])
 
     def _act(self, net: nn.Module, b, prefix: str = ""):

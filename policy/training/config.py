@@ -119,7 +119,7 @@ class OptimConfig:
     goal_aux: bool = True  # goal auxiliary losses on actor (and critic in td3)
     # the goal heads' label: "expert", the grasp the expert aims at (chosen with hysteresis, so a
     # function of the trajectory's history); "set", the nearest of the expert's goal and the
-    # candidate grasps nearest the hand (policy.replay.GOAL_SET_SIZE): any of them is right
+    # candidate grasps nearest the hand (policy.replay.GOAL_CANDIDATES): any of them is right
     goal_loss: str = "expert"
     bc_weight: float = 0.2  # lambda of the td3 actor loss
     gamma: float = 0.95

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from policy.gaddpg import GADDPGConfig, GADDPGPolicy, PolicyObserver, load_policy
-from policy.replay import GOAL_SET_SIZE
+from policy.replay import GOAL_CANDIDATES
 from sim_handover.expert import ExpertPlanner
 from sim_handover.interface import Action, Observation
 from sim_handover.objects import resolve_object
@@ -136,28 +136,28 @@ class RecordingPolicy:
         self._record(seen, obs, executed, None)
         return executed
 
-    def _goal_set(self, obs: Observation, label: Action | None) -> tuple[np.ndarray, np.ndarray]:
-        """The expert's goal and the candidate grasps nearest the hand, in the hand frame."""
-        goal_set = np.zeros((GOAL_SET_SIZE, 7), np.float32)
-        mask = np.zeros(GOAL_SET_SIZE, bool)
+    def _goal_candidates(self, obs: Observation, label: Action | None) -> tuple[np.ndarray, np.ndarray]:
+        """The candidate grasps nearest the hand, in the hand frame, where the expert planned."""
+        candidates = np.zeros((GOAL_CANDIDATES, 7), np.float32)
+        mask = np.zeros(GOAL_CANDIDATES, bool)
         if label is not None:
             T_ee_world = invert(obs.T_world_ee)
-            nearest = [T_ee_world @ g for g in self.expert.nearest_grasps(obs, GOAL_SET_SIZE - 1)]
-            for i, T_ee_grasp in enumerate([label.T_ee_goal, *nearest]):
-                goal_set[i], mask[i] = _goal_vector(T_ee_grasp), True
-        return goal_set, mask
+            for i, grasp in enumerate(self.expert.nearest_grasps(obs, GOAL_CANDIDATES)):
+                candidates[i], mask[i] = _goal_vector(T_ee_world @ grasp), True
+        return candidates, mask
 
     def _record(self, seen, obs: Observation, executed: Action, label: Action | None) -> None:
         """One approach step: the policy input, the executed action and, if the expert planned
         from this state, its action and goal (and the grasps near it) as labels (the hand pose
         for hindsight goals)."""
-        goal_set, goal_set_mask = self._goal_set(obs, label)
+        candidates, candidates_mask = self._goal_candidates(obs, label)
         self.steps.append({
             "points": seen.input.points, "labels": seen.input.labels, "remaining": seen.input.remaining,
             "action": np.asarray(executed.delta, np.float32),
             "expert_action": np.asarray(label.delta if label else np.zeros(6), np.float32),
             "has_expert": label is not None, "goal": _goal_vector(label.T_ee_goal) if label else np.zeros(7),
-            "has_goal": label is not None, "goal_set": goal_set, "goal_set_mask": goal_set_mask,
+            "has_goal": label is not None, "goal_candidates": candidates,
+            "goal_candidates_mask": candidates_mask,
             "close": bool(executed.close), "T_world_ee": np.array(obs.T_world_ee),
         })
 
@@ -168,7 +168,6 @@ class RecordingPolicy:
         T_close = self.steps[last_close]["T_world_ee"]
         for st in self.steps[start:]:
             st["goal"], st["has_goal"] = _goal_vector(invert(st["T_world_ee"]) @ T_close), True
-            st["goal_set"][0], st["goal_set_mask"][0] = st["goal"], True
 
     def episode(self, success: bool) -> dict[str, np.ndarray]:
         """The recorded steps as replay fields: done at every close and at the end, reward 1
@@ -178,7 +177,7 @@ class RecordingPolicy:
         if n and success and self.job.behaviour == "hindsight":
             self._relabel_hindsight()
         fields = ("points", "labels", "remaining", "action", "expert_action", "has_expert", "goal", "has_goal",
-                  "goal_set", "goal_set_mask")
+                  "goal_candidates", "goal_candidates_mask")
         episode = {k: np.array([s[k] for s in self.steps]) for k in fields} if n else {}
         done = np.array([s["close"] for s in self.steps], dtype=bool)
         reward = np.zeros(n, np.float32)

@@ -219,7 +219,8 @@ def _realtime_trials(keys, policy: str, trial_config: TrialConfig, config: Path 
 
 
 def compare(a: tyro.conf.Positional[Path], b: tyro.conf.Positional[Path]) -> None:
-    """Compare two Trials JSON files trial by trial (e.g. lockstep against realtime).
+    """Compare two Trials JSON files trial by trial (lockstep against realtime, or two policies on
+    the same scenes: the successes each has alone and their exact McNemar p-value).
 
     Args:
         a: first Trials JSON (``handover trials --out``).

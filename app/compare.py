@@ -2,12 +2,18 @@
 
 Trials are matched by (object, setting, repeat, seed): the same trial in two modes, two
 policies or two software versions. Pure: documents in, a summary out.
+
+Two policies on the same scenes differ in success only through the trials that one of them
+wins and the other loses; the exact McNemar test asks how likely a split of those at least this
+uneven is when neither policy is better (150 trials at 85% success carry a binomial standard
+error of about 3 points, so single-run differences of that size say little).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 KEY_FIELDS = ("object", "setting", "repeat", "seed")
@@ -20,10 +26,32 @@ class Comparison:
     only_a: int
     only_b: int
     disagreements: list[dict]  # {"object", "setting", "repeat", "seed", "a", "b"}
+    success_a: int  # of the matched trials
+    success_b: int
 
     @property
     def agreement(self) -> float | None:
         return self.agree / self.matched if self.matched else None
+
+    @property
+    def success_only_a(self) -> int:
+        return sum(d["a"] == "success" for d in self.disagreements)
+
+    @property
+    def success_only_b(self) -> int:
+        return sum(d["b"] == "success" for d in self.disagreements)
+
+    @property
+    def mcnemar_p(self) -> float:
+        return mcnemar_exact_p(self.success_only_a, self.success_only_b)
+
+
+def mcnemar_exact_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value: the chance, with each discordant trial a fair coin, of a
+    split at least as uneven as ``only_a`` against ``only_b``."""
+    n = only_a + only_b
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2**n
+    return min(1.0, 2 * tail)
 
 
 def _key(trial: dict) -> tuple:
@@ -37,7 +65,8 @@ def compare_trials(doc_a: dict, doc_b: dict) -> Comparison:
     differ = [dict(zip(KEY_FIELDS, k), a=a[k]["outcome"], b=b[k]["outcome"]) for k in common
               if a[k]["outcome"] != b[k]["outcome"]]
     return Comparison(len(common), len(common) - len(differ), len(a.keys() - b.keys()), len(b.keys() - a.keys()),
-                      differ)
+                      differ, sum(a[k]["outcome"] == "success" for k in common),
+                      sum(b[k]["outcome"] == "success" for k in common))
 
 
 def load_trials_document(path: Path) -> dict:
@@ -54,6 +83,10 @@ def format_comparison(c: Comparison, name_a: str, name_b: str) -> str:
     lines = [f"{c.matched} trials in both; outcomes agree in {c.agree}"
              + (f" ({100 * c.agreement:.1f}%)" if c.matched else "")
              + f"; only in {name_a}: {c.only_a}, only in {name_b}: {c.only_b}"]
+    if c.matched:
+        lines.append(f"success {name_a} {100 * c.success_a / c.matched:.1f}%, {name_b} "
+                     f"{100 * c.success_b / c.matched:.1f}%; success only in {name_a}: {c.success_only_a}, "
+                     f"only in {name_b}: {c.success_only_b}; exact McNemar p = {c.mcnemar_p:.3f} (two-sided)")
     lines += [f"  {d['object']}/{d['setting']}/r{d['repeat']} (seed {d['seed']}): {d['a']} vs {d['b']}"
               for d in c.disagreements]
     return "\n".join(lines)

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from app.compare import compare_trials, format_comparison, load_trials_document
+from app.compare import compare_trials, format_comparison, load_trials_document, mcnemar_exact_p
 
 
 def doc(*outcomes_by_key):
@@ -23,6 +23,24 @@ def test_matches_by_key_and_lists_disagreements():
     assert c.agreement == 0.5
     text = format_comparison(c, "a.json", "b.json")
     assert "agree in 1 (50.0%)" in text and "pen/left/r0 (seed 2): drop vs success" in text
+    assert (c.success_a, c.success_b, c.success_only_a, c.success_only_b) == (1, 2, 0, 1)
+    assert "success a.json 50.0%, b.json 100.0%; success only in a.json: 0, only in b.json: 1" in text
+
+
+def test_two_failures_of_different_kinds_are_no_success_for_either():
+    c = compare_trials(doc(("mug", "left", 1, "drop")), doc(("mug", "left", 1, "timeout")))
+    assert (c.agree, c.success_only_a, c.success_only_b, c.mcnemar_p) == (0, 0, 0, 1.0)
+
+
+def test_exact_mcnemar_p_values():
+    assert mcnemar_exact_p(0, 0) == 1.0
+    assert mcnemar_exact_p(3, 3) == 1.0
+    assert mcnemar_exact_p(0, 6) == pytest.approx(2 / 64)  # six discordant trials, all one way
+    assert mcnemar_exact_p(9, 1) == pytest.approx(2 * 11 / 1024)
+    assert mcnemar_exact_p(20, 23) == mcnemar_exact_p(23, 20) > 0.7
+    # the p-value falls as the same number of discordant trials splits more unevenly
+    assert [mcnemar_exact_p(k, 40 - k) for k in range(20, -1, -5)] == sorted(
+        mcnemar_exact_p(k, 40 - k) for k in range(20, -1, -5))[::-1]
 
 
 def test_a_file_that_is_not_a_trials_document_is_refused(tmp_path):

@@ -500,7 +500,7 @@ def train(config: Path, resume: bool = False, out: Path | None = None, progress:
         raise SystemExit(f"error: {e}") from None
     out = out or Path("runs/train") / config.stem
     try:
-        rows = train_policy(train_config, out, resume=resume, progress=progress)
+        rows = train_policy(train_config, out, resume=resume, progress=progress, version=software_version())
     except (FileExistsError, FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     if not rows:

@@ -169,7 +169,8 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     sync_targets = Agent.sync_targets
     monkeypatch.setattr(Agent, "sync_targets", lambda agent: synced.append(agent.updates) or sync_targets(agent))
     full = _tiny(updates_per_iteration=10)
-    rows = train(full, tmp_path, resume=True, progress=False)
+    rows = train(full, tmp_path, resume=True, progress=False, version="9.9+gresumed")
+    assert [r.get("version") for r in _rows(tmp_path)] == [None, None, "9.9+gresumed", "9.9+gresumed"]
     assert synced == [rows[0]["updates"]]  # once, as td3 starts from the actor dagger left
     assert (tmp_path / "policy_dagger.pt").exists() and (tmp_path / "policy_td3.pt").exists()
     assert [(r["iteration"], r["phase"]) for r in rows] == [(2, "dagger"), (3, "td3")]
@@ -540,6 +541,33 @@ def test_uniform_object_draws_are_the_ones_the_shipped_run_made():
             ("pool_967", "left_to_right")],
         16: [("pool_256", "right"), ("pool_728", "right_to_left"), ("towel", "left"), ("spoon", "left_to_right")],
     }
+
+
+def test_first_repeat_moves_training_off_the_evaluation_scenes(tmp_path):
+    """``handover trials --seed S --repeats R`` runs repeats 0..R-1 of batch seed S: with the
+    default numbering the first iteration of a seed-S run draws some of those scenes (the
+    medicine box, left, repeat 1 of the test trials for the shipped seed 0); offset, none."""
+    config = load_config(TrainConfig, SHIPPED_CONFIG)
+    objects = scene_objects(config.scenes, config.seed)
+    evaluation = {(o, s, r, config.seed) for o in objects[0] for s in config.scenes.settings for r in range(9)}
+
+    def keys(c):
+        return {(j.key.object, j.key.setting, j.key.repeat, j.key.seed)
+                for it in range(3) for j in iteration_jobs(c, it, None, objects)}
+
+    assert keys(config) & evaluation == {("medicine_box", "left", 1, 0)}
+    spec = tmp_path / "clear.toml"
+    spec.write_text(f'extends = "{SHIPPED_CONFIG}"\n[scenes]\nfirst_repeat = 1000000\n')
+    clear = load_config(TrainConfig, spec)
+    assert not keys(clear) & evaluation
+    # the same draws otherwise: only the scenes' numbers move
+    assert [(j.key.object, j.key.setting, j.key.repeat - 1000000) for j in iteration_jobs(clear, 0, None, objects)] \
+        == [(j.key.object, j.key.setting, j.key.repeat) for j in iteration_jobs(config, 0, None, objects)]
+
+
+def test_first_repeat_refuses_a_negative_number():
+    with pytest.raises(ValueError, match="first_repeat must be >= 0"):
+        SceneConfig(first_repeat=-1)
 
 
 def test_object_weights_set_an_objects_share_of_its_groups_draws(tmp_path):

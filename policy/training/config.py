@@ -32,6 +32,11 @@ class SceneConfig:
     settings: tuple[str, ...] = SETTINGS
     library_fraction: float = 0.5  # of the rollouts, when both library and pool objects are in
     pool_objects: int = 0  # use only this many pool_train objects (seeded pick); 0: all
+    # training rollout j of iteration i is trial repeat first_repeat + i * 1000 + j of batch seed
+    # `seed`. 0, every run before the field: iteration 0 draws repeats 0-47, so the scenes of
+    # `handover trials --seed <seed>` it happens to draw (for seed 0 the test trials) are trained
+    # on. 1000000, above any evaluation's --repeats, keeps training clear of evaluation scenes.
+    first_repeat: int = 0
     # [name, weight] pairs: an object's share of the draws within its group (library or pool) is
     # its weight over the group's sum, unnamed objects weighing 1 (more rollouts of the objects
     # the learner fails); none: uniform draws, the same draws as every run made before weights.
@@ -49,6 +54,8 @@ class SceneConfig:
             raise ValueError(f"scenes.settings: unknown {unknown or 'empty'}; choose from {', '.join(SETTINGS)}")
         if not self.objects:
             raise ValueError("scenes.objects: empty")
+        if self.first_repeat < 0:
+            raise ValueError(f"scenes.first_repeat must be >= 0, got {self.first_repeat}")
         if not 0.0 <= self.library_fraction <= 1.0:
             raise ValueError(f"scenes.library_fraction must be in [0, 1], got {self.library_fraction}")
         names = [name for name, _ in self.object_weights]

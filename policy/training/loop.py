@@ -45,7 +45,7 @@ from sim_handover.trial import TrialKey
 
 STATE_SCHEMA = "handover.train-state/1"
 SEARCHED_SCENES = ("objects", "pool_objects")  # the scene fields that decide the training objects
-MAX_ROLLOUTS_PER_ITERATION = 1000  # trial repeats are numbered iteration * this + index
+MAX_ROLLOUTS_PER_ITERATION = 1000  # trial repeats are numbered scenes.first_repeat + iteration * this + index
 
 
 def scene_objects(scenes: SceneConfig, seed: int) -> tuple[list[str], list[str]]:
@@ -97,7 +97,7 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
         settings = config.scenes.settings
         name = _draw_object(names, weights, rng)
         key = TrialKey(name, str(settings[rng.integers(len(settings))]),
-                       iteration * MAX_ROLLOUTS_PER_ITERATION + j, config.seed)
+                       config.scenes.first_repeat + iteration * MAX_ROLLOUTS_PER_ITERATION + j, config.seed)
         if phase == "bc":
             jobs.append(RolloutJob(key, "expert", config.policy, config.trial,
                                    dart=(e.dart_probability, e.dart_translation_m, e.dart_rotation_rad),
@@ -269,8 +269,11 @@ def _summarise_rollouts(results: list[RolloutResult]) -> dict:
             "goal_error_m": float(np.mean(goal_errors)) if goal_errors else None}
 
 
-def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> list[dict]:
-    """Train (or continue training) into ``out``; returns the metrics of the iterations run now."""
+def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool = True,
+          version: str | None = None) -> list[dict]:
+    """Train (or continue training) into ``out``; returns the metrics of the iterations run now.
+    ``version`` (the software's) goes into every metrics row: a resumed run says which code ran
+    which iterations."""
     files = RunFiles(Path(out))
     if files.state.exists() and not resume:
         raise FileExistsError(f"{files.state} exists: pass --resume to continue that run, or choose another --out")
@@ -323,6 +326,8 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         rows = []
         for iteration in range(start, total):
             row = _iteration(config, iteration, agent, pool, objects, expert, onpolicy, files)
+            if version is not None:
+                row["version"] = version
             if due(config, iteration):
                 _validate(config, iteration, agent, pool, files, row)
             rows.append(row)

@@ -5,11 +5,13 @@ A row is ``label=policy`` (any name ``handover trials --policy`` takes). The def
 the baselines and the snapshots the shipped training runs leave (``policy_<phase>.pt``, see
 policy/training/loop.py): the session-6 recipe without the goal auxiliary losses after BC and
 after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``); the shipped recipe after BC and its
-best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase); the same run
-8 DAgger iterations earlier (``checkpoints/gaddpg_session13``, shipped in session 13); the
+best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase); the same
+recipe without the library and weak-object weighting of the draws (``checkpoints/gaddpg_session17``,
+shipped in session 17) and without the final approach (``checkpoints/gaddpg_session15``); its
+run 8 DAgger iterations earlier (``checkpoints/gaddpg_session13``, shipped in session 13); the
 recipe with twice the rollouts per iteration (``checkpoints/gaddpg_session14``, shipped in
-session 14); TD3 from the shipped run's iteration-43 state (``checkpoints/gaddpg_lead_td3``,
-the lead recipe's run, whose iterations 0-43 are the shipped run's); the policies of the
+session 14); TD3 from the session-15 run's iteration-43 state (``checkpoints/gaddpg_lead_td3``,
+the lead recipe's run, whose iterations 0-43 are that run's); the policies of the
 session-11 and session-6 recipes (``checkpoints/gaddpg_session11``,
 ``checkpoints/gaddpg_session6``) and the session-6 recipe without the hand points
 (``checkpoints/gaddpg_no_hand``).
@@ -26,6 +28,7 @@ DEFAULT_ROWS = (
     "BC + DAgger=checkpoints/gaddpg_no_goal_aux/policy.pt",
     "BC + goal aux=checkpoints/gaddpg/policy_bc.pt",
     "BC + DAgger + goal aux=checkpoints/gaddpg/policy.pt",
+    "BC + DAgger + goal aux, uniform object draws (session 17)=checkpoints/gaddpg_session17/policy.pt",
     "BC + DAgger + goal aux, no final approach (session 15)=checkpoints/gaddpg_session15/policy.pt",
     "BC + DAgger + goal aux, 8 fewer DAgger iterations (session 13)=checkpoints/gaddpg_session13/policy.pt",
     "BC + DAgger + goal aux, twice the rollouts (session 14)=checkpoints/gaddpg_session14/policy.pt",

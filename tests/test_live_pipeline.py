@@ -73,8 +73,15 @@ def test_realtime_trials_agree_with_lockstep_in_outcome_on_static_settings():
     lockstep = [TrialRunner(k, make_policy("expert")).run() for k in STATIC]
     realtime, stats = run_realtime_trials(STATIC, "expert", functools.partial(make_policy, "expert"))
     assert [r.outcome for r in realtime] == [r.outcome for r in lockstep]
-    # one grasp each: the second trial starts with the gripper open, whatever the first ended with
-    assert [r.grasp_attempts for r in realtime] == [r.grasp_attempts for r in lockstep] == [1, 1]
+    assert [r.grasp_attempts for r in lockstep] == [1, 1]
+    for live, stepped in zip(realtime, lockstep):
+        # each trial starts with the gripper open, whatever the last ended with: its first close
+        # comes at the grasp, not with the first command. In wall-clock time a late frame can make
+        # a close miss and retry (a CI run saw a second attempt on remote/right), so the count may
+        # be higher than in lock-step, but every attempt is a close in the record
+        closes = [e["t_s"] for e in live.events if e["kind"] == "grasp_close"]
+        first_stepped = next(e["t_s"] for e in stepped.events if e["kind"] == "grasp_close")
+        assert len(closes) == live.grasp_attempts >= 1 and closes[0] > 0.5 * first_stepped
     # everything the robot did came through the safety node
     assert len(stats["latency_s"]["command"]) >= sum(r.sim_time_s for r in realtime) / 0.15 * 0.8
     for r in realtime:

@@ -87,6 +87,16 @@ def test_no_move_keeps_the_motion_and_stop_holds(kinematics):
     np.testing.assert_array_equal(stop.q_target, HOME)
 
 
+def test_a_new_trial_starts_with_the_gripper_open(kinematics):
+    stage = SafetyStage(kinematics.solve_ik)
+    stage.step(action([0, 0, 0, 0, 0, 0], close=True, move=False), kinematics.forward(HOME), HOME)
+    assert stage.stop(HOME).gripper_closed  # the last trial ended holding its object
+    stage.start_trial()
+    assert not stage.stop(HOME).gripper_closed
+    hold = stage.step(action([0, 0, 0, 0, 0, 0], move=False), kinematics.forward(HOME), HOME)
+    assert not hold.gripper_closed
+
+
 def test_world_ik_is_the_kinematic_model(kinematics):
     """The simulator's IK and the safety node's are one model: same answer from the same posture."""
     from sim_handover.trial import TrialKey, build_world, TrialConfig

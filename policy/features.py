@@ -1,7 +1,8 @@
 """The policy's input, one function for training and inference (REFERENCE.md section 1).
 
 Object points from the perception track (world frame) are expressed in the current hand
-frame, exactly ``n_object_points`` of them; optionally ``hand_points`` points of the person's
+frame, exactly ``n_object_points`` of them, from the latest frame or aggregated over the last
+few (``aggregate_frames``); optionally ``hand_points`` points of the person's
 hand follow, marked by a label channel (object 0, hand 1). The remaining step budget of the
 attempt enters as ``remaining / horizon_steps`` in [0, 1].
 """
@@ -9,10 +10,12 @@ attempt enters as ``remaining / horizon_steps`` in [0, 1].
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 
 from perception.cloud import resample
+from perception.pipeline import Track
 from sim_handover.transforms import invert, transform_points
 
 
@@ -25,11 +28,17 @@ class FeatureConfig:
     # the step's motion ends, where the expert aims (sim_handover/expert.py), which one frame of
     # points does not show; 0: the points as seen
     lead_s: float = 0.0
+    # the object points of the track's last this many frames, each moved by the track's motion
+    # since (the paper's aggregated point cloud, for a camera that stays put while the person
+    # moves the object): one frame of a thin object on the far side of the camera holds a
+    # handful of points (a pen on the left about 6, on the right about 50); 1: the latest frame
+    aggregate_frames: int = 1
 
     def __post_init__(self):
-        if self.n_object_points < 1 or self.hand_points < 0 or self.horizon_steps < 1 or not self.lead_s >= 0:
-            raise ValueError("features: n_object_points and horizon_steps must be >= 1, hand_points and lead_s "
-                             f">= 0; got {self}")
+        if (self.n_object_points < 1 or self.hand_points < 0 or self.horizon_steps < 1 or not self.lead_s >= 0
+                or self.aggregate_frames < 1):
+            raise ValueError("features: n_object_points, horizon_steps and aggregate_frames must be >= 1, "
+                             f"hand_points and lead_s >= 0; got {self}")
 
     @property
     def n_points(self) -> int:
@@ -74,6 +83,17 @@ def policy_input(object_points_world: np.ndarray, T_world_ee: np.ndarray, remain
     points = transform_points(invert(T_world_ee), np.asarray(world, dtype=np.float64)).astype(np.float32)
     remaining = float(np.clip(remaining_steps / config.horizon_steps, 0.0, 1.0))
     return PolicyInput(points, labels, remaining)
+
+
+def aggregated_object_points(tracks: Sequence[Track], n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` object points of ``tracks`` (oldest first), each track's points moved by the
+    track's filtered position from then to the last track's, every track weighted alike."""
+    latest = tracks[-1]
+    if len(tracks) == 1:
+        return latest.object_points
+    merged = np.concatenate([np.asarray(t.object_points, np.float64) + (latest.position - t.position) for t in tracks])
+    picks = rng.choice(len(merged), n, replace=len(merged) < n)
+    return merged[picks].astype(np.float32)
 
 
 def _exactly(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

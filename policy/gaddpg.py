@@ -25,7 +25,7 @@ import torch
 from perception.pipeline import PerceptionConfig, Track
 from policy.cage import cage_count
 from policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from policy.features import FeatureConfig, PolicyInput, label_channels, policy_input
+from policy.features import FeatureConfig, PolicyInput, aggregated_object_points, label_channels, policy_input
 from policy.networks import ActionBounds, Actor, Critic
 from policy.perceive import PerceptionFeed
 from policy.pointnet import TrunkConfig
@@ -122,6 +122,9 @@ class Observed:
     track: Track | None
     remaining: int
     input: PolicyInput | None  # None while perception has no track
+    # the world-frame object points the policy acts on: the track's, or aggregated over its
+    # last frames (FeatureConfig.aggregate_frames); None with the input
+    object_points: np.ndarray | None
 
 
 class PolicyObserver:
@@ -129,7 +132,7 @@ class PolicyObserver:
 
     def __init__(self, config: GADDPGConfig):
         self.config = config
-        self.feed = PerceptionFeed(config.perception)
+        self.feed = PerceptionFeed(config.perception, history_frames=config.features.aggregate_frames)
         self.budget = AttemptBudget(config.features.horizon_steps)
         self.rng = np.random.default_rng(0)
 
@@ -142,10 +145,12 @@ class PolicyObserver:
         track = self.feed.update(obs.frames)
         remaining = self.budget.tick(obs)
         if track is None:
-            return Observed(None, remaining, None)
-        x = policy_input(track.object_points, obs.T_world_ee, remaining, self.config.features, self.rng,
+            return Observed(None, remaining, None, None)
+        features = self.config.features
+        points = aggregated_object_points(self.feed.history, features.n_object_points, self.rng)
+        x = policy_input(points, obs.T_world_ee, remaining, features, self.rng,
                          hand_points_world=track.hand_points, object_velocity_world=track.velocity)
-        return Observed(track, remaining, x)
+        return Observed(track, remaining, x, points)
 
 
 class GADDPGPolicy:
@@ -192,7 +197,7 @@ class GADDPGPolicy:
         bound = c.network.bounds.scale().double().numpy()
         if obs.gripper_closed:  # fingers closing: follow the grasp (the trial limits this motion)
             return Action(np.clip(delta_from_pose(T_ee_goal), -bound, bound), T_ee_goal=T_ee_goal)
-        caged = cage_count(seen.track.object_points, obs.T_world_ee)
+        caged = cage_count(seen.object_points, obs.T_world_ee)
         goal_distance = np.linalg.norm(T_ee_goal[:3, 3])
         at_goal = goal_distance < c.at_goal_m and caged >= c.cage_points_at_goal
         # what the cage fallback would close for: points between the fingers, or the goal head

@@ -14,7 +14,8 @@ from app.policies import make_policy
 from perception.pipeline import Track
 from policy.gaddpg import AttemptBudget, GADDPGPolicy, Observed, build_actor, save_policy
 from policy.cage import CAGE_MAX, CAGE_MIN
-from policy.features import policy_input
+from policy.features import FeatureConfig, aggregated_object_points, policy_input
+from policy.perceive import PerceptionFeed
 from policy.training.config import TrainConfig
 from sim_handover.interface import Observation
 from sim_handover.judge import JudgeConfig
@@ -44,7 +45,7 @@ def _seen(policy: GADDPGPolicy, object_points: np.ndarray, obs: Observation, rem
     track = Track(0.0, "tracking", object_points.mean(0), np.zeros(3), np.eye(6), object_points.astype(np.float32),
                   np.zeros((0, 3), np.float32), object_points.mean(0))
     x = policy_input(track.object_points, obs.T_world_ee, remaining, policy.config.features, np.random.default_rng(0))
-    return Observed(track, remaining, x)
+    return Observed(track, remaining, x, track.object_points)
 
 
 def test_close_rules_and_action_bounds(checkpoint):
@@ -155,6 +156,56 @@ def test_attempt_budget_restarts_when_the_gripper_reopens():
     assert budget.tick(_observation(gripper_closed=True)) == 0
     assert budget.tick(_observation()) == 3  # a new attempt
     assert budget.tick(_observation(remaining_steps=1)) == 1  # never past the trial's own end
+
+
+def _track(t: float, position, points, status="tracking") -> Track:
+    position = np.asarray(position, dtype=float)
+    return Track(t, status, position, np.zeros(3), np.eye(6), np.asarray(points, np.float32),
+                 np.zeros((0, 3), np.float32), position)
+
+
+def test_aggregated_points_follow_the_track_and_weigh_each_frame_alike():
+    old = _track(0.0, (0.5, 0.0, 0.3), np.full((1024, 3), (0.5, 0.0, 0.3)))
+    new = _track(0.1, (0.5, 0.02, 0.3), np.full((1024, 3), (0.5, 0.03, 0.3)))
+    assert aggregated_object_points([new], 1024, np.random.default_rng(0)) is new.object_points
+    points = aggregated_object_points([old, new], 1024, np.random.default_rng(0))
+    assert points.shape == (1024, 3) and points.dtype == np.float32
+    # the old frame's points moved by the track's 2 cm, the new frame's where they were seen
+    moved, seen = np.isclose(points[:, 1], 0.02), np.isclose(points[:, 1], 0.03)
+    assert np.all(moved | seen) and 400 < moved.sum() < 624
+
+
+def test_the_feed_keeps_the_last_actable_tracks():
+    feed = PerceptionFeed(history_frames=2)
+    feed.observe(_track(0.0, (0.5, 0, 0.3), np.zeros((0, 3)), status="predicting"))  # no points: not kept
+    for t in (0.1, 0.2, 0.3):
+        feed.observe(_track(t, (0.5, 0, 0.3), np.zeros((1024, 3))))
+    feed.observe(_track(0.4, (0.5, 0, 0.3), np.zeros((1024, 3)), status="lost"))
+    assert [track.capture_time for track in feed.history] == [0.2, 0.3]
+    assert feed.update([]) is None  # the latest track is lost: nothing to act on
+    feed.reset(0)
+    assert not feed.history and feed.update([]) is None
+
+
+def test_an_aggregating_policy_acts_on_its_recent_frames(checkpoint):
+    policy = GADDPGPolicy.from_checkpoint(checkpoint, torch.device("cpu"))
+    config = dataclasses.replace(policy.config, features=dataclasses.replace(policy.config.features, aggregate_frames=3))
+    aggregating = GADDPGPolicy(policy.actor, config, torch.device("cpu"))
+    aggregating.reset(0)
+    rng = np.random.default_rng(0)
+    for i in range(4):  # the object sweeps 1 cm per frame in y; frame i shows the slice x + 2i cm of it
+        centre = np.array([0.6, 0.01 * i, 0.3])
+        offsets = rng.uniform(-0.005, 0.005, (1024, 3)) + [0.02 * i, 0, 0]
+        aggregating.observe_track(_track(0.1 * i, centre, centre + offsets))
+    seen = aggregating.observer.observe(_observation())
+    n = config.features.n_object_points
+    assert seen.object_points.shape == (n, 3)
+    # frames 1-3, each moved to frame 3's position: three slices side by side, one sweep position
+    slices = np.round((seen.object_points[:, 0] - 0.6) / 0.02).astype(int)
+    assert set(slices) == {1, 2, 3} and min(np.bincount(slices)[1:]) > n / 5
+    assert np.allclose(seen.object_points[:, 1], 0.03, atol=0.0051)
+    with pytest.raises(ValueError, match="aggregate_frames"):
+        FeatureConfig(aggregate_frames=0)
 
 
 def test_a_checkpoint_reloads_to_identical_actions(checkpoint):

@@ -6,9 +6,10 @@ the baselines and the snapshots the shipped training runs leave (``policy_<phase
 policy/training/loop.py): the session-6 recipe without the goal auxiliary losses after BC and
 after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``); the shipped recipe after BC and its
 best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase); the same
-recipe without the library and weak-object weighting of the draws (``checkpoints/gaddpg_session17``,
-shipped in session 17) and without the final approach (``checkpoints/gaddpg_session15``); its
-run 8 DAgger iterations earlier (``checkpoints/gaddpg_session13``, shipped in session 13); the
+recipe with the object points of one camera frame instead of the last eight
+(``checkpoints/gaddpg_session21``, shipped in session 21), further without the library and
+weak-object weighting of the draws (``checkpoints/gaddpg_session17``, shipped in session 17)
+and without the final approach (``checkpoints/gaddpg_session15``); its run 8 DAgger iterations earlier (``checkpoints/gaddpg_session13``, shipped in session 13); the
 recipe with twice the rollouts per iteration (``checkpoints/gaddpg_session14``, shipped in
 session 14); TD3 from the session-15 run's iteration-43 state (``checkpoints/gaddpg_lead_td3``,
 the lead recipe's run, whose iterations 0-43 are that run's); the policies of the
@@ -28,6 +29,7 @@ DEFAULT_ROWS = (
     "BC + DAgger=checkpoints/gaddpg_no_goal_aux/policy.pt",
     "BC + goal aux=checkpoints/gaddpg/policy_bc.pt",
     "BC + DAgger + goal aux=checkpoints/gaddpg/policy.pt",
+    "BC + DAgger + goal aux, single-frame points (session 21)=checkpoints/gaddpg_session21/policy.pt",
     "BC + DAgger + goal aux, uniform object draws (session 17)=checkpoints/gaddpg_session17/policy.pt",
     "BC + DAgger + goal aux, no final approach (session 15)=checkpoints/gaddpg_session15/policy.pt",
     "BC + DAgger + goal aux, 8 fewer DAgger iterations (session 13)=checkpoints/gaddpg_session13/policy.pt",

@@ -9,8 +9,9 @@ best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase);
 recipe with the object points of one camera frame instead of the last eight
 (``checkpoints/gaddpg_session21``, shipped in session 21), further without the library and
 weak-object weighting of the draws (``checkpoints/gaddpg_session17``, shipped in session 17)
-and without the final approach (``checkpoints/gaddpg_session15``); its run 8 DAgger iterations earlier (``checkpoints/gaddpg_session13``, shipped in session 13); the
-recipe with twice the rollouts per iteration (``checkpoints/gaddpg_session14``, shipped in
+and without the final approach (``checkpoints/gaddpg_session15``); its run 8 DAgger
+iterations earlier (``checkpoints/gaddpg_session13``, shipped in session 13); the recipe with
+twice the rollouts per iteration (``checkpoints/gaddpg_session14``, shipped in
 session 14); TD3 from the session-15 run's iteration-43 state (``checkpoints/gaddpg_lead_td3``,
 the lead recipe's run, whose iterations 0-43 are that run's); the policies of the
 session-11 and session-6 recipes (``checkpoints/gaddpg_session11``,

@@ -31,7 +31,7 @@ class FeatureConfig:
     # the object points of the track's last this many frames, each moved by the track's motion
     # since (the paper's aggregated point cloud, for a camera that stays put while the person
     # moves the object): one frame of a thin object on the far side of the camera holds a
-    # handful of points (a pen on the left about 6, on the right about 50); 1: the latest frame
+    # handful of points (a pen on the left about 6, on the right about 46); 1: the latest frame
     aggregate_frames: int = 1
 
     def __post_init__(self):

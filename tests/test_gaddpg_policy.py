@@ -41,9 +41,14 @@ def _observation(gripper_closed=False, remaining_steps=80) -> Observation:
                        privileged=None)
 
 
+def _track(t: float, position, points, status="tracking") -> Track:
+    position = np.asarray(position, dtype=float)
+    return Track(t, status, position, np.zeros(3), np.eye(6), np.asarray(points, np.float32),
+                 np.zeros((0, 3), np.float32), position)
+
+
 def _seen(policy: GADDPGPolicy, object_points: np.ndarray, obs: Observation, remaining: int) -> Observed:
-    track = Track(0.0, "tracking", object_points.mean(0), np.zeros(3), np.eye(6), object_points.astype(np.float32),
-                  np.zeros((0, 3), np.float32), object_points.mean(0))
+    track = _track(0.0, object_points.mean(0), object_points)
     x = policy_input(track.object_points, obs.T_world_ee, remaining, policy.config.features, np.random.default_rng(0))
     return Observed(track, remaining, x, track.object_points)
 
@@ -156,12 +161,6 @@ def test_attempt_budget_restarts_when_the_gripper_reopens():
     assert budget.tick(_observation(gripper_closed=True)) == 0
     assert budget.tick(_observation()) == 3  # a new attempt
     assert budget.tick(_observation(remaining_steps=1)) == 1  # never past the trial's own end
-
-
-def _track(t: float, position, points, status="tracking") -> Track:
-    position = np.asarray(position, dtype=float)
-    return Track(t, status, position, np.zeros(3), np.eye(6), np.asarray(points, np.float32),
-                 np.zeros((0, 3), np.float32), position)
 
 
 def test_aggregated_points_follow_the_track_and_weigh_each_frame_alike():

@@ -12,7 +12,7 @@ from typing import Literal
 import tyro
 
 from app.config import as_dict, differing_fields, load_config
-from app.policies import POLICY_NAMES, checkpoint_of, is_policy, make_policy
+from app.policies import POLICY_NAMES, checkpoint_of, is_policy, make_policy, perception_of
 from app.version import software_version
 from sim_handover.motions import SETTINGS, load_trial_spec
 from sim_handover.objects import HOUSEHOLD_OBJECTS, load_object_spec, pool_split
@@ -321,7 +321,8 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
         namespace: key space handover/<namespace>/...
         duration_s: stop after this long (default: run until Ctrl-C).
         db: study database the recorder writes (created if missing).
-        policy: the policy node's (or, for a privileged policy, the sim node's) policy.
+        policy: the policy node's (or, for a privileged policy, the sim node's) policy; the
+            perception node perceives as this policy does (a checkpoint's perception config).
         config: TOML overriding the trial configuration (policy and sim nodes).
         seed: the sim node's batch seed.
         objects: the sim node's objects ('all' or comma-separated), cycled through.
@@ -365,7 +366,8 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
     elif name == "perception":
         from app.nodes.perception_node import run_perception_node
 
-        stats = run_perception_node(transport, duration_s=duration_s)
+        _check_policy(policy)
+        stats = run_perception_node(transport, perception_of(policy), duration_s=duration_s)
     elif name == "policy":
         from app.nodes.policy_node import run_policy_node
 

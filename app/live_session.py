@@ -37,7 +37,7 @@ def pipeline_specs(policy: str, connect: str, namespace: str, config_file: Path 
     ``latch_file`` the safety node keeps its e-stop latch there (every restart reads it)."""
     config = ("--config", str(config_file)) if config_file else ()
     latch = ("--latch-file", str(latch_file)) if latch_file else ()
-    specs = [NodeSpec("perception", node_argv("perception", connect, namespace)),
+    specs = [NodeSpec("perception", node_argv("perception", connect, namespace, "--policy", policy)),
              NodeSpec("safety", node_argv("safety", connect, namespace, *latch))]
     if policy not in PRIVILEGED_POLICIES:
         specs.append(NodeSpec("policy", node_argv("policy", connect, namespace, "--policy", policy, *config)))

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from policy.servo import ServoPolicy
+from perception.pipeline import PerceptionConfig
+from policy.servo import ServoConfig, ServoPolicy
 from sim_handover.expert import ExpertConfig, ExpertPlanner
 from sim_handover.interface import Policy
 
@@ -48,6 +49,21 @@ def make_policy(name: str, expert: ExpertConfig = ExpertConfig()) -> Policy:
         except (FileNotFoundError, ValueError) as e:
             raise SystemExit(f"policy {name!r}: {e}") from None
     raise SystemExit(f"unknown policy {name!r}; available: {', '.join(POLICY_NAMES)} or a checkpoint path (*.pt)")
+
+
+def perception_of(name: str) -> PerceptionConfig:
+    """How a policy perceives: a checkpoint's stored perception config (what its training rollouts
+    saw), the servo's own; the live perception node runs this, so that tracks reach the policy node
+    made as the policy's own perception makes them in lock-step trials."""
+    checkpoint = checkpoint_of(name)
+    if checkpoint is None:
+        return ServoConfig().perception if name.startswith("servo") else PerceptionConfig()
+    from policy.gaddpg import load_policy
+
+    try:
+        return load_policy(checkpoint)[1].perception
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"policy {name!r}: {e}") from None
 
 
 def _shipped_gate(name: str):

@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from app.config import load_config
-from app.policies import make_policy
-from perception.pipeline import Track
+from app.live_session import pipeline_specs
+from app.policies import make_policy, perception_of
+from perception.pipeline import PerceptionConfig, Track
 from policy.gaddpg import AttemptBudget, GADDPGPolicy, Observed, build_actor, save_policy
 from policy.cage import CAGE_MAX, CAGE_MIN
 from policy.features import FeatureConfig, aggregated_object_points, policy_input
@@ -51,6 +52,18 @@ def _seen(policy: GADDPGPolicy, object_points: np.ndarray, obs: Observation, rem
     track = _track(0.0, object_points.mean(0), object_points)
     x = policy_input(track.object_points, obs.T_world_ee, remaining, policy.config.features, np.random.default_rng(0))
     return Observed(track, remaining, x, track.object_points)
+
+
+def test_the_live_perception_node_perceives_as_the_checkpoint_was_trained_to(tmp_path):
+    config = load_config(TrainConfig, TINY).policy
+    cloud = dataclasses.replace(config.perception.cloud, min_object_points=3)
+    config = dataclasses.replace(config, perception=dataclasses.replace(config.perception, cloud=cloud))
+    path = tmp_path / "few_points.pt"
+    save_policy(path, build_actor(config).eval(), config)
+    assert perception_of(str(path)) == config.perception != PerceptionConfig()
+    assert perception_of("servo") == perception_of("expert") == PerceptionConfig()
+    perception = next(s for s in pipeline_specs(str(path), "tcp/127.0.0.1:7447", "ns") if s.name == "perception")
+    assert perception.argv[-2:] == ("--policy", str(path))
 
 
 def test_close_rules_and_action_bounds(checkpoint):

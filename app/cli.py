@@ -564,8 +564,8 @@ def train_grasp_score(out: Path, samples: int = 1000, seed: int = 0, workers: in
 
 
 def gate_trials(policies: str = "servo,servo+gate", objects: str = "all", settings: str = "all", repeats: int = 1,
-                seed: int = 0, workers: int = 1, near_m: float = 0.03, out: Path | None = None,
-                progress: bool = True) -> None:
+                seed: int = 0, workers: int = 1, near_m: float = 0.03, gate_threshold: float | None = None,
+                gate_steps: int | None = None, out: Path | None = None, progress: bool = True) -> None:
     """The grasp-score gate in trials: the same trials under each policy; success, attempts per
     success and the time from arriving near the grasp (within --near-m of where it closed, in
     the object frame) to closing.
@@ -578,6 +578,8 @@ def gate_trials(policies: str = "servo,servo+gate", objects: str = "all", settin
         seed: batch seed (the same trials for every policy).
         workers: parallel trial processes.
         near_m: how near the closing place counts as arrived.
+        gate_threshold: the +gate policies close at this grasp score (default: each policy's own gate).
+        gate_steps: ... held for this many policy steps in a row (default: each policy's own gate).
         out: write the comparison JSON here.
         progress: show the progress bar.
     """
@@ -586,13 +588,18 @@ def gate_trials(policies: str = "servo,servo+gate", objects: str = "all", settin
     from sim_handover.batch import expand_trials
 
     names = [p.strip() for p in policies.split(",") if p.strip()]
+    overrides = {k: v for k, v in (("threshold", gate_threshold), ("consecutive_steps", gate_steps)) if v is not None}
+    make = functools.partial(make_policy, gate_overrides=overrides)
     for name in names:
         _check_policy(name)
-        make_policy(name)  # fail early on missing weights
+        try:
+            make(name)  # fail early on missing weights or a bad gate setting
+        except ValueError as e:
+            raise SystemExit(f"gate-trials: {e}") from None
     keys = expand_trials(_choose(objects, HOUSEHOLD_OBJECTS, "object"), _choose(settings, SETTINGS, "setting"),
                          repeats, seed)
-    doc = compare_gate(keys, tuple(names), make_policy, LockstepSafety, workers=workers, near_m=near_m,
-                       progress=progress)
+    doc = compare_gate(keys, tuple(names), make, LockstepSafety, workers=workers, near_m=near_m, progress=progress)
+    doc["gate_overrides"] = overrides
     for name, r in doc["policies"].items():
         aps = f"{r['attempts_per_success']:.2f}" if r["attempts_per_success"] is not None else "n/a"
         wait = f"{r['arrival_to_close_s_median']:.2f} s" if r["arrival_to_close_s_median"] is not None else "n/a"

@@ -4,12 +4,17 @@ shipped checkpoint), or the path of any gaddpg checkpoint (``*.pt``);
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from perception.pipeline import PerceptionConfig
 from policy.servo import ServoConfig, ServoPolicy
 from sim_handover.expert import ExpertConfig, ExpertPlanner
 from sim_handover.interface import Policy
+
+if TYPE_CHECKING:  # the gate's module loads torch: only where a +gate policy is made
+    from policy.grasp_gate import GateConfig
 
 POLICY_NAMES = ("expert", "servo", "gaddpg", "servo+gate", "gaddpg+gate")
 #: Policies that read the simulator's truth, which no wire carries: live, they run inside the simulator node.
@@ -29,23 +34,24 @@ def checkpoint_of(name: str) -> str | None:
     return name if name.endswith(".pt") else None
 
 
-def make_policy(name: str, expert: ExpertConfig = ExpertConfig()) -> Policy:
-    """The policy of a name; ``expert`` configures the privileged planner (the trial configuration's)."""
+def make_policy(name: str, expert: ExpertConfig = ExpertConfig(), gate_overrides: dict | None = None) -> Policy:
+    """The policy of a name; ``expert`` configures the privileged planner (the trial configuration's);
+    ``gate_overrides``: fields of a ``+gate`` policy's own ``GateConfig`` (``gate_config``) to replace."""
     if name == "expert":
         return ExpertPlanner(expert)
     if name == "servo":
         return ServoPolicy()
     if name == "servo+gate":
-        return ServoPolicy(close_gate=_shipped_gate(name))
+        return ServoPolicy(close_gate=_shipped_gate(name, gate_overrides))
     checkpoint = checkpoint_of(name)
     if checkpoint is not None:
         import torch
 
         from policy.gaddpg import GADDPGPolicy
 
-        gate = _shipped_gate(name) if name == "gaddpg+gate" else None
+        close_gate = _shipped_gate(name, gate_overrides) if name == "gaddpg+gate" else None
         try:  # batch-1 inference: the CPU, also in forked trial workers
-            return GADDPGPolicy.from_checkpoint(checkpoint, device=torch.device("cpu"), close_gate=gate)
+            return GADDPGPolicy.from_checkpoint(checkpoint, device=torch.device("cpu"), close_gate=close_gate)
         except (FileNotFoundError, ValueError) as e:
             raise SystemExit(f"policy {name!r}: {e}") from None
     raise SystemExit(f"unknown policy {name!r}; available: {', '.join(POLICY_NAMES)} or a checkpoint path (*.pt)")
@@ -66,12 +72,25 @@ def perception_of(name: str) -> PerceptionConfig:
         raise SystemExit(f"policy {name!r}: {e}") from None
 
 
-def _shipped_gate(name: str):
+def gate_config(name: str) -> GateConfig:
+    """The gate a ``+gate`` policy closes by. ``gaddpg+gate``: an operating point chosen on the
+    validation trials (`handover gate-trials --seed 1 --repeats 3`, session 25, README "The
+    grasp-score gate"): at the evaluator's own threshold the score holds on the shipped policy's
+    approach states 3 cm and more from a grasp, and those closes drop."""
+    from policy.grasp_gate import GateConfig
+
+    if name == "gaddpg+gate":
+        return GateConfig(threshold=0.80, consecutive_steps=3)
+    return GateConfig()
+
+
+def _shipped_gate(name: str, overrides: dict | None = None):
     from policy.checkpoint import CheckpointError
     from policy.grasp_gate import ScoreGate
     from policy.grasp_score import DEFAULT_CHECKPOINT as GRASP_SCORE_CHECKPOINT, GraspScorer
 
     try:
-        return ScoreGate(GraspScorer.from_checkpoint(GRASP_SCORE_CHECKPOINT))
+        return ScoreGate(GraspScorer.from_checkpoint(GRASP_SCORE_CHECKPOINT),
+                         dataclasses.replace(gate_config(name), **(overrides or {})))
     except (FileNotFoundError, CheckpointError) as e:
         raise SystemExit(f"policy {name!r}: grasp-score weights: {e} (train them with `handover train-grasp-score`)") from None

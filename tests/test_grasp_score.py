@@ -242,3 +242,22 @@ def test_arrival_to_close_is_measured_from_first_coming_near_where_it_closed():
     steps = [(0.0, p(0.2), False), (0.15, p(0.025), False), (0.3, p(0.05), False), (0.45, p(0.0), True)]
     assert arrival_to_close_s(steps, near_m=0.03) == pytest.approx(0.3)
     assert arrival_to_close_s(steps[:3], near_m=0.03) is None
+
+
+def test_a_gate_policy_closes_by_its_own_gate_unless_its_fields_are_overridden():
+    from app.policies import gate_config, make_policy
+
+    own = make_policy("servo+gate").close_gate
+    assert own.config == gate_config("servo+gate")
+    assert own.gate.threshold == (own.scorer.threshold if own.config.threshold is None else own.config.threshold)
+    tuned = make_policy("gaddpg+gate", gate_overrides={"threshold": 0.9, "consecutive_steps": 3}).close_gate
+    assert tuned.gate.threshold == 0.9 and tuned.config.consecutive_steps == 3
+    assert tuned.config.budget_remaining_steps == gate_config("gaddpg+gate").budget_remaining_steps
+    assert make_policy("gaddpg").close_gate is None
+
+
+def test_gate_trials_refuses_a_threshold_outside_zero_to_one_before_running_a_trial(capsys):
+    from app.cli import gate_trials
+
+    with pytest.raises(SystemExit, match="threshold must be in"):
+        gate_trials(policies="servo+gate", gate_threshold=1.5, progress=False)

@@ -76,7 +76,7 @@ def gate_config(name: str) -> GateConfig:
     """The gate a ``+gate`` policy closes by. ``gaddpg+gate``: an operating point chosen on the
     validation trials (`handover gate-trials --seed 1 --repeats 3`, session 25, README "The
     grasp-score gate"): at the evaluator's own threshold the score holds on the shipped policy's
-    approach states 3 cm and more from a grasp, and those closes drop."""
+    approach states 3 cm and more from a grasp, and such closes often drop."""
     from policy.grasp_gate import GateConfig
 
     if name == "gaddpg+gate":

@@ -3,7 +3,6 @@ processes over Zenoh on loopback (app/realtime.py), against the same trials in l
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import uuid
 from pathlib import Path
@@ -104,9 +103,10 @@ def test_servo_runs_through_the_policy_node():
 
 def test_estop_mid_approach_stops_the_robot_until_the_trial_ends():
     key = TrialKey("plate", "middle", 0, 0)
-    short = dataclasses.replace(TrialConfig().judge, timeout_s=8.0)
+    # the trial's full 13 s: on a slow, loaded 2-core machine (session 25's 2.0 GHz Xeon) the
+    # stale-perception watchdog can hold the arm for seconds before it first moves 2 cm
     with live_pipeline("expert") as (session, namespace):
-        sim = SimNode(session, namespace, TrialConfig(judge=short), policy_name="expert", session_uid=uuid.uuid4().hex[:8],
+        sim = SimNode(session, namespace, TrialConfig(), policy_name="expert", session_uid=uuid.uuid4().hex[:8],
                       privileged_policy=functools.partial(make_policy, "expert"))
         estop = session.declare_publisher(topics.key(namespace, topics.CONTROL_ESTOP))
         positions, pressed = [], []

@@ -256,7 +256,7 @@ def test_a_gate_policy_closes_by_its_own_gate_unless_its_fields_are_overridden()
     assert make_policy("gaddpg").close_gate is None
 
 
-def test_gate_trials_refuses_a_threshold_outside_zero_to_one_before_running_a_trial(capsys):
+def test_gate_trials_refuses_a_threshold_outside_zero_to_one_before_running_a_trial():
     from app.cli import gate_trials
 
     with pytest.raises(SystemExit, match="threshold must be in"):

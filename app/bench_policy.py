@@ -1,6 +1,8 @@
 """``handover bench policy``: GA-DDPG network cost on this machine's CPU threads.
 
-Two figures (Bench JSON entries): batch-1 actor inference at 1024 points, and one TD3-style
+Two figures (Bench JSON entries): batch-1 actor inference at 1024 points in the form the
+policy runs it (``policy/fused_actor.FusedActor``: BatchNorm folded; the plain ``Actor``
+module beside it, timed on the same clouds, for the ratio), and one TD3-style
 training update at the training batch size (critic step on both twins with the target
 networks' Bellman target and goal losses, then an actor step through Q1 with BC and goal
 losses, Polyak-averaged targets). Sampling/grouping indices are computed once per update for
@@ -14,9 +16,11 @@ import time
 from pathlib import Path
 from typing import Callable, Optional
 
+import numpy as np
 import torch
 
 from policy import losses
+from policy.fused_actor import FusedActor
 from policy.networks import ActionBounds, Actor, Critic, normalise_goal
 from policy.pointnet import TrunkConfig, sample_groups
 
@@ -96,18 +100,20 @@ def _ms(fn: Callable[[], object]) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def time_inference(actor: Actor, calls: int, warmup: int = 30, points: int = POINTS, seed: int = 1) -> list[float]:
-    """Batch-1 actor calls in eval mode under inference_mode, as a rollout makes them
-    (sampling and grouping included); a new cloud every call."""
+def time_inference(actors: dict[str, Callable], calls: int, warmup: int = 30, points: int = POINTS,
+                   seed: int = 1) -> dict[str, list[float]]:
+    """Batch-1 calls of each eval-mode actor (or its ``FusedActor``) under inference_mode, as
+    a rollout makes them (sampling and grouping included); a new cloud every call, every
+    actor called on it in turn so that the machine's drift touches each alike."""
     clouds = synthetic_batch(calls + warmup, points, seed)
-    actor.eval()
-    times = []
+    times: dict[str, list[float]] = {name: [] for name in actors}
     with torch.inference_mode():
         for i in range(calls + warmup):
             pts, feats = clouds["points"][i : i + 1], clouds["features"][i : i + 1]
-            ms = _ms(lambda: actor(pts, feats, clouds["remaining"][i : i + 1]))
-            if i >= warmup:
-                times.append(ms)
+            for name, actor in actors.items():
+                ms = _ms(lambda: actor(pts, feats, clouds["remaining"][i : i + 1]))
+                if i >= warmup:
+                    times[name].append(ms)
     return times
 
 
@@ -146,20 +152,24 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
     try:
         torch.manual_seed(seed)
         step = TD3Step(trunk)
-        inference = time_inference(copy.deepcopy(step.actor), calls)
+        actor = copy.deepcopy(step.actor).eval()
+        inference = time_inference({"fused": FusedActor(actor), "module": actor}, calls)
         train = time_updates(step, batch, updates)
         if checkpoint is not None:
             shipped, shipped_config = load_policy(checkpoint, torch.device("cpu"))
             shipped_points = shipped_config.features.n_points
-            shipped_inference = time_inference(shipped, calls, points=shipped_points)
+            shipped_inference = time_inference({"fused": FusedActor(shipped)}, calls, points=shipped_points)["fused"]
     finally:
         torch.set_num_threads(previous_threads)
     sizes = {"trunk": f"sa1 nsample {trunk.sa1.nsample} mlp {trunk.sa1.mlp}, sa2 nsample {trunk.sa2.nsample} "
                       f"mlp {trunk.sa2.mlp}, sa3 mlp {trunk.sa3.mlp}, fc {trunk.fc}, norm {trunk.norm}",
              "threads": threads}
     results = {
-        "policy_actor_inference_ms": stats(inference, "ms", batch=1, points=POINTS, **sizes,
-                                           note="actor forward in eval mode, sampling and grouping included"),
+        "policy_actor_inference_ms": stats(
+            inference["fused"], "ms", batch=1, points=POINTS, **sizes,
+            module_median_ms=float(np.median(inference["module"])),
+            note="the policy's actor call (FusedActor: eval-mode BatchNorm folded into the Linear layers), "
+                 "sampling and grouping included; module_median_ms: the plain Actor module on the same clouds"),
         "policy_train_update_ms": stats(
             train["update"], "ms", batch=batch, points=POINTS, **sizes,
             critic_step_ms=float(torch.tensor(train["critic"]).median()),
@@ -172,5 +182,6 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
         results["policy_actor_inference_checkpoint_ms"] = stats(
             shipped_inference, "ms", batch=1, points=shipped_points, checkpoint=str(checkpoint), threads=threads,
             hand_points=shipped_config.features.hand_points,
-            note="the checkpoint's actor forward in eval mode at its own input size, sampling and grouping included")
+            note="the checkpoint's actor as the policy calls it (FusedActor) at its own input size, "
+                 "sampling and grouping included")
     return results

@@ -26,6 +26,7 @@ from perception.pipeline import PerceptionConfig, Track
 from policy.cage import cage_count
 from policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from policy.features import FeatureConfig, PolicyInput, aggregated_object_points, label_channels, policy_input
+from policy.fused_actor import FusedActor
 from policy.networks import ActionBounds, Actor, Critic
 from policy.perceive import PerceptionFeed
 from policy.pointnet import TrunkConfig
@@ -162,6 +163,9 @@ class GADDPGPolicy:
         self.config = config
         self.device = device or default_device()
         self.actor = actor.to(self.device).eval()
+        # the same function with BatchNorm folded and fewer ops (policy/fused_actor.py): 3.9-4.1
+        # against 7.2-7.7 ms a call on session 26's Xeon; LayerNorm has no fold, so it runs as is
+        self.network = FusedActor(self.actor) if self.actor.trunk.config.norm != "layer" else self.actor
         self.observer = PolicyObserver(config)
         self.checkpoint = checkpoint
         # optional grasp-score gate (policy/grasp_gate.ScoreGate): it decides when to close, the
@@ -189,7 +193,7 @@ class GADDPGPolicy:
         """The actor's delta ``(6,)`` and grasp goal (4x4, relative to the current hand)."""
         pts, channels, rem = network_inputs(x.points[None], x.labels[None], [x.remaining], self.config.features,
                                             self.device)
-        action, goal = self.actor(pts, channels, rem)
+        action, goal = self.network(pts, channels, rem)
         return action[0].double().cpu().numpy(), goal_pose(goal[0].double().cpu().numpy())
 
     def decide(self, seen: Observed, obs: Observation, delta: np.ndarray, T_ee_goal: np.ndarray) -> Action:

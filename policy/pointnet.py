@@ -30,6 +30,9 @@ Where the time goes, and what is done about it (all exact, not approximations):
   so ``sample_groups`` computes them once (under no_grad) and every trunk that sees the same
   points (actor, both critic twins, their targets) reuses them; they can also be computed
   once when a state is stored and kept in the replay buffer.
+* One cloud on the CPU (the policy's batch-1 inference) is sampled and grouped in numpy, where
+  a small op costs a fraction of a torch op, and SA1's ball query takes its distances from
+  the rows FPS computed for its picks; the indices are the batched torch path's (tests).
 * SA2's input is SA1's 32 centres and it picks 32 of them: FPS would return all of them in
   another order, and the layers after it (ball query with nsample >= 32, group-all max
   pooling) do not depend on that order, so SA2 uses them in index order without FPS.
@@ -91,16 +94,57 @@ def farthest_point_sample(xyz: Tensor, npoint: int) -> Tensor:
 def _farthest_point_sample_numpy(xyz: Tensor, npoint: int) -> Tensor:
     """The same picks for one cloud on the CPU in numpy: a loop of small torch ops costs about
     twice as much per iteration at batch 1 (the policy's inference), where dispatch dominates."""
-    points = xyz[0].detach().numpy()
-    dist = np.full(len(points), np.inf, dtype=points.dtype)
+    picks, _ = _fps_with_distances(_coordinate_rows(xyz[0]), npoint)
+    return torch.from_numpy(picks).unsqueeze(0)
+
+
+def _coordinate_rows(points: Tensor) -> np.ndarray:
+    """One cloud ``(N, 3)`` as contiguous x, y and z rows ``(3, N)`` (fast per-coordinate ops)."""
+    return np.ascontiguousarray(points.detach().numpy().T)
+
+
+def _fps_with_distances(rows: np.ndarray, npoint: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Farthest point sampling of one cloud ``rows (3, N)``: picks ``(npoint,)`` and each pick's
+    squared distance to every point ``(npoint, N)``, summed x + y + z in that order as
+    ``_sq_dist`` does, so a ball query of the picks can use them as they are."""
+    n = rows.shape[1]
+    dist = np.full(n, np.inf, dtype=rows.dtype)
+    sq = np.empty((npoint, n), dtype=rows.dtype)
+    diff = np.empty_like(rows)
     picks = np.zeros(npoint, dtype=np.int64)
     farthest = 0
     for i in range(npoint):
         picks[i] = farthest
-        diff = points - points[farthest]
-        np.minimum(dist, np.einsum("ij,ij->i", diff, diff), out=dist)
+        np.square(np.subtract(rows, rows[:, farthest : farthest + 1], out=diff), out=diff)
+        np.add(np.add(diff[0], diff[1], out=sq[i]), diff[2], out=sq[i])
+        np.minimum(dist, sq[i], out=dist)
         farthest = int(dist.argmax())
-    return torch.from_numpy(picks).unsqueeze(0)
+    return picks, sq
+
+
+def _sq_dist_rows(rows: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """``_sq_dist`` for one cloud in numpy: points ``(3, N)``, centres ``(3, S)`` -> ``(S, N)``."""
+    d = None
+    for k in range(3):
+        e = np.square(np.subtract.outer(centres[k], rows[k]))
+        d = e if d is None else np.add(d, e, out=d)
+    return d
+
+
+def _ball_query_numpy(sq: np.ndarray, radius: float, nsample: int) -> np.ndarray:
+    """``ball_query`` of one cloud from its squared distances ``(S, N)`` -> ``(S, nsample)``."""
+    S = sq.shape[0]
+    rows, cols = np.nonzero(sq < np.float32(radius * radius))  # row-major: index order per centre
+    counts = np.bincount(rows, minlength=S)
+    starts = np.cumsum(counts) - counts
+    rank = np.arange(len(rows)) - starts[rows]
+    first = np.zeros(S, dtype=np.int64)  # padding: the first neighbour, index 0 if none
+    found = counts > 0
+    first[found] = cols[starts[found]]
+    idx = np.repeat(first[:, None], nsample, axis=1)
+    kept = rank < nsample
+    idx[rows[kept], rank[kept]] = cols[kept]
+    return idx
 
 
 def ball_query(radius: float, nsample: int, xyz: Tensor, new_xyz: Tensor) -> Tensor:
@@ -112,6 +156,9 @@ def ball_query(radius: float, nsample: int, xyz: Tensor, new_xyz: Tensor) -> Ten
     """
     B, N, _ = xyz.shape
     S = new_xyz.shape[1]
+    if B == 1 and xyz.device.type == "cpu":  # numpy, as farthest_point_sample at batch 1
+        sq = _sq_dist_rows(_coordinate_rows(xyz[0]), _coordinate_rows(new_xyz[0]))
+        return torch.from_numpy(_ball_query_numpy(sq, radius, nsample)).unsqueeze(0)
     inside = _sq_dist(new_xyz, xyz) < radius * radius  # (B, S, N)
     # the r-th point inside (in index order) goes to slot r-1; the rest to a dropped slot
     rank = inside.cumsum(-1, dtype=torch.int32)
@@ -208,6 +255,11 @@ def sample_ball_layer(cfg: SAConfig, xyz: Tensor) -> BallGroups:
     """FPS centres and ball-query neighbours of one layer (no gradient)."""
     with torch.no_grad():
         B, N, _ = xyz.shape
+        if B == 1 and xyz.device.type == "cpu" and cfg.npoint < N:
+            # one cloud in numpy; the ball query reuses the distances FPS computed for its picks
+            picks, sq = _fps_with_distances(_coordinate_rows(xyz[0]), cfg.npoint)
+            neighbours = _ball_query_numpy(sq, cfg.radius, cfg.nsample)
+            return BallGroups(torch.from_numpy(picks).unsqueeze(0), torch.from_numpy(neighbours).unsqueeze(0))
         if cfg.npoint == N:  # FPS would return every point, only in another order (module docstring)
             centres = torch.arange(N, device=xyz.device).expand(B, N)
         else:

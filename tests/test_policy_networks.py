@@ -85,6 +85,33 @@ def test_ball_query_neighbours_within_radius_padded_with_first():
             assert (d2[idx_np[b, s]] < radius**2).all()
 
 
+@pytest.mark.parametrize("grid", [False, True])
+def test_one_cloud_is_sampled_and_grouped_as_in_a_batch(grid):
+    # batch 1 on the CPU runs in numpy, its ball query on the distances FPS computed; a grid
+    # cloud puts many points at exactly the radius and many ties in FPS
+    g = torch.Generator().manual_seed(8)
+    for cfg in (TrunkConfig().sa1, TrunkConfig.paper().sa1):
+        for _ in range(10):
+            cloud = (torch.rand(1, 1024, 3, generator=g) - 0.5) * torch.tensor([0.1, 0.06, 0.03])
+            if grid:
+                cloud = torch.round(cloud * 200) / 200
+            alone = sample_ball_layer(cfg, cloud)
+            batched = sample_ball_layer(cfg, torch.cat([cloud, cloud.flip(1)]))
+            assert torch.equal(alone.centres, batched.centres[:1])
+            assert torch.equal(alone.neighbours, batched.neighbours[:1])
+            centres = gather_points(cloud, alone.centres)
+            assert torch.equal(ball_query(cfg.radius, cfg.nsample, cloud, centres), alone.neighbours)
+            sa2 = sample_ball_layer(TrunkConfig().sa2, centres)
+            assert torch.equal(sa2.neighbours, sample_ball_layer(TrunkConfig().sa2, centres.repeat(2, 1, 1)).neighbours[:1])
+
+
+def test_ball_query_of_one_cloud_gives_index_zero_to_a_centre_without_neighbours():
+    xyz = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0], [0.01, 0, 0]]])
+    far = torch.tensor([[[5.0, 0, 0], [0.0, 0, 0]]])
+    assert ball_query(0.05, 3, xyz, far)[0].tolist() == [[0, 0, 0], [0, 2, 0]]
+    assert ball_query(0.05, 3, xyz.repeat(2, 1, 1), far.repeat(2, 1, 1))[0].tolist() == [[0, 0, 0], [0, 2, 0]]
+
+
 def test_ball_query_sparse_pads_by_repeating_first():
     xyz = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0], [0.01, 0, 0], [2.0, 0, 0]]])
     idx = ball_query(0.05, 5, xyz, xyz[:, [0, 1]])

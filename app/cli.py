@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import logging
 import sys
 from pathlib import Path
 from typing import Literal
@@ -301,13 +302,25 @@ def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "gaddpg", seed:
                               gui=not headless, mcap=mcap))
 
 
+def _display_scorer():
+    """The shipped grasp evaluator for the dashboard's plot; without its weights, none (logged)."""
+    from policy.checkpoint import CheckpointError
+    from policy.grasp_score import DEFAULT_CHECKPOINT, GraspScorer
+
+    try:
+        return GraspScorer.from_checkpoint(DEFAULT_CHECKPOINT)
+    except (FileNotFoundError, CheckpointError) as e:
+        logging.getLogger(__name__).warning("no grasp score on the dashboard: %s", e)
+        return None
+
+
 def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "sim", "recorder", "dashboard", "mcap"]],
          listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[str, ...] = (), router: bool = False,
          namespace: str = "default", duration_s: float | None = None, db: Path | None = None,
          policy: str = "servo", config: Path | None = None, seed: int = 0, objects: str = "all",
          settings: str = "all", host: str = "127.0.0.1", port: int = 8080, gui: bool = False,
          wait_for: tuple[str, ...] = (), out: Path | None = None, viewer_channels: bool = True,
-         latch_file: Path | None = None) -> None:
+         latch_file: Path | None = None, display_grasp_score: bool = True) -> None:
     """Run one node alone (e.g. on another machine), until Ctrl-C.
 
     Args:
@@ -336,6 +349,9 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
             JSON; --no-viewer-channels: the raw streams only, less than half the file).
         latch_file: the safety node keeps its e-stop latch in this file, so that a restarted
             node comes back engaged if the e-stop was engaged.
+        display_grasp_score: the policy node scores each approach step with the shipped grasp
+            evaluator for the dashboard's plot when its policy has no gate of its own (the
+            policy does not see that score).
     """
     import dataclasses
 
@@ -372,7 +388,9 @@ def node(name: tyro.conf.Positional[Literal["perception", "policy", "safety", "s
         from app.nodes.policy_node import run_policy_node
 
         _check_policy(policy)
-        stats = run_policy_node(functools.partial(make_policy, policy), transport, trial_config, duration_s=duration_s)
+        stats = run_policy_node(functools.partial(make_policy, policy), transport, trial_config,
+                                display_scorer=_display_scorer() if display_grasp_score else None,
+                                duration_s=duration_s)
     elif name == "safety":
         from app.nodes.safety_node import run_safety_node
 

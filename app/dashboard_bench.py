@@ -100,10 +100,9 @@ class SyntheticSession:
         covariance = np.diag([4e-4, 9e-4, 2.5e-4, 1e-3, 1e-3, 1e-3])
         score = float(np.clip(t_s / 4.0, 0.0, 0.95))
         hand_distance = float(np.linalg.norm(T_world_ee[:3, 3] - (centre + self._hand_local.mean(0))))
-        action_fields = dict(delta_pose=(0.01, 0.0, 0.0, 0.0, 0.0, 0.0), close=score > 0.4,
-                             T_ee_goal=Array.from_numpy(np.linalg.inv(T_world_ee) @ T_world_grasp))
-        if "grasp_score" in PolicyAction.__struct_fields__:
-            action_fields["grasp_score"] = score
+        action_fields = dict(delta_pose=(0.01, 0.0, 0.0, 0.0, 0.0, 0.0), close=score > 0.8,
+                             T_ee_goal=Array.from_numpy(np.linalg.inv(T_world_ee) @ T_world_grasp),
+                             grasp_score=score, grasp_threshold=0.8)
         return [
             (topics.CAMERA_CLOUD, CameraCloud(header=_header("camera", seq, capture["camera"]),
                                               points_m=Array.from_numpy(points), labels=Array.from_numpy(labels),

@@ -53,10 +53,9 @@ CAMERA_CHAIN = ("camera", "perception", "policy", "safety")
 
 @dataclasses.dataclass(frozen=True)
 class DashboardConfig:
-    """What the model keeps: ``grasp_threshold`` is drawn as the gate's line (0.4 on the
-    real robot, REFERENCE.md); series and latency windows are in samples."""
+    """What the model keeps: series and latency windows, in samples. The grasp plot's
+    threshold line is the one the policy's actions carry (``PolicyAction.grasp_threshold``)."""
 
-    grasp_threshold: float = 0.4
     grasp_series_len: int = 600
     latency_window: int = 200
 
@@ -108,7 +107,7 @@ class Snapshot:
     handover_state: HandoverState
     grasp_t_s: np.ndarray
     grasp_score: np.ndarray
-    grasp_threshold: float
+    grasp_threshold: float | None  # the policy's gate closes at this score; None: it does not close by the score
     latency: tuple[StageLatency, ...]
     bad_events: int
 
@@ -145,6 +144,7 @@ class DashboardState:
         self.bad_events = 0  # trial events that break the stream contract (logged by the node)
         self._grasp: deque[tuple[float, float]] = deque(maxlen=config.grasp_series_len)
         self._grasp_t0: float | None = None
+        self._grasp_threshold: float | None = None
         self._ages: dict[str, deque[float]] = {t: deque(maxlen=config.latency_window) for t in LATENCY_STAGES}
 
     def receive(self, topic: str, msg: Message, received_s: float) -> None:
@@ -173,8 +173,9 @@ class DashboardState:
             self.T_world_goal = robot.T_world_ee.to_numpy() @ action.T_ee_goal.to_numpy()
         else:
             self.T_world_goal = None
-        score = getattr(action, "grasp_score", None)  # PolicyAction gains it with the learned policy
+        score = action.grasp_score
         if score is not None:
+            self._grasp_threshold = action.grasp_threshold
             t = action.header.capture_time_s
             if self._grasp_t0 is None:
                 self._grasp_t0 = t
@@ -215,5 +216,5 @@ class DashboardState:
             safety=self.latest.get(topics.SAFETY_STATUS), T_world_goal=self.T_world_goal,
             versions=dict(self.versions), trials=tuple(self.trials.values()), handover_state=self.handover_state,
             grasp_t_s=series[:, 0].copy(), grasp_score=series[:, 1].copy(),
-            grasp_threshold=self.config.grasp_threshold, latency=self.latency(), bad_events=self.bad_events,
+            grasp_threshold=self._grasp_threshold, latency=self.latency(), bad_events=self.bad_events,
         )

@@ -19,6 +19,16 @@ def handover_markdown(snap: Snapshot) -> str:
     return "\n".join(lines)
 
 
+def grasp_markdown(snap: Snapshot) -> str:
+    """What the grasp-score plot means for this policy: a gate's line, or a score shown only."""
+    if not len(snap.grasp_score):
+        return "no grasp score yet"
+    latest = f"latest **{snap.grasp_score[-1]:.2f}**"
+    if snap.grasp_threshold is None:
+        return f"{latest}; shown only: this policy closes by its cage test, not by the score"
+    return f"{latest}; the gate closes at **{snap.grasp_threshold:.2f}** (dashed line)"
+
+
 def safety_markdown(status: SafetyStatus | None) -> str:
     """Separation, speed scale and the active limits or watchdogs; ``speed_scale`` is read
     if the message carries it."""

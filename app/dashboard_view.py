@@ -28,7 +28,7 @@ from app.dashboard_draw import (
     view_points,
 )
 from app.dashboard_state import Snapshot
-from app.dashboard_text import handover_markdown, latency_markdown, safety_markdown, trials_markdown
+from app.dashboard_text import grasp_markdown, handover_markdown, latency_markdown, safety_markdown, trials_markdown
 from app.messages import topics
 from safety.workspace import DEFAULT_WORKSPACE, WorkspaceBox
 from sim_handover.camera import CameraConfig, Label
@@ -40,6 +40,7 @@ TRACK_COLOR = (250, 40, 160)
 GOAL_COLOR = (40, 200, 70)
 WORKSPACE_COLOR = (120, 120, 200)
 ANSWER_NONE = "(no answer)"
+NO_THRESHOLD = -1.0  # the grasp plot's threshold series for a policy without a gate (below the 0..1 range)
 
 
 def panda_urdf_path() -> Path:
@@ -150,6 +151,7 @@ class DashboardView:
                 ({"label": "t (s)"}, {"label": "grasp score", "stroke": "#1c7ed6", "width": 2},
                  {"label": "threshold", "stroke": "#e03131", "dash": [6, 4], "points": {"show": False}}),
                 scales={"x": {"time": False}, "y": {"range": [0.0, 1.0]}}, aspect=2.0)
+            self.grasp_text = gui.add_markdown("")
         with gui.add_folder("Safety"):
             self.safety_text = gui.add_markdown("")
         with gui.add_folder("Latency"):
@@ -215,8 +217,9 @@ class DashboardView:
             if self._changed(snap, topics.POLICY_ACTION):
                 self._draw_goal(snap)
                 if len(snap.grasp_t_s) or len(self.grasp_plot.data[0]):
-                    self.grasp_plot.data = (snap.grasp_t_s, snap.grasp_score,
-                                            np.full_like(snap.grasp_score, snap.grasp_threshold))
+                    threshold = NO_THRESHOLD if snap.grasp_threshold is None else snap.grasp_threshold
+                    self.grasp_plot.data = (snap.grasp_t_s, snap.grasp_score, np.full_like(snap.grasp_score, threshold))
+                self._set_text("grasp", self.grasp_text, grasp_markdown(snap))
             self._set_text("handover", self.handover_text, handover_markdown(snap))
             self._set_text("safety", self.safety_text, safety_markdown(snap.safety))
             self._set_text("latency", self.latency_text, latency_markdown(snap.latency))

@@ -166,7 +166,10 @@ class PolicyAction(Message):
     R = Rx Ry Rz, REFERENCE.md), applied as ``T_new = T_ee @ delta`` in the end-effector frame of the robot state it answers (``state_seq``), to be reached in
     ``duration_s``; all zeros with ``move=False``: no new target. ``close``: the gripper
     closed (True) or open. ``T_ee_goal``: the predicted grasp pose, if any; ``phase``: the
-    grasp executive's phase (approach, closing, retreat, reopening)."""
+    grasp executive's phase (approach, closing, retreat, reopening). ``grasp_score``: the
+    grasp evaluator's probability of a handover if the gripper closed now, while approaching;
+    ``grasp_threshold``: the score at which the policy's gate closes, None when the policy
+    does not close by the score (its score, if any, is then shown, not acted on)."""
 
     delta_pose: tuple[float, float, float, float, float, float]
     close: bool
@@ -177,6 +180,7 @@ class PolicyAction(Message):
     state_seq: int = -1
     trial_uid: str = ""
     grasp_score: float | None = None
+    grasp_threshold: float | None = None
 
     def __post_init__(self):
         _require("T_ee_goal", self.T_ee_goal, "float64", (4, 4))

@@ -45,7 +45,7 @@ class ActionBounds:
     delta_fields: tuple[str, ...] = ("delta_pose", "delta")  # exactly one must be present
     required_fields: tuple[str, ...] = ("close",)
     optional_fields: tuple[str, ...] = ("T_ee_goal", "header", "duration_s", "move", "phase", "state_seq",
-                                        "trial_uid", "grasp_score")
+                                        "trial_uid", "grasp_score", "grasp_threshold")
 
 
 DEFAULT_BOUNDS = ActionBounds()

@@ -16,7 +16,7 @@ from app.dashboard_controls import (
 )
 from app.dashboard_draw import box_edge_segments, covariance_ellipsoid, gripper_outline_segments, has_estimate
 from app.dashboard_state import DashboardConfig, DashboardState
-from app.dashboard_text import latency_markdown, safety_markdown, trials_markdown
+from app.dashboard_text import grasp_markdown, latency_markdown, safety_markdown, trials_markdown
 from app.messages import Array, Header, PolicyAction, RobotState, SafetyStatus, TrialEvent, topics
 from app.trial_events import TrialEventError
 from sim_handover.transforms import GRIPPER_KEYPOINTS, make_pose, rotation_from_quat
@@ -111,24 +111,30 @@ def test_goal_in_world_is_hand_pose_times_relative_goal():
     assert state.snapshot().T_world_goal is None  # an action without a goal clears it
 
 
-class _ScoredAction(PolicyAction):
-    """PolicyAction as it will be once it carries the grasp score."""
-
-    grasp_score: float | None = None
-
-
 def test_grasp_score_series_is_read_when_present_and_reset_per_trial(synthetic):
     state = DashboardState(DashboardConfig(grasp_series_len=3))
     for i, score in enumerate([0.1, 0.2, 0.3, 0.5]):
-        msg = _ScoredAction(header=header(i, 10.0 + 0.15 * i), delta_pose=(0.0,) * 6, close=False, grasp_score=score)
+        msg = PolicyAction(header=header(i, 10.0 + 0.15 * i), delta_pose=(0.0,) * 6, close=False, grasp_score=score,
+                           grasp_threshold=0.8)
         state.receive(topics.POLICY_ACTION, msg, 0.0)
     snap = state.snapshot()
     np.testing.assert_allclose(snap.grasp_score, [0.2, 0.3, 0.5])
     np.testing.assert_allclose(snap.grasp_t_s, [0.15, 0.30, 0.45])
+    assert snap.grasp_threshold == 0.8  # the gate's line, from the policy's own actions
     feed(state, synthetic.trial_events("a", "mug", "left", "success")[:1])
     assert len(state.snapshot().grasp_score) == 0
     state.receive(topics.POLICY_ACTION, PolicyAction(header=header(), delta_pose=(0.0,) * 6, close=False), 0.0)
-    assert len(state.snapshot().grasp_score) == 0  # no score field: no sample
+    assert len(state.snapshot().grasp_score) == 0  # no score: no sample
+    assert grasp_markdown(state.snapshot()) == "no grasp score yet"
+    shown = PolicyAction(header=header(9, 12.0), delta_pose=(0.0,) * 6, close=False, grasp_score=0.4)
+    state.receive(topics.POLICY_ACTION, shown, 0.0)
+    snap = state.snapshot()
+    assert snap.grasp_score.tolist() == [0.4] and snap.grasp_threshold is None  # a score shown, not gated
+    assert "0.40" in grasp_markdown(snap) and "shown only" in grasp_markdown(snap)
+    gated = PolicyAction(header=header(10, 12.15), delta_pose=(0.0,) * 6, close=False, grasp_score=0.9,
+                         grasp_threshold=0.8)
+    state.receive(topics.POLICY_ACTION, gated, 0.0)
+    assert "closes at **0.80**" in grasp_markdown(state.snapshot())
 
 
 def test_safety_text_names_latch_distance_and_reasons():

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from app.messages import Array, Codec, EStop, Header, PerceptionTrack, RobotState, topics
-from app.nodes.policy_node import PolicyStage, policy_step
+from app.nodes.policy_node import PolicyStage, gate_threshold_of, policy_step
 from app.nodes.sim_node import SimNode
-from app.policies import make_policy
+from app.policies import gate_config, make_policy
 from app.realtime import live_pipeline, run_realtime_trials
+from policy.grasp_score import GraspScorer
 from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
 
 HOME_T = np.array([[0.0, 0.0, 1.0, 0.3], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.5], [0, 0, 0, 1.0]])
@@ -145,3 +146,18 @@ def test_a_gated_policy_publishes_its_grasp_score():
     stage = PolicyStage(functools.partial(make_policy, "servo+gate"))
     action = policy_step(stage, robot_state(3, "g-0", 0.3), box_track("g-0", 0.28), seq=0)
     assert action.grasp_score is not None and 0.0 <= action.grasp_score <= 1.0
+    # the line the dashboard draws is the gate's own: the servo's at the evaluator's threshold
+    assert action.grasp_threshold == GraspScorer.from_checkpoint().threshold
+    assert gate_threshold_of(make_policy("gaddpg+gate")) == gate_config("gaddpg+gate").threshold != action.grasp_threshold
+
+
+def test_a_policy_without_a_gate_gets_its_score_shown_and_acts_as_without_it():
+    shown = PolicyStage(functools.partial(make_policy, "servo"), display_scorer=GraspScorer.from_checkpoint())
+    plain = PolicyStage(functools.partial(make_policy, "servo"))
+    for seq, t in enumerate((0.3, 0.45, 0.6)):
+        with_score = policy_step(shown, robot_state(seq, "d-0", t), box_track("d-0", t - 0.02), seq=seq)
+        without = policy_step(plain, robot_state(seq, "d-0", t), box_track("d-0", t - 0.02), seq=seq)
+        assert with_score.grasp_score is not None and 0.0 <= with_score.grasp_score <= 1.0
+        assert with_score.grasp_threshold is None and without.grasp_score is None
+        assert with_score.delta_pose == without.delta_pose and with_score.close == without.close
+    assert policy_step(shown, robot_state(9, "d-1", 0.0), None, seq=9).grasp_score is None  # no track: no score

@@ -106,5 +106,10 @@ def test_wire_policy_action_message():
     msg = messages.PolicyAction(header=header, delta_pose=(0.01, 0, 0, 0, 0, 0.2), close=True,
                                 T_ee_goal=arr)
     assert validate_action(msg) == (True, None)
+    # every field the message has is one the validator knows (a new one must be added there,
+    # or the safety node holds the robot on every action)
+    scored = messages.PolicyAction(header=header, delta_pose=(0.01, 0, 0, 0, 0, 0), close=False, T_ee_goal=arr,
+                                   phase="approach", state_seq=3, trial_uid="t-0", grasp_score=0.6, grasp_threshold=0.8)
+    assert validate_action(scored) == (True, None)
     bad = messages.PolicyAction(header=header, delta_pose=(0.1, 0, 0, 0, 0, 0), close=False)
     assert validate_action(bad) == (False, "out_of_bounds")

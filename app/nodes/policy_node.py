@@ -38,22 +38,46 @@ def trial_seed_of(trial_uid: str) -> int:
     return zlib.crc32(trial_uid.encode())
 
 
-class PolicyStage:
-    """The policy and its executive for the trial in progress; a new trial resets both."""
+def gate_threshold_of(policy: Policy | None) -> float | None:
+    """The score at which ``policy``'s grasp-score gate closes (``close_gate``, the hook of the
+    servo and the learned policy); None for a policy that does not close by the score."""
+    gate = getattr(policy, "close_gate", None)
+    return None if gate is None else float(gate.threshold)
 
-    def __init__(self, make_policy: Callable[[], Policy], config: TrialConfig = TrialConfig()):
+
+class PolicyStage:
+    """The policy and its executive for the trial in progress; a new trial resets both.
+
+    ``display_scorer`` (a ``policy.grasp_score.GraspScorer``): for a policy that reports no
+    grasp score of its own (it has no gate), the stage scores each approach step with it for
+    the dashboard's plot; the policy never sees that score, so it acts as it does in trials."""
+
+    def __init__(self, make_policy: Callable[[], Policy], config: TrialConfig = TrialConfig(), display_scorer=None):
         self.make_policy, self.config = make_policy, config
+        self.display_scorer = display_scorer
         self.horizon = int(np.ceil(config.judge.timeout_s / config.policy_dt_s))
         self.trial_uid: str | None = None
         self.policy: Policy | None = None
         self.executive: GraspExecutive | None = None
+        self.gate_threshold: float | None = None
         self.steps = 0
 
     def start_trial(self, trial_uid: str, seed: int) -> None:
         self.trial_uid, self.steps = trial_uid, 0
         self.policy = self.make_policy()
         self.policy.reset(seed)
+        self.gate_threshold = gate_threshold_of(self.policy)
+        if self.display_scorer is not None:
+            self.display_scorer.reset(seed)
         self.executive = GraspExecutive(self.config.executive, self.config.policy_dt_s, self.config.judge.goal_position_m)
+
+    def displayed_score(self, command: ArmCommand, track: Track | None, T_world_ee: np.ndarray) -> float | None:
+        """The policy's own score, else the display scorer's while approaching with a track."""
+        if command.grasp_score is not None or self.display_scorer is None or self.executive.phase != "approach":
+            return command.grasp_score
+        if track is None or not len(track.object_points):
+            return None
+        return self.display_scorer.score(track.object_points, T_world_ee, track.hand_points)
 
     def step(self, robot: RobotSnapshot, observe: Callable[[], Observation]) -> ArmCommand:
         command = self.executive.step(robot, lambda: self.policy.act(observe()))
@@ -76,8 +100,10 @@ def snapshot_from_state(state: RobotState) -> RobotSnapshot:
 
 
 def action_message(command: ArmCommand, robot: RobotSnapshot, *, source: str, seq: int, capture_time_s: float,
-                   state_seq: int, trial_uid: str, phase: str) -> PolicyAction:
-    """An arm command as the wire action: the target relative to the hand pose it answers."""
+                   state_seq: int, trial_uid: str, phase: str, grasp_score: float | None = None,
+                   grasp_threshold: float | None = None) -> PolicyAction:
+    """An arm command as the wire action: the target relative to the hand pose it answers;
+    ``grasp_score`` defaults to the command's own."""
     move = command.T_world_ee is not None
     delta = delta_from_pose(invert(robot.T_world_ee) @ command.T_world_ee) if move else np.zeros(6)
     return PolicyAction(
@@ -85,7 +111,7 @@ def action_message(command: ArmCommand, robot: RobotSnapshot, *, source: str, se
         delta_pose=tuple(float(v) for v in delta), close=command.gripper_closed,
         T_ee_goal=None if command.T_ee_goal is None else Array.from_numpy(np.asarray(command.T_ee_goal, dtype=np.float64)),
         duration_s=command.duration_s, move=move, phase=phase, state_seq=state_seq, trial_uid=trial_uid,
-        grasp_score=command.grasp_score)
+        grasp_score=command.grasp_score if grasp_score is None else grasp_score, grasp_threshold=grasp_threshold)
 
 
 def policy_step(stage: PolicyStage, state: RobotState, track: PerceptionTrack | None, seq: int) -> PolicyAction:
@@ -99,10 +125,11 @@ def policy_step(stage: PolicyStage, state: RobotState, track: PerceptionTrack | 
     robot = snapshot_from_state(state)
     clock_offset = state.header.capture_time_s - state.trial_time_s
     live_track = track if track is not None and track.trial_uid == state.trial_uid else None
+    seen = track_from_message(live_track, clock_offset) if live_track is not None else None
 
     def observe() -> Observation:
-        if live_track is not None:
-            stage.policy.observe_track(track_from_message(live_track, clock_offset))
+        if seen is not None:
+            stage.policy.observe_track(seen)
         return Observation(
             time_s=state.trial_time_s, step=stage.steps, remaining_steps=max(stage.horizon - stage.steps, 0),
             T_world_ee=robot.T_world_ee, joint_positions=np.array(state.joint_positions_rad),
@@ -111,14 +138,17 @@ def policy_step(stage: PolicyStage, state: RobotState, track: PerceptionTrack | 
     command = stage.step(robot, observe)
     capture = live_track.header.capture_time_s if live_track is not None else state.header.capture_time_s
     return action_message(command, robot, source=NODE_NAME, seq=seq, capture_time_s=capture,
-                          state_seq=state.header.seq, trial_uid=state.trial_uid, phase=stage.executive.phase)
+                          state_seq=state.header.seq, trial_uid=state.trial_uid, phase=stage.executive.phase,
+                          grasp_score=stage.displayed_score(command, seen, robot.T_world_ee),
+                          grasp_threshold=stage.gate_threshold)
 
 
 class PolicyNode:
     """Answers every robot state with :func:`policy_step`; keeps the latest track."""
 
-    def __init__(self, session, namespace: str, make_policy: Callable[[], Policy], config: TrialConfig = TrialConfig()):
-        self.stage = PolicyStage(make_policy, config)
+    def __init__(self, session, namespace: str, make_policy: Callable[[], Policy], config: TrialConfig = TrialConfig(),
+                 display_scorer=None):
+        self.stage = PolicyStage(make_policy, config, display_scorer)
         self.states = Inbox(RobotState, size=1)  # only the newest state matters
         self.tracks = Inbox(PerceptionTrack, size=1)
         self.latest_track: PerceptionTrack | None = None
@@ -165,6 +195,6 @@ class PolicyNode:
 
 
 def run_policy_node(make_policy: Callable[[], Policy], transport: TransportConfig = TransportConfig(),
-                    config: TrialConfig = TrialConfig(), **run) -> dict:
-    return run_node(NODE_NAME, lambda session, namespace: PolicyNode(session, namespace, make_policy, config),
-                    transport, **run)
+                    config: TrialConfig = TrialConfig(), display_scorer=None, **run) -> dict:
+    return run_node(NODE_NAME, lambda session, namespace: PolicyNode(session, namespace, make_policy, config,
+                                                                     display_scorer), transport, **run)

@@ -82,6 +82,11 @@ class ScoreGate:
         self.scorer, self.config = scorer, config
         self.gate = CloseGate(config, scorer.threshold if config.threshold is None else config.threshold)
 
+    @property
+    def threshold(self) -> float:
+        """The score at and above which this gate counts a step toward closing."""
+        return self.gate.threshold
+
     def reset(self, seed: int) -> None:
         self.scorer.reset(seed)
         self.gate.reset()

@@ -40,7 +40,22 @@ TRACK_COLOR = (250, 40, 160)
 GOAL_COLOR = (40, 200, 70)
 WORKSPACE_COLOR = (120, 120, 200)
 ANSWER_NONE = "(no answer)"
-NO_THRESHOLD = -1.0  # the grasp plot's threshold series for a policy without a gate (below the 0..1 range)
+# a grasp-plot value below the plot's fixed 0..1 range, so not drawn: the threshold of a policy
+# without a gate, and the one sample the plot holds before any score (viser 1.1.1's uPlot never
+# draws data sent to a plot that was created or last updated empty)
+OFF_RANGE = -1.0
+
+
+def no_grasp_scores() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return np.zeros(1), np.full(1, OFF_RANGE), np.full(1, OFF_RANGE)
+
+
+def grasp_plot_data(snap: Snapshot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grasp plot's series (t, score, threshold), never empty (see ``OFF_RANGE``)."""
+    if not len(snap.grasp_t_s):
+        return no_grasp_scores()
+    threshold = OFF_RANGE if snap.grasp_threshold is None else snap.grasp_threshold
+    return snap.grasp_t_s, snap.grasp_score, np.full_like(snap.grasp_score, threshold)
 
 
 def panda_urdf_path() -> Path:
@@ -93,6 +108,7 @@ class DashboardView:
         self.questionnaire: Questionnaire = load_questionnaire(config.questionnaire)
         self._drawn: dict[str, int] = {}  # topic -> message count drawn
         self._texts: dict[str, str] = {}
+        self._grasp_samples = 0  # in the plot now (0: only the off-range placeholder)
         self._build_scene()
         self._build_panels()
 
@@ -145,9 +161,8 @@ class DashboardView:
         with gui.add_folder("Handover"):
             self.handover_text = gui.add_markdown("")
         with gui.add_folder("Grasp score"):
-            empty = np.zeros(0)
             self.grasp_plot = gui.add_uplot(
-                (empty, empty, empty),
+                no_grasp_scores(),
                 ({"label": "t (s)"}, {"label": "grasp score", "stroke": "#1c7ed6", "width": 2},
                  {"label": "threshold", "stroke": "#e03131", "dash": [6, 4], "points": {"show": False}}),
                 scales={"x": {"time": False}, "y": {"range": [0.0, 1.0]}}, aspect=2.0)
@@ -216,9 +231,9 @@ class DashboardView:
                 self._draw_track(snap)
             if self._changed(snap, topics.POLICY_ACTION):
                 self._draw_goal(snap)
-                if len(snap.grasp_t_s) or len(self.grasp_plot.data[0]):
-                    threshold = NO_THRESHOLD if snap.grasp_threshold is None else snap.grasp_threshold
-                    self.grasp_plot.data = (snap.grasp_t_s, snap.grasp_score, np.full_like(snap.grasp_score, threshold))
+                if len(snap.grasp_t_s) or self._grasp_samples:
+                    self.grasp_plot.data = grasp_plot_data(snap)
+                    self._grasp_samples = len(snap.grasp_t_s)
                 self._set_text("grasp", self.grasp_text, grasp_markdown(snap))
             self._set_text("handover", self.handover_text, handover_markdown(snap))
             self._set_text("safety", self.safety_text, safety_markdown(snap.safety))

@@ -159,6 +159,18 @@ def test_dashboard_in_headless_chromium(dashboard, browser):
     wait_until(lambda: "scissors" in page_text() and "100% of 1 finished" in page_text(), "the trial table")
     assert "grasping" in page_text() or "retreating" in page_text()
 
+    # The grasp plot draws the actions' score and their gate's threshold (viser's uPlot shows
+    # nothing if it ever held no data: app/dashboard_view.OFF_RANGE).
+    wait_until(lambda: "the gate closes at 0.80" in page_text(), "the grasp panel's text")
+    plot = browser.find_element(By.CSS_SELECTOR, ".uplot canvas")
+    ARTIFACTS.mkdir(exist_ok=True)
+    plot_shot = ARTIFACTS / "dashboard_grasp_plot.png"
+    plot_shot.write_bytes(plot.screenshot_as_png)
+    pixels = iio.imread(plot_shot)[..., :3].astype(int)
+    for name, rgb in (("score", (0x1C, 0x7E, 0xD6)), ("threshold", (0xE0, 0x31, 0x31))):
+        drawn = np.all(np.abs(pixels - np.array(rgb)) < 40, axis=-1).sum()
+        assert drawn > 20, f"the grasp plot draws no {name} line ({plot_shot})"
+
     participant = browser.find_element(
         By.XPATH, "//label[text()='Participant']/ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input")
     participant.send_keys("P07")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import multiprocessing as mp
+import os
 import shutil
 import subprocess
 import time
@@ -116,7 +117,9 @@ def dashboard_node(session, namespace: str) -> Iterator[tuple[int, subprocess.Po
     """A dashboard node process on the pipeline's namespace, alive: yields its port and process."""
     port = free_loopback_port()
     argv = node_argv("dashboard", listening_endpoint(session), namespace, "--host", "127.0.0.1", "--port", str(port))
-    dashboard = subprocess.Popen(argv, stdout=subprocess.DEVNULL)
+    # a session of its own, as `handover run`'s supervisor starts it, so that its nice value
+    # holds against the pipeline's nodes (app/priority.lower_own_priority)
+    dashboard = subprocess.Popen(argv, stdout=subprocess.DEVNULL, start_new_session=True)
     monitor = HeartbeatMonitor(session, namespace, timeout_s=SupervisorConfig().stale_after_s)
     try:
         wait_alive(monitor, ["dashboard"], PAGE_TIMEOUT_S)
@@ -173,6 +176,10 @@ async def _drain(url: str, clients: int, connected, stop, received) -> None:
 
 
 def _stream_viewers(url: str, clients: int, connected, stop, received) -> None:
+    # they stand in for browsers on other machines, which cost this one nothing: the lowest
+    # priority there is, in a session of their own, as the bench's browsers
+    os.setsid()
+    idle_session()
     asyncio.run(_drain(url, clients, connected, stop, received))
 
 
@@ -248,12 +255,12 @@ def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int
             s, ns, browsers, browser_records[-1], browser_priority)))
     base = _condition(without, "no dashboard")
     streams = _condition(
-        streamed, f"dashboard node (nice 10) + {browsers} websocket viewers that render nothing "
-                  "(browsers on other machines)",
+        streamed, f"dashboard node (nice 10, own session) + {browsers} websocket viewers that render "
+                  "nothing, idle priority (browsers on other machines)",
         watch_cpu_cores=float(np.median([r["watch_cpu_cores"] for r in stream_records])),
         viewer_kbps=float(np.median([r["viewer_kbps"] for r in stream_records])))
     pages = _condition(
-        browsed, f"dashboard node (nice 10) + {browsers} headless Chromium (software WebGL, "
+        browsed, f"dashboard node (nice 10, own session) + {browsers} headless Chromium (software WebGL, "
                  f"{browser_priority} priority)",
         watch_cpu_cores=float(np.median([r["watch_cpu_cores"] for r in browser_records])),
         browser_priority=browser_priority)

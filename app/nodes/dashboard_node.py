@@ -15,7 +15,6 @@ import collections
 import dataclasses
 import functools
 import logging
-import os
 import threading
 import time
 
@@ -28,6 +27,7 @@ from app.dashboard_view import DashboardView, ViewConfig
 from app.messages import Codec, Decoder, topics
 from app.trial_events import TrialEventError
 from app.nodes.shell import run_node, undeclare_all
+from app.priority import lower_own_priority
 from app.transport import TransportConfig
 
 _log = logging.getLogger(__name__)
@@ -45,8 +45,9 @@ class DashboardNodeConfig:
     host: str = "127.0.0.1"
     port: int = 8080
     render_hz: float = 15.0
-    # the dashboard process runs at this lower CPU priority (os.nice): on a machine it shares
-    # with the control loop, serving browsers yields to perception, policy and safety
+    # the dashboard process runs at this lower CPU priority (nice, and its session's autogroup
+    # when it leads one: app/priority.lower_own_priority): on a machine it shares with the
+    # control loop, serving browsers yields to perception, policy and safety
     nice: int = 10
     model: DashboardConfig = DashboardConfig()
     view: ViewConfig = ViewConfig()
@@ -211,7 +212,7 @@ def run_dashboard_node(transport: TransportConfig = TransportConfig(), config: D
                        *, on_start=None, **run) -> dict:
     """A dashboard process (see :func:`app.nodes.shell.run_node` for ``run``'s keywords);
     ``on_start`` gets the page's URL once it is served."""
-    os.nice(config.nice)  # this process only, before its server threads start
+    lower_own_priority(config.nice)  # before its server threads start, which inherit it
 
     def make(session, namespace: str) -> DashboardNode:
         node = DashboardNode(session, namespace, config)

@@ -117,8 +117,9 @@ def dashboard_node(session, namespace: str) -> Iterator[tuple[int, subprocess.Po
     """A dashboard node process on the pipeline's namespace, alive: yields its port and process."""
     port = free_loopback_port()
     argv = node_argv("dashboard", listening_endpoint(session), namespace, "--host", "127.0.0.1", "--port", str(port))
-    # a session of its own, as `handover run`'s supervisor starts it, so that its nice value
-    # holds against the pipeline's nodes (app/priority.lower_own_priority)
+    # a session of its own, as `handover run`'s supervisor starts it: with autogroups the
+    # scheduler shares the CPU between sessions first, so sharing this process's would not be
+    # the live session's scheduling
     dashboard = subprocess.Popen(argv, stdout=subprocess.DEVNULL, start_new_session=True)
     monitor = HeartbeatMonitor(session, namespace, timeout_s=SupervisorConfig().stale_after_s)
     try:

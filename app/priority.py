@@ -27,24 +27,6 @@ def idle_session() -> None:
     os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
 
 
-def lower_own_priority(nice: int) -> bool:
-    """Raise this process's nice value by ``nice`` and, when the process leads its own
-    session (the supervisor starts every node so), that session's autogroup's too: with
-    autogroups on, a nice value alone only ranks the tasks of one session, so a node in a
-    session of its own would still get a full share against the others. True if the
-    autogroup was lowered. Another session's autogroup (a process sharing its parent's) is
-    left alone, since that would lower the parent as well."""
-    os.nice(nice)
-    if os.getsid(0) != os.getpid():
-        return False
-    try:
-        current = int(AUTOGROUP.read_text().split()[-1])
-        AUTOGROUP.write_text(f"{min(LOWEST_NICE, current + nice)}\n")
-    except (OSError, ValueError, IndexError):  # a kernel without autogroups
-        return False
-    return True
-
-
 def autogroup_nice(pid: int) -> int | None:
     """The nice value of ``pid``'s session (None without autogroups)."""
     try:

@@ -160,4 +160,7 @@ def test_a_policy_without_a_gate_gets_its_score_shown_and_acts_as_without_it():
         assert with_score.grasp_score is not None and 0.0 <= with_score.grasp_score <= 1.0
         assert with_score.grasp_threshold is None and without.grasp_score is None
         assert with_score.delta_pose == without.delta_pose and with_score.close == without.close
+    # a step within a policy period of the last score (a bench steps on every frame): none
+    assert policy_step(shown, robot_state(3, "d-0", 0.65), box_track("d-0", 0.63), seq=3).grasp_score is None
+    assert policy_step(shown, robot_state(4, "d-0", 0.75), box_track("d-0", 0.73), seq=4).grasp_score is not None
     assert policy_step(shown, robot_state(9, "d-1", 0.0), None, seq=9).grasp_score is None  # no track: no score

@@ -15,6 +15,7 @@ import collections
 import dataclasses
 import functools
 import logging
+import os
 import threading
 import time
 
@@ -27,7 +28,6 @@ from app.dashboard_view import DashboardView, ViewConfig
 from app.messages import Codec, Decoder, topics
 from app.trial_events import TrialEventError
 from app.nodes.shell import run_node, undeclare_all
-from app.priority import lower_own_priority
 from app.transport import TransportConfig
 
 _log = logging.getLogger(__name__)
@@ -45,9 +45,9 @@ class DashboardNodeConfig:
     host: str = "127.0.0.1"
     port: int = 8080
     render_hz: float = 15.0
-    # the dashboard process runs at this lower CPU priority (nice, and its session's autogroup
-    # when it leads one: app/priority.lower_own_priority): on a machine it shares with the
-    # control loop, serving browsers yields to perception, policy and safety
+    # the dashboard process runs at this lower CPU priority (os.nice): serving browsers yields
+    # to what shares its session (under autogroups not to the other nodes, each in a session of
+    # its own: lowering the session too starved the pipeline's deliveries, README "Dashboard")
     nice: int = 10
     model: DashboardConfig = DashboardConfig()
     view: ViewConfig = ViewConfig()
@@ -212,7 +212,7 @@ def run_dashboard_node(transport: TransportConfig = TransportConfig(), config: D
                        *, on_start=None, **run) -> dict:
     """A dashboard process (see :func:`app.nodes.shell.run_node` for ``run``'s keywords);
     ``on_start`` gets the page's URL once it is served."""
-    lower_own_priority(config.nice)  # before its server threads start, which inherit it
+    os.nice(config.nice)  # this process only, before its server threads start
 
     def make(session, namespace: str) -> DashboardNode:
         node = DashboardNode(session, namespace, config)

@@ -49,8 +49,10 @@ class PolicyStage:
     """The policy and its executive for the trial in progress; a new trial resets both.
 
     ``display_scorer`` (a ``policy.grasp_score.GraspScorer``): for a policy that reports no
-    grasp score of its own (it has no gate), the stage scores each approach step with it for
-    the dashboard's plot; the policy never sees that score, so it acts as it does in trials."""
+    grasp score of its own (it has no gate), the stage scores approach steps with it for the
+    dashboard's plot, at most once per policy period of trial time (live, every step; a bench
+    that steps on every camera frame does not pay it per frame); the policy never sees that
+    score, so it acts as it does in trials."""
 
     def __init__(self, make_policy: Callable[[], Policy], config: TrialConfig = TrialConfig(), display_scorer=None):
         self.make_policy, self.config = make_policy, config
@@ -60,6 +62,7 @@ class PolicyStage:
         self.policy: Policy | None = None
         self.executive: GraspExecutive | None = None
         self.gate_threshold: float | None = None
+        self.displayed_at_s: float | None = None  # trial time of the last display score
         self.steps = 0
 
     def start_trial(self, trial_uid: str, seed: int) -> None:
@@ -67,16 +70,22 @@ class PolicyStage:
         self.policy = self.make_policy()
         self.policy.reset(seed)
         self.gate_threshold = gate_threshold_of(self.policy)
+        self.displayed_at_s = None
         if self.display_scorer is not None:
             self.display_scorer.reset(seed)
         self.executive = GraspExecutive(self.config.executive, self.config.policy_dt_s, self.config.judge.goal_position_m)
 
-    def displayed_score(self, command: ArmCommand, track: Track | None, T_world_ee: np.ndarray) -> float | None:
-        """The policy's own score, else the display scorer's while approaching with a track."""
+    def displayed_score(self, command: ArmCommand, track: Track | None, T_world_ee: np.ndarray,
+                        trial_time_s: float) -> float | None:
+        """The policy's own score, else the display scorer's while approaching with a track
+        (None within a policy period of the last one)."""
         if command.grasp_score is not None or self.display_scorer is None or self.executive.phase != "approach":
             return command.grasp_score
         if track is None or not len(track.object_points):
             return None
+        if self.displayed_at_s is not None and trial_time_s - self.displayed_at_s < self.config.policy_dt_s - 1e-3:
+            return None
+        self.displayed_at_s = trial_time_s
         return self.display_scorer.score(track.object_points, T_world_ee, track.hand_points)
 
     def step(self, robot: RobotSnapshot, observe: Callable[[], Observation]) -> ArmCommand:
@@ -139,7 +148,7 @@ def policy_step(stage: PolicyStage, state: RobotState, track: PerceptionTrack | 
     capture = live_track.header.capture_time_s if live_track is not None else state.header.capture_time_s
     return action_message(command, robot, source=NODE_NAME, seq=seq, capture_time_s=capture,
                           state_seq=state.header.seq, trial_uid=state.trial_uid, phase=stage.executive.phase,
-                          grasp_score=stage.displayed_score(command, seen, robot.T_world_ee),
+                          grasp_score=stage.displayed_score(command, seen, robot.T_world_ee, state.trial_time_s),
                           grasp_threshold=stage.gate_threshold)
 
 

@@ -10,6 +10,7 @@ Start and E-stop, and the test sees both control messages arrive on Zenoh.
 
 from __future__ import annotations
 
+import base64
 import queue
 import shutil
 import socket
@@ -162,10 +163,11 @@ def test_dashboard_in_headless_chromium(dashboard, browser):
     # The grasp plot draws the actions' score and their gate's threshold (viser's uPlot shows
     # nothing if it ever held no data: app/dashboard_view.OFF_RANGE).
     wait_until(lambda: "the gate closes at 0.80" in page_text(), "the grasp panel's text")
-    plot = browser.find_element(By.CSS_SELECTOR, ".uplot canvas")
+    # the canvas's own pixels, not a screenshot of its place on the page (a toast may cover it)
+    png = browser.execute_script("return document.querySelector('.uplot canvas').toDataURL('image/png')")
     ARTIFACTS.mkdir(exist_ok=True)
     plot_shot = ARTIFACTS / "dashboard_grasp_plot.png"
-    plot_shot.write_bytes(plot.screenshot_as_png)
+    plot_shot.write_bytes(base64.b64decode(png.split(",", 1)[1]))
     pixels = iio.imread(plot_shot)[..., :3].astype(int)
     for name, rgb in (("score", (0x1C, 0x7E, 0xD6)), ("threshold", (0xE0, 0x31, 0x31))):
         drawn = np.all(np.abs(pixels - np.array(rgb)) < 40, axis=-1).sum()

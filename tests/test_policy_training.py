@@ -140,6 +140,8 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     bc_only = _tiny(dagger_iterations=0, td3_iterations=0)
     rows = train(bc_only, tmp_path, progress=False)
     assert [r["phase"] for r in rows] == ["bc", "bc"] and rows[0]["expert_buffer"] > 0
+    searched = json.loads((tmp_path / "objects.json").read_text())
+    assert searched["search_s"] > 0 and searched["library"]  # what the search cost is part of the run
     # BC loss on the collected demonstrations: the trained actor against its initial weights
     state = torch.load(tmp_path / "state.pt", weights_only=True)
     assert state["iteration"] == 1
@@ -180,6 +182,7 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     assert all(r["heldout_bc_loss"] > 0 for r in _rows(tmp_path))  # every iteration brought labelled steps
     assert np.isfinite(rows[1]["critic_loss"]) and np.isfinite(rows[1]["actor_loss"])
     assert [r["iteration"] for r in _rows(tmp_path)] == [0, 1, 2, 3]
+    assert json.loads((tmp_path / "objects.json").read_text()) == searched  # kept, time included
     assert torch.load(tmp_path / "state.pt", weights_only=True)["iteration"] == 3
     assert len(list(tmp_path.glob("replay_*.npz"))) == 2  # only the last checkpoint's buffers
     assert (tmp_path / "training.png").stat().st_size > 0

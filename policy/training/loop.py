@@ -164,8 +164,12 @@ class RolloutPool:
         # trainer's torch thread pools with their locks held
         self.pool = mp.get_context("fork").Pool(workers, initializer=worker_init) if workers > 1 else None
 
+    def imap(self, fn, items: list):
+        """``fn`` of each item, in order, as each is done."""
+        return self.pool.imap(fn, items) if self.pool else map(fn, items)
+
     def map(self, fn, items: list) -> list:
-        return list(self.pool.imap(fn, items)) if self.pool else [fn(x) for x in items]
+        return list(self.imap(fn, items))
 
     def __enter__(self) -> "RolloutPool":
         return self
@@ -180,26 +184,29 @@ class RolloutPool:
         self.pool.join()
 
 
-def training_objects(config: TrainConfig, pool: RolloutPool) -> tuple[list[str], list[str]]:
+def training_objects(config: TrainConfig, pool: RolloutPool, progress: bool = False) -> tuple[list[str], list[str]]:
     """The (library, pool) objects of the scenes that a person can hold out at all."""
     library, pooled = scene_objects(config.scenes, config.seed)
     names = library + pooled
-    ok = dict(zip(names, pool.map(functools.partial(holdable, trial=config.trial), names)))
+    checks = pool.imap(functools.partial(holdable, trial=config.trial), names)
+    ok = dict(zip(names, list(tqdm(checks, total=len(names), desc="holdable objects", unit="object",
+                                   disable=not progress, dynamic_ncols=True))))
     library, pooled = [n for n in library if ok[n]], [n for n in pooled if ok[n]]
     if not library and not pooled:
         raise ValueError(f"scenes.objects: none of {', '.join(names[:5])}... can be held out with a grasp left free")
     return library, pooled
 
 
-def _stored_objects(path: Path, config: TrainConfig) -> tuple[list[str], list[str]] | None:
-    """The training objects a run found holdable, if ``path`` has them for this config's scenes."""
+def _stored_objects(path: Path, config: TrainConfig) -> tuple[tuple[list[str], list[str]], float | None] | None:
+    """The training objects a run found holdable, if ``path`` has them for this config's scenes,
+    and the seconds their search took (None from a file written before that was recorded)."""
     if not path.exists():
         return None
     stored = json.loads(path.read_text())
     scenes = _plain(config)["scenes"]
     if stored.get("seed") != config.seed or any(stored.get("scenes", {}).get(k) != scenes[k] for k in SEARCHED_SCENES):
         return None
-    return stored["library"], stored["pool"]
+    return (stored["library"], stored["pool"]), stored.get("search_s")
 
 
 def _exit_on_sigterm(signum, frame):
@@ -286,10 +293,13 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         stack.callback(signal.signal, signal.SIGTERM, previous)
         # forked first, before torch spins up its threads
         pool = stack.enter_context(RolloutPool(config.workers))
-        objects = _stored_objects(files.objects, config)
-        if objects is None:  # which objects can be held out: minutes for the whole pool (delete
-            # objects.json to search again)
-            objects = training_objects(config, pool)
+        stored = _stored_objects(files.objects, config)
+        if stored is None:  # which objects can be held out: minutes for the whole pool (delete
+            # objects.json to search again); its time is part of what the recipe costs
+            started = time.perf_counter()
+            objects = training_objects(config, pool, progress)
+            stored = objects, time.perf_counter() - started
+        objects, search_s = stored
         if config.threads:
             torch.set_num_threads(config.threads)
         device = _device(config.device)
@@ -320,7 +330,8 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
             files.metrics.unlink()  # a fresh run in a directory without a checkpoint
         _atomic_write_text(files.out / "config.json", json.dumps(_plain(config), indent=1))
         _atomic_write_text(files.objects, json.dumps({"seed": config.seed, "scenes": _plain(config)["scenes"],
-                                                      "library": objects[0], "pool": objects[1]}))
+                                                      "library": objects[0], "pool": objects[1],
+                                                      "search_s": search_s}))
         bar = stack.enter_context(tqdm(total=total, initial=start, desc="train", unit="it", disable=not progress,
                                        dynamic_ncols=True))
         rows = []

@@ -14,7 +14,7 @@ import tyro
 
 from app.config import as_dict, differing_fields, load_config
 from app.policies import POLICY_NAMES, checkpoint_of, is_policy, make_policy, perception_of
-from app.version import software_version
+from app.version import machine_description, software_version
 from sim_handover.motions import SETTINGS, load_trial_spec
 from sim_handover.objects import HOUSEHOLD_OBJECTS, load_object_spec, pool_split
 from sim_handover.specs import SpecError
@@ -520,7 +520,8 @@ def train(config: Path, resume: bool = False, out: Path | None = None, progress:
         raise SystemExit(f"error: {e}") from None
     out = out or Path("runs/train") / config.stem
     try:
-        rows = train_policy(train_config, out, resume=resume, progress=progress, version=software_version())
+        rows = train_policy(train_config, out, resume=resume, progress=progress, version=software_version(),
+                            machine=machine_description())
     except (FileExistsError, FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     if not rows:
@@ -533,10 +534,23 @@ def train(config: Path, resume: bool = False, out: Path | None = None, progress:
     if best is not None:
         print(f"policy.pt is the snapshot of iteration {best['iteration']} ({best['phase']}): validation success "
               f"{best['validation_success']:.1%} of {best['validation_trials']} trials, the best of the run")
+    _print_run_time(out)
+
+
+def _print_run_time(run: Path) -> None:
+    """What the run in ``run`` cost in time, in minutes (policy/training/timing.py)."""
+    from policy.training.plot import read_metrics
+    from policy.training.timing import time_report
+
+    objects = run / "objects.json"
+    search_s = json.loads(objects.read_text()).get("search_s") if objects.is_file() else None
+    print("\n".join(time_report(read_metrics(run / "metrics.jsonl"), search_s)))
 
 
 def train_plot(run: tyro.conf.Positional[Path], out: Path | None = None) -> None:
-    """Plot a training run's curves (losses, rollout success, goal error) from its metrics.jsonl.
+    """Plot a training run's curves (losses, rollout success, goal error) from its metrics.jsonl,
+    and print the minutes it recorded (per machine and phase: rollouts, updates, validations; the
+    holdable-object search; the total).
 
     Args:
         run: run directory of `handover train`.
@@ -547,6 +561,7 @@ def train_plot(run: tyro.conf.Positional[Path], out: Path | None = None) -> None
     if not (run / "metrics.jsonl").is_file():
         raise SystemExit(f"error: {run / 'metrics.jsonl'}: no such file (is {run} a `handover train` run?)")
     print(f"wrote {plot_training(run / 'metrics.jsonl', out or run / 'training.png')}")
+    _print_run_time(run)
 
 
 def train_grasp_score(out: Path, samples: int = 1000, seed: int = 0, workers: int = 1, data: Path | None = None,

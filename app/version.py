@@ -1,8 +1,11 @@
-"""Software version recorded with every result: package version plus the git commit."""
+"""Software version recorded with every result (package version plus the git commit), and the
+machine that timed results ran on."""
 
 from __future__ import annotations
 
 import functools
+import os
+import platform
 import subprocess
 from importlib import metadata
 from pathlib import Path
@@ -25,3 +28,24 @@ def software_version() -> str:
     if commit:
         version += f"+g{commit}" + (".dirty" if dirty else "")
     return version
+
+
+def cpu_model(cpuinfo: str) -> str | None:
+    """The first ``model name`` of a Linux /proc/cpuinfo text (None if it has none)."""
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and value.strip():
+            return value.strip()
+    return None
+
+
+@functools.cache
+def machine_description() -> str:
+    """CPU model and logical core count, e.g. ``Intel(R) Xeon(R) Processor @ 2.00GHz, 2 cores``:
+    timings (benchmarks, a training run's seconds) mean little without it, and a run resumed
+    across sessions may have run on several machines."""
+    try:
+        model = cpu_model(Path("/proc/cpuinfo").read_text())
+    except OSError:
+        model = None
+    return f"{model or platform.processor() or platform.machine()}, {os.cpu_count()} cores"

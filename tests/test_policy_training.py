@@ -171,8 +171,9 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     sync_targets = Agent.sync_targets
     monkeypatch.setattr(Agent, "sync_targets", lambda agent: synced.append(agent.updates) or sync_targets(agent))
     full = _tiny(updates_per_iteration=10)
-    rows = train(full, tmp_path, resume=True, progress=False, version="9.9+gresumed")
+    rows = train(full, tmp_path, resume=True, progress=False, version="9.9+gresumed", machine="another CPU, 2 cores")
     assert [r.get("version") for r in _rows(tmp_path)] == [None, None, "9.9+gresumed", "9.9+gresumed"]
+    assert [r.get("machine") for r in _rows(tmp_path)] == [None, None] + 2 * ["another CPU, 2 cores"]
     assert synced == [rows[0]["updates"]]  # once, as td3 starts from the actor dagger left
     assert (tmp_path / "policy_dagger.pt").exists() and (tmp_path / "policy_td3.pt").exists()
     assert [(r["iteration"], r["phase"]) for r in rows] == [(2, "dagger"), (3, "td3")]

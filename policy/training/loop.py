@@ -277,10 +277,10 @@ def _summarise_rollouts(results: list[RolloutResult]) -> dict:
 
 
 def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool = True,
-          version: str | None = None) -> list[dict]:
+          version: str | None = None, machine: str | None = None) -> list[dict]:
     """Train (or continue training) into ``out``; returns the metrics of the iterations run now.
-    ``version`` (the software's) goes into every metrics row: a resumed run says which code ran
-    which iterations."""
+    ``version`` (the software's) and ``machine`` (what ran it) go into every metrics row: a
+    resumed run says which code ran which iterations, and where its seconds were spent."""
     files = RunFiles(Path(out))
     if files.state.exists() and not resume:
         raise FileExistsError(f"{files.state} exists: pass --resume to continue that run, or choose another --out")
@@ -339,6 +339,8 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
             row = _iteration(config, iteration, agent, pool, objects, expert, onpolicy, files)
             if version is not None:
                 row["version"] = version
+            if machine is not None:
+                row["machine"] = machine
             if due(config, iteration):
                 _validate(config, iteration, agent, pool, files, row)
             rows.append(row)

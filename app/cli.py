@@ -118,7 +118,7 @@ def trials(
         else:
             results = _lockstep_trials(keys, policy, trial_config, spec, video, workers, progress, record)
     doc = trials_document(results, policy=policy, checkpoint=checkpoint_of(policy), version=software_version(), seed=seed,
-                          mode=mode, config=as_dict(trial_config))
+                          mode=mode, config=as_dict(trial_config), machine=machine_description())
     print(format_table(doc))
     errors = [t for t in doc["trials"] if t["outcome"] == "error"]
     for t in errors[:3]:
@@ -180,7 +180,7 @@ def ablation(rows: tuple[str, ...] = (), objects: str = "all", settings: str = "
         print(f"{label} ({policy}): {len(keys)} trials", flush=True)
         results = _lockstep_trials(keys, policy, trial_config, workers=workers, progress=progress)
         doc = trials_document(results, policy=policy, checkpoint=checkpoint_of(policy), version=software_version(),
-                              seed=seed, mode="lockstep", config=as_dict(trial_config))
+                              seed=seed, mode="lockstep", config=as_dict(trial_config), machine=machine_description())
         if json_dir is not None:
             json_dir.mkdir(parents=True, exist_ok=True)
             (json_dir / f"{len(table):02d}_{Path(policy).stem}.json").write_text(json.dumps(doc, indent=1))
@@ -227,9 +227,13 @@ def compare(a: tyro.conf.Positional[Path], b: tyro.conf.Positional[Path]) -> Non
         a: first Trials JSON (``handover trials --out``).
         b: second Trials JSON.
     """
-    from app.compare import compare_trials, format_comparison, load_trials_document
+    from app.compare import compare_trials, format_comparison, load_trials_document, machine_note
 
-    print(format_comparison(compare_trials(load_trials_document(a), load_trials_document(b)), a.name, b.name))
+    doc_a, doc_b = load_trials_document(a), load_trials_document(b)
+    print(format_comparison(compare_trials(doc_a, doc_b), a.name, b.name))
+    note = machine_note(doc_a, doc_b, a.name, b.name)
+    if note:
+        print(note)
 
 
 def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "policy", "faults", "all"]] = "all",

@@ -69,6 +69,17 @@ def compare_trials(doc_a: dict, doc_b: dict) -> Comparison:
                       sum(b[k]["outcome"] == "success" for k in common))
 
 
+def machine_note(doc_a: dict, doc_b: dict, name_a: str, name_b: str) -> str | None:
+    """A warning when the two documents record different machines: the same trials' outcomes
+    differ across CPU types (float rounding in the policy, amplified by the trials), so part of
+    any difference is the machine's, not the policies'."""
+    machine_a, machine_b = doc_a.get("machine"), doc_b.get("machine")
+    if machine_a is None or machine_b is None or machine_a == machine_b:
+        return None
+    return (f"note: {name_a} ran on {machine_a}, {name_b} on {machine_b}; outcomes of the same trials "
+            "differ across CPU types, so compare policies on one machine")
+
+
 def load_trials_document(path: Path) -> dict:
     try:
         doc = json.loads(Path(path).read_text())

@@ -113,10 +113,12 @@ def trial_record(result: TrialResult | dict) -> dict:
 
 
 def trials_document(results: list[TrialResult | dict], policy: str, checkpoint: str | None, version: str,
-                    seed: int, mode: str, config: dict) -> dict:
+                    seed: int, mode: str, config: dict, machine: str | None = None) -> dict:
+    """``machine``: what ran the trials (CPU model, cores); outcomes of the same trials can differ
+    across CPU types, since the policy's actions differ by float rounding and trials amplify it."""
     trials = [trial_record(r) for r in results]
     return {"schema": TRIALS_SCHEMA, "policy": policy, "checkpoint": checkpoint, "version": version, "seed": seed,
-            "mode": mode, "config": config, "trials": trials, "summary": summarize(trials)}
+            "mode": mode, "config": config, "machine": machine, "trials": trials, "summary": summarize(trials)}
 
 
 def format_table(doc: dict) -> str:

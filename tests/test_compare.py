@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from app.compare import compare_trials, format_comparison, load_trials_document, mcnemar_exact_p
+from app.compare import compare_trials, format_comparison, load_trials_document, machine_note, mcnemar_exact_p
 
 
 def doc(*outcomes_by_key):
@@ -51,3 +51,10 @@ def test_a_file_that_is_not_a_trials_document_is_refused(tmp_path):
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(SystemExit, match="broken.json: cannot read"):
         load_trials_document(tmp_path / "broken.json")
+
+
+def test_documents_from_different_machines_get_a_note():
+    xeon, zen = {**doc(), "machine": "Xeon, 2 cores"}, {**doc(), "machine": "EPYC, 2 cores"}
+    assert "a.json ran on Xeon, 2 cores, b.json on EPYC, 2 cores" in machine_note(xeon, zen, "a.json", "b.json")
+    assert machine_note(xeon, dict(xeon), "a", "b") is None
+    assert machine_note(xeon, doc(), "a", "b") is None  # a document from before machines were recorded

@@ -243,9 +243,10 @@ def test_run_batch_and_trials_document():
     results = run_batch(jobs, workers=1, progress=False)
     assert len(results) == 2 and all(isinstance(r, TrialResult) for r in results), results
     doc = trials_document(results, policy="expert", checkpoint=None, version="test", seed=0, mode="lockstep",
-                          config={"k": 1})
+                          config={"k": 1}, machine="a CPU, 2 cores")
     assert doc["schema"] == TRIALS_SCHEMA == "handover.trials/1"
     assert doc["policy"] == "expert" and doc["mode"] == "lockstep" and doc["seed"] == 0
+    assert doc["machine"] == "a CPU, 2 cores"
     json.dumps(doc)  # JSON-ready
     trials = doc["trials"]
     assert len(trials) == 2

@@ -9,6 +9,7 @@ never disturbs a simulation.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import sys
 
@@ -28,6 +29,7 @@ FINGER_OPEN_M = 0.04  # per finger; 0.08 m total opening
 Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
 Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 IK_DAMPING = 0.02  # damped least squares: keeps steps sane near singularities
+DAMPING_6 = IK_DAMPING**2 * np.eye(6)
 
 
 @contextlib.contextmanager
@@ -62,14 +64,20 @@ class PandaKinematics:
             self.p = BulletClient(pb.DIRECT)
         self.p.setAdditionalSearchPath(pybullet_data.getDataPath())
         self.robot = self.p.loadURDF(PANDA_URDF, [0, 0, 0], useFixedBase=True)
+        self._client_id = self.p._client
         self._set(self.home_joints)
 
+    # _set, _hand_pose and the IK steps run thousands of times a trial (the expert checks
+    # grasps' reachability every step): they call the raw module with the client id, since
+    # BulletClient's per-call attribute wrapping cost as much as the calls themselves
+
     def _set(self, q) -> None:
+        cid = self._client_id
         for j, qj in zip(ARM_JOINTS, q):
-            self.p.resetJointState(self.robot, j, float(qj))
+            pb.resetJointState(self.robot, j, float(qj), physicsClientId=cid)
 
     def _hand_pose(self) -> np.ndarray:
-        state = self.p.getLinkState(self.robot, HAND_LINK, computeForwardKinematics=True)
+        state = pb.getLinkState(self.robot, HAND_LINK, computeForwardKinematics=True, physicsClientId=self._client_id)
         return pose_from_pb(state[4], state[5])
 
     def forward(self, q) -> np.ndarray:
@@ -95,9 +103,10 @@ class PandaKinematics:
         lower = list(Q_MIN) + [0.0, 0.0]
         upper = list(Q_MAX) + [FINGER_OPEN_M, FINGER_OPEN_M]
         ranges = [u - l for u, l in zip(upper, lower)]
-        guess = np.clip(np.array(self.p.calculateInverseKinematics(
+        guess = np.clip(np.array(pb.calculateInverseKinematics(
             self.robot, HAND_LINK, pos, orn, lowerLimits=lower, upperLimits=upper, jointRanges=ranges,
-            restPoses=rest, maxNumIterations=60, residualThreshold=1e-4)[:7]), Q_MIN, Q_MAX)
+            restPoses=rest, maxNumIterations=60, residualThreshold=1e-4, physicsClientId=self._client_id)[:7]),
+            Q_MIN, Q_MAX)
         best = None
         seeds = (guess, q_now, self.home_joints) if other_seeds else (guess,)
         for seed in seeds:
@@ -115,13 +124,15 @@ class PandaKinematics:
             reached = self.forward(q)
             error = np.concatenate([T_world_ee[:3, 3] - reached[:3, 3],
                                     rotvec_from_rotation(T_world_ee[:3, :3] @ reached[:3, :3].T)])
-            position_error, rotation_error = float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:]))
+            # np.linalg.norm of a vector is sqrt(x.dot(x)); without its dispatch, the same floats
+            position, rotation = error[:3], error[3:]
+            position_error, rotation_error = math.sqrt(position.dot(position)), math.sqrt(rotation.dot(rotation))
             if (position_error < 2e-4 and rotation_error < 2e-3) or it == iterations:
                 break
-            linear, angular = self.p.calculateJacobian(self.robot, HAND_LINK, [0, 0, 0], list(q) + fingers,
-                                                       [0.0] * 9, [0.0] * 9)
+            linear, angular = pb.calculateJacobian(self.robot, HAND_LINK, [0, 0, 0], list(q) + fingers,
+                                                   [0.0] * 9, [0.0] * 9, physicsClientId=self._client_id)
             J = np.vstack([np.asarray(linear)[:, :7], np.asarray(angular)[:, :7]])
-            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + IK_DAMPING**2 * np.eye(6), error), Q_MIN, Q_MAX)
+            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + DAMPING_6, error), Q_MIN, Q_MAX)
         return q, position_error, rotation_error
 
     def close(self) -> None:

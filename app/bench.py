@@ -153,7 +153,7 @@ def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int
     if which == "faults":  # node processes and wall-clock trials: on its own
         from app.bench_faults import bench_faults
 
-        return {"schema": BENCH_SCHEMA, "version": software_version(), "machine": machine_description(), "results": bench_faults()}
+        return _bench_document(bench_faults())
     if which in ("pipeline", "all"):  # two processes: before pinning this one to a core
         from app.bench_pipeline import bench_transport_perception
         from app.bench_stages import bench_pipeline_stages
@@ -182,4 +182,9 @@ def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int
             continue
         rmse = f"  rmse {r['rmse']:.4f}" if "rmse" in r else ""
         print(f"{name:32s} median {r['median']:9.4f} {r['unit']:6s} p95 {r['p95']:9.4f}  p99 {r['p99']:9.4f}{rmse}  (n={r['n']})")
+    return _bench_document(results)
+
+
+def _bench_document(results: dict) -> dict:
+    """The Bench JSON: the figures with the software and the machine that measured them."""
     return {"schema": BENCH_SCHEMA, "version": software_version(), "machine": machine_description(), "results": results}

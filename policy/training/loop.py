@@ -297,8 +297,7 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         if stored is None:  # which objects can be held out: minutes for the whole pool (delete
             # objects.json to search again); its time is part of what the recipe costs
             started = time.perf_counter()
-            objects = training_objects(config, pool, progress)
-            stored = objects, time.perf_counter() - started
+            stored = training_objects(config, pool, progress), time.perf_counter() - started
         objects, search_s = stored
         if config.threads:
             torch.set_num_threads(config.threads)

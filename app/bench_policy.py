@@ -1,17 +1,20 @@
 """``handover bench policy``: GA-DDPG network cost on this machine's CPU threads.
 
-Two figures (Bench JSON entries): batch-1 actor inference at 1024 points in the form the
+Three figures (Bench JSON entries): batch-1 actor inference at 1024 points in the form the
 policy runs it (``policy/fused_actor.FusedActor``: BatchNorm folded; the plain ``Actor``
-module beside it, timed on the same clouds, for the ratio), and one TD3-style
+module beside it, timed on the same clouds, for the ratio); one TD3-style
 training update at the training batch size (critic step on both twins with the target
 networks' Bellman target and goal losses, then an actor step through Q1 with BC and goal
-losses, Polyak-averaged targets). Sampling/grouping indices are computed once per update for
-the current and the next states and shared by every network, as the trainer does.
+losses, Polyak-averaged targets), sampling/grouping indices computed once per update for
+the current and the next states and shared by every network; and the trainer's own BC /
+DAgger update (``Agent.bc_update``, the shipped recipe's only kind) on batches of a replay
+buffer, with the indices the buffer stored and, on the same batches, recomputed.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -23,6 +26,8 @@ from policy import losses
 from policy.fused_actor import FusedActor
 from policy.networks import ActionBounds, Actor, Critic, normalise_goal
 from policy.pointnet import TrunkConfig, sample_groups
+from policy.replay import GOAL_CANDIDATES, ReplayBuffer
+from policy.stored_groups import group_fields
 
 POINTS = 1024
 TRAIN_BATCH = 128  # REFERENCE.md section 1: batch 128-250
@@ -136,15 +141,52 @@ def time_updates(step: TD3Step, batch: int, updates: int, warmup: int = 1) -> di
     return out
 
 
+def synthetic_episode(steps: int, points: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """An episode of object-sized boxes of points (``synthetic_batch``'s), a tenth of them
+    labelled hand, expert labels on three steps in four: cost does not depend on the values."""
+    rng = np.random.default_rng(seed)
+    return {"points": rng.uniform(-0.5, 0.5, (steps, points, 3)) * [0.1, 0.06, 0.03] + [0.0, 0.0, 0.3],
+            "labels": (rng.random((steps, points)) < 0.1).astype(np.uint8), "remaining": np.linspace(1, 0, steps),
+            "action": rng.uniform(-0.05, 0.05, (steps, 6)), "expert_action": rng.uniform(-0.05, 0.05, (steps, 6)),
+            "has_expert": np.arange(steps) % 4 != 0, "goal": np.tile([1.0, 0, 0, 0, 0, 0, 0.1], (steps, 1)),
+            "has_goal": np.ones(steps, bool), "goal_candidates": np.zeros((steps, GOAL_CANDIDATES, 7)),
+            "goal_candidates_mask": np.zeros((steps, GOAL_CANDIDATES), bool), "reward": np.zeros(steps),
+            "done": np.arange(steps) == steps - 1}
+
+
+def time_bc_updates(policy, batch: int, updates: int, seed: int, steps: int = 1024) -> dict[str, list[float]]:
+    """``Agent.bc_update`` (``OptimConfig`` defaults, batches of ``batch``) on replay batches of
+    ``policy``'s input size: each batch with its stored indices, then without them (recomputed)."""
+    from policy.training.agent import Agent
+    from policy.training.config import OptimConfig
+
+    optim = dataclasses.replace(OptimConfig(), batch_size=batch)
+    n_points = policy.features.n_points
+    buffer = ReplayBuffer(steps, n_points, policy.network.trunk)
+    buffer.add_episode(synthetic_episode(steps, n_points, seed))
+    group_keys = {prefix + k for k in group_fields(policy.network.trunk, n_points) for prefix in ("", "next_")}
+    agent = Agent(policy, optim, torch.device("cpu"))
+    rng = np.random.default_rng(seed)
+    out: dict[str, list[float]] = {"stored": [], "computed": []}
+    for i in range(updates + 1):  # the first of each is a warm-up
+        drawn = buffer.sample(batch, rng)
+        without = {k: v for k, v in drawn.items() if k not in group_keys}
+        for name, b in (("stored", drawn), ("computed", without)):
+            ms = _ms(lambda: agent.bc_update(b))
+            if i:
+                out[name].append(ms)
+    return out
+
+
 def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates: int = 5,
                  batch: int = TRAIN_BATCH, threads: int = 2, seed: int = 0,
-                 checkpoint: Optional[Path] = None) -> dict:
+                 checkpoint: Optional[Path] = None, bc_updates: int = 10) -> dict:
     """The figures above; with ``checkpoint`` (a gaddpg ``policy.pt``) also that actor's
     inference at its own input size (object plus hand points), which the 1024-point figure
-    does not cover when the policy sees the hand."""
+    does not cover when the policy sees the hand, and the BC update at that policy's sizes."""
     from app.bench import stats
 
-    from policy.gaddpg import NetworkConfig, load_policy
+    from policy.gaddpg import GADDPGConfig, NetworkConfig, load_policy
 
     trunk = NetworkConfig().trunk if trunk is None else trunk  # the shipped policy's trunk
     previous_threads = torch.get_num_threads()
@@ -155,10 +197,12 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
         actor = copy.deepcopy(step.actor).eval()
         inference = time_inference({"fused": FusedActor(actor), "module": actor}, calls)
         train = time_updates(step, batch, updates)
+        policy_config = GADDPGConfig(network=NetworkConfig(trunk=trunk))  # the checkpoint's, given one
         if checkpoint is not None:
-            shipped, shipped_config = load_policy(checkpoint, torch.device("cpu"))
-            shipped_points = shipped_config.features.n_points
+            shipped, policy_config = load_policy(checkpoint, torch.device("cpu"))
+            shipped_points = policy_config.features.n_points
             shipped_inference = time_inference({"fused": FusedActor(shipped)}, calls, points=shipped_points)["fused"]
+        bc = time_bc_updates(policy_config, batch, bc_updates, seed)
     finally:
         torch.set_num_threads(previous_threads)
     sizes = {"trunk": f"sa1 nsample {trunk.sa1.nsample} mlp {trunk.sa1.mlp}, sa2 nsample {trunk.sa2.nsample} "
@@ -177,11 +221,16 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
             sample_groups_ms=float(torch.tensor(train["groups"]).median()),
             note="one TD3 update: groups of s and s' once, critic step (targets, both twins, goal heads), "
                  "actor step through Q1 (BC + goal), Polyak targets"),
+        "policy_bc_update_ms": stats(
+            bc["stored"], "ms", batch=batch, points=policy_config.features.n_points,
+            threads=threads, computed_groups_median_ms=float(np.median(bc["computed"])),
+            note="the trainer's BC / DAgger update (Agent.bc_update) on replay batches with the indices the buffer "
+                 "stored; computed_groups_median_ms: the same batches with sampling and grouping recomputed"),
     }
     if checkpoint is not None:
         results["policy_actor_inference_checkpoint_ms"] = stats(
             shipped_inference, "ms", batch=1, points=shipped_points, checkpoint=str(checkpoint), threads=threads,
-            hand_points=shipped_config.features.hand_points,
+            hand_points=policy_config.features.hand_points,
             note="the checkpoint's actor as the policy calls it (FusedActor) at its own input size, "
                  "sampling and grouping included")
     return results

@@ -3,6 +3,8 @@
 A step's successor is the next slot unless the step ends its episode (``done``); episodes are
 added whole and always end with ``done``, so a surviving step's successor has survived too.
 Points are kept as float16 (hand frame, sub-millimetre near the gripper) to halve memory.
+Given the trunk's config, a buffer also keeps each step's sampling and grouping indices,
+computed once from the stored points (policy/stored_groups.py), and batches carry them.
 """
 
 from __future__ import annotations
@@ -11,6 +13,9 @@ import os
 from pathlib import Path
 
 import numpy as np
+
+from policy.pointnet import TrunkConfig
+from policy.stored_groups import compute_groups, group_fields
 
 # candidate grasps kept per step besides the expert's goal, for the goal loss over a set
 GOAL_CANDIDATES = 7
@@ -45,11 +50,18 @@ def _stored(source, key: str):
 
 
 class ReplayBuffer:
-    def __init__(self, capacity: int, n_points: int):
+    def __init__(self, capacity: int, n_points: int, trunk: TrunkConfig | None = None):
+        """``trunk``: keep the indices of a trunk with this config with every step."""
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
-        self.capacity, self.n_points = capacity, n_points
-        self.data = {k: np.zeros((capacity, *shape), dtype) for k, (shape, dtype) in _fields(n_points).items()}
+        self.capacity, self.n_points, self.trunk = capacity, n_points, trunk
+        fields = _fields(n_points)
+        self.group_keys = ()
+        if trunk is not None:
+            groups = group_fields(trunk, n_points)
+            fields.update(groups)
+            self.group_keys = tuple(groups)
+        self.data = {k: np.zeros((capacity, *shape), dtype) for k, (shape, dtype) in fields.items()}
         self.size = 0
         self.ptr = 0
 
@@ -66,7 +78,9 @@ class ReplayBuffer:
             raise ValueError(f"episode of {n} steps exceeds the replay capacity {self.capacity}")
         idx = (self.ptr + np.arange(n)) % self.capacity
         for key, array in self.data.items():
-            array[idx] = _stored(episode, key)
+            if key not in self.group_keys:
+                array[idx] = _stored(episode, key)
+        self._store_groups(idx)
         self.ptr = int((self.ptr + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
 
@@ -78,9 +92,16 @@ class ReplayBuffer:
         idx = rng.integers(0, self.size, n)
         nxt = np.where(self.data["done"][idx], idx, (idx + 1) % self.capacity)
         batch = {k: v[idx] for k, v in self.data.items()}
-        for k in ("points", "labels", "remaining"):
+        for k in ("points", "labels", "remaining", *self.group_keys):
             batch["next_" + k] = self.data[k][nxt]
         return batch
+
+    def _store_groups(self, idx: np.ndarray) -> None:
+        """The indices of the steps in slots ``idx``, from their points as stored (rounded)."""
+        if self.trunk is None:
+            return
+        for key, array in compute_groups(self.data["points"][idx], self.trunk).items():
+            self.data[key][idx] = array
 
     def save(self, path: Path) -> None:
         """Atomically write the filled part (in slot order) with the ring position."""
@@ -91,13 +112,19 @@ class ReplayBuffer:
         tmp.replace(path)
 
     @classmethod
-    def load(cls, path: Path, capacity: int, n_points: int) -> "ReplayBuffer":
+    def load(cls, path: Path, capacity: int, n_points: int, trunk: TrunkConfig | None = None) -> "ReplayBuffer":
+        """A saved buffer; with ``trunk``, indices the file lacks (saved before buffers kept
+        them) are computed from its points: about 0.3 s per 128 steps on 2 cores."""
         with np.load(path) as z:
             if int(z["capacity"]) != capacity or z["points"].shape[1:] != (n_points, 3):
                 raise ValueError(f"{path}: buffer of capacity {int(z['capacity'])} and {z['points'].shape[1]} points, "
                                  f"the config asks for {capacity} and {n_points}")
-            buffer = cls(capacity, n_points)
+            buffer = cls(capacity, n_points, trunk)
             buffer.size, buffer.ptr = int(z["size"]), int(z["ptr"])
+            stored = all(k in z.files and z[k].shape[1:] == buffer.data[k].shape[1:] for k in buffer.group_keys)
             for k, v in buffer.data.items():
-                v[: buffer.size] = _stored(z, k)
+                if k not in buffer.group_keys or stored:
+                    v[: buffer.size] = _stored(z, k)
+        if not stored:
+            buffer._store_groups(np.arange(buffer.size))
         return buffer

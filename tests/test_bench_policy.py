@@ -23,7 +23,7 @@ def test_the_checkpoint_is_timed_at_its_own_input_size_with_the_hand(tmp_path):
     path = tmp_path / "policy.pt"
     save_policy(path, build_actor(config).eval(), config)
 
-    doc = bench_policy(trunk=tiny.network.trunk, calls=4, updates=1, batch=4, checkpoint=path)
+    doc = bench_policy(trunk=tiny.network.trunk, calls=4, updates=1, batch=4, checkpoint=path, bc_updates=3)
 
     assert doc["policy_actor_inference_ms"]["points"] == POINTS
     assert doc["policy_actor_inference_ms"]["n"] == 4
@@ -31,10 +31,12 @@ def test_the_checkpoint_is_timed_at_its_own_input_size_with_the_hand(tmp_path):
     assert (timed["points"], timed["hand_points"], timed["n"]) == (80, 16, 4)
     assert 0 < timed["min"] <= timed["median"] <= timed["max"]
     assert doc["policy_train_update_ms"]["n"] == 1
+    bc = doc["policy_bc_update_ms"]  # the trainer's update, at the checkpoint's input size
+    assert (bc["n"], bc["points"], bc["batch"]) == (3, 80, 4) and bc["computed_groups_median_ms"] > 0
     assert torch.get_num_threads() == threads  # the bench's 2 threads were only its own
 
 
 def test_without_a_checkpoint_only_the_fixed_size_figures_are_reported():
     tiny = load_config(TrainConfig, TINY).policy
-    doc = bench_policy(trunk=tiny.network.trunk, calls=2, updates=1, batch=2)
-    assert set(doc) == {"policy_actor_inference_ms", "policy_train_update_ms"}
+    doc = bench_policy(trunk=tiny.network.trunk, calls=2, updates=1, batch=2, bc_updates=1)
+    assert set(doc) == {"policy_actor_inference_ms", "policy_train_update_ms", "policy_bc_update_ms"}

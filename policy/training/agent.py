@@ -14,6 +14,7 @@ from policy.gaddpg import GADDPGConfig, build_actor, build_critic, network_input
 from policy.losses import (actor_loss, bc_loss, critic_loss, goal_aux_loss, goal_set_loss, target_policy_smoothing,
                            td3_target)
 from policy.pointnet import sample_groups
+from policy.stored_groups import groups_of, has_groups
 from policy.training.config import OptimConfig
 
 
@@ -44,6 +45,9 @@ class Agent:
         self.critic_opt = _optimizer(self.critic, optim)
         self.updates = 0
         self.scale = policy.network.bounds.scale(device=device)
+        # (network, its point trunks): pairs, not a dict by id, so that a deep copy keeps them
+        self._trunks = [(net, [m for name, m in net.named_modules() if name.rsplit(".", 1)[-1] == "trunk"])
+                        for net in (self.actor, self.critic)]
 
     @property
     def acting_actor(self) -> nn.Module:
@@ -92,8 +96,10 @@ class Agent:
             points, channels, remaining = network_inputs(
                 batch[prefix + "points"], batch[prefix + "labels"], batch[prefix + "remaining"], f, self.device)
             out[prefix + "points"], out[prefix + "channels"], out[prefix + "remaining"] = points, channels, remaining
-            # sampling and grouping depend on the points only: once per batch for every network
-            out[prefix + "groups"] = sample_groups(points, self.policy.network.trunk)
+            # sampling and grouping depend on the points only: once per state (a replay buffer's
+            # batch carries them) or once per batch for every network
+            out[prefix + "groups"] = (groups_of(batch, prefix, self.device) if has_groups(batch, prefix)
+                                      else sample_groups(points, self.policy.network.trunk))
         for k in ("action", "expert_action", "goal", "goal_candidates", "reward"):
             out[k] = torch.as_tensor(batch[k], dtype=torch.float32, device=self.device)
         for k in ("has_expert", "has_goal", "goal_candidates_mask", "done"):
@@ -139,7 +145,7 @@ class Agent:
         """Behaviour cloning on expert labels, plus the actor's goal auxiliary loss if enabled."""
         lr = self._set_lr()
         b = self.tensors(batch, with_next=False)
-        self._train_mode(freeze_trunks=False)
+        self._train_mode(freeze_trunks=False, critic=False)
         action, goal = self._act(self.actor, b)
         bc = bc_loss(action, b["expert_action"], b["has_expert"])
         aux = self._goal_loss(goal, b)
@@ -172,15 +178,17 @@ class Agent:
         for target, source in ((self.actor_target, self.actor), (self.critic_target, self.critic)):
             target.load_state_dict(source.state_dict())
 
-    def _train_mode(self, freeze_trunks: bool) -> None:
-        """Actor and critic in training mode; with ``freeze_trunks`` their point trunks keep
-        their weights and normalisation statistics (hindsight fine-tuning tunes the heads)."""
-        for net in (self.actor, self.critic):
+    def _train_mode(self, freeze_trunks: bool, critic: bool = True) -> None:
+        """The actor (and the critic unless not ``critic``) in training mode; with
+        ``freeze_trunks`` their point trunks keep their weights and normalisation statistics
+        (hindsight fine-tuning tunes the heads). BC leaves the critic out: it never runs it, and
+        setting modes cost about 7% of a BC update's CPU (scratch profile, session 28)."""
+        for net, trunks in self._trunks[: 2 if critic else 1]:
             net.train()
-            for name, module in net.named_modules():
-                if name.rsplit(".", 1)[-1] == "trunk":
-                    module.train(not freeze_trunks)
-                    module.requires_grad_(not freeze_trunks)
+            for trunk in trunks:
+                if freeze_trunks:
+                    trunk.eval()
+                trunk.requires_grad_(not freeze_trunks)
 
     def td3_update(self, batch: dict[str, np.ndarray], use_q: bool = True,
                    freeze_trunks: bool = False) -> dict[str, float]:

@@ -305,8 +305,9 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         torch.manual_seed(config.seed)  # the initial weights
         agent = Agent(config.policy, config.optim, device)
         n_points = config.policy.features.n_points
-        expert = ReplayBuffer(config.optim.expert_capacity, n_points)
-        onpolicy = ReplayBuffer(config.optim.onpolicy_capacity, n_points)
+        trunk = config.policy.network.trunk
+        expert = ReplayBuffer(config.optim.expert_capacity, n_points, trunk)
+        onpolicy = ReplayBuffer(config.optim.onpolicy_capacity, n_points, trunk)
         start = 0
         if resume:
             state = torch.load(files.state, map_location=device, weights_only=True)
@@ -315,8 +316,8 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
             _check_resumable(state["config"], config, files.state)
             agent.load_state_dict(state["agent"])
             o = config.optim
-            expert = ReplayBuffer.load(files.out / state["replay"]["expert"], o.expert_capacity, n_points)
-            onpolicy = ReplayBuffer.load(files.out / state["replay"]["onpolicy"], o.onpolicy_capacity, n_points)
+            expert = ReplayBuffer.load(files.out / state["replay"]["expert"], o.expert_capacity, n_points, trunk)
+            onpolicy = ReplayBuffer.load(files.out / state["replay"]["onpolicy"], o.onpolicy_capacity, n_points, trunk)
             start = int(state["iteration"]) + 1
             # iterations after the checkpoint are run again: drop their metrics
             kept = [line for line in (files.metrics.read_text().splitlines() if files.metrics.exists() else [])

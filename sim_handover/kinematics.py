@@ -72,9 +72,8 @@ class PandaKinematics:
     # BulletClient's per-call attribute wrapping cost as much as the calls themselves
 
     def _set(self, q) -> None:
-        cid = self._client_id
-        for j, qj in zip(ARM_JOINTS, q):
-            pb.resetJointState(self.robot, j, float(qj), physicsClientId=cid)
+        # one call for the seven joints (the same states as seven resetJointState calls)
+        pb.resetJointStatesMultiDof(self.robot, ARM_JOINTS, [[float(qj)] for qj in q], physicsClientId=self._client_id)
 
     def _hand_pose(self) -> np.ndarray:
         state = pb.getLinkState(self.robot, HAND_LINK, computeForwardKinematics=True, physicsClientId=self._client_id)

@@ -7,6 +7,8 @@ quaternions are (w, x, y, z). PyBullet uses (x, y, z, w): convert only at its ed
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 # Gripper keypoints X_g in the Panda hand frame (REFERENCE.md section 1): palm base twice,
@@ -33,8 +35,16 @@ def quat_xyzw_from_wxyz(q) -> np.ndarray:
     return np.array([x, y, z, w], dtype=float)
 
 
+_IDENTITY_4 = np.eye(4)
+_IDENTITY_4.flags.writeable = False
+
+
 def rotation_from_quat(q_wxyz) -> np.ndarray:
-    w, x, y, z = np.asarray(q_wxyz, dtype=float) / np.linalg.norm(q_wxyz)
+    q = np.asarray(q_wxyz, dtype=float)
+    # np.linalg.norm of a vector is sqrt(q.q); the products in Python floats, not numpy scalars:
+    # the same IEEE operations in the same order, so the same matrix, at a fraction of the cost
+    # (the simulator and the expert's IK build tens of thousands of poses a rollout)
+    w, x, y, z = (q / math.sqrt(q.dot(q))).tolist()
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -67,7 +77,7 @@ def quat_from_rotation(R) -> np.ndarray:
 
 def make_pose(position=(0.0, 0.0, 0.0), rotation=None) -> np.ndarray:
     """4x4 pose from a position and a 3x3 rotation matrix or a (w, x, y, z) quaternion."""
-    T = np.eye(4)
+    T = _IDENTITY_4.copy()
     T[:3, 3] = position
     if rotation is not None:
         rotation = np.asarray(rotation, dtype=float)
@@ -76,7 +86,7 @@ def make_pose(position=(0.0, 0.0, 0.0), rotation=None) -> np.ndarray:
 
 
 def invert(T) -> np.ndarray:
-    Ti = np.eye(4)
+    Ti = _IDENTITY_4.copy()
     R = T[:3, :3]
     Ti[:3, :3] = R.T
     Ti[:3, 3] = -R.T @ T[:3, 3]

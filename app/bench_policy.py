@@ -27,7 +27,6 @@ from policy.fused_actor import FusedActor
 from policy.networks import ActionBounds, Actor, Critic, normalise_goal
 from policy.pointnet import TrunkConfig, sample_groups
 from policy.replay import GOAL_CANDIDATES, ReplayBuffer
-from policy.stored_groups import group_fields
 
 POINTS = 1024
 TRAIN_BATCH = 128  # REFERENCE.md section 1: batch 128-250
@@ -164,7 +163,7 @@ def time_bc_updates(policy, batch: int, updates: int, seed: int, steps: int = 10
     n_points = policy.features.n_points
     buffer = ReplayBuffer(steps, n_points, policy.network.trunk)
     buffer.add_episode(synthetic_episode(steps, n_points, seed))
-    group_keys = {prefix + k for k in group_fields(policy.network.trunk, n_points) for prefix in ("", "next_")}
+    group_keys = {prefix + k for k in buffer.group_keys for prefix in ("", "next_")}
     agent = Agent(policy, optim, torch.device("cpu"))
     rng = np.random.default_rng(seed)
     out: dict[str, list[float]] = {"stored": [], "computed": []}

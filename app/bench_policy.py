@@ -163,7 +163,7 @@ def time_bc_updates(policy, batch: int, updates: int, seed: int, steps: int = 10
     n_points = policy.features.n_points
     buffer = ReplayBuffer(steps, n_points, policy.network.trunk)
     buffer.add_episode(synthetic_episode(steps, n_points, seed))
-    group_keys = {prefix + k for k in buffer.group_keys for prefix in ("", "next_")}
+    group_keys = set(buffer.batch_group_keys)
     agent = Agent(policy, optim, torch.device("cpu"))
     rng = np.random.default_rng(seed)
     out: dict[str, list[float]] = {"stored": [], "computed": []}

@@ -84,6 +84,11 @@ class ReplayBuffer:
         self.ptr = int((self.ptr + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
 
+    @property
+    def batch_group_keys(self) -> tuple[str, ...]:
+        """The keys of a ``sample`` batch that hold stored indices: each step's and its successor's."""
+        return self.group_keys + tuple("next_" + k for k in self.group_keys)
+
     def sample(self, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """``n`` random steps with their successors as ``next_points`` / ``next_labels`` /
         ``next_remaining`` (a terminal step's successor is itself; the target ignores it)."""

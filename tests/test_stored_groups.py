@@ -61,7 +61,7 @@ def test_updates_on_stored_indices_are_the_updates_without_them():
     config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, policy_delay=1))
     trunk, n_points = config.policy.network.trunk, config.policy.features.n_points
     buffer = _filled(trunk, n_points)
-    group_keys = {prefix + k for k in buffer.group_keys for prefix in ("", "next_")}
+    group_keys = set(buffer.batch_group_keys)
     torch.manual_seed(0)
     stored = Agent(config.policy, config.optim, torch.device("cpu"))
     computed = copy.deepcopy(stored)

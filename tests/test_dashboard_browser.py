@@ -163,15 +163,21 @@ def test_dashboard_in_headless_chromium(dashboard, browser):
     # The grasp plot draws the actions' score and their gate's threshold (viser's uPlot shows
     # nothing if it ever held no data: app/dashboard_view.OFF_RANGE).
     wait_until(lambda: "the gate closes at 0.80" in page_text(), "the grasp panel's text")
-    # the canvas's own pixels, not a screenshot of its place on the page (a toast may cover it)
-    png = browser.execute_script("return document.querySelector('.uplot canvas').toDataURL('image/png')")
+    # The peer resends trial_start every second, and each one clears the plot's series: a capture
+    # just after it holds one sample, which uPlot draws as a point for the score and not at all for
+    # the threshold (its points are hidden). So look again until a capture holds both lines.
     ARTIFACTS.mkdir(exist_ok=True)
     plot_shot = ARTIFACTS / "dashboard_grasp_plot.png"
-    plot_shot.write_bytes(base64.b64decode(png.split(",", 1)[1]))
-    pixels = iio.imread(plot_shot)[..., :3].astype(int)
-    for name, rgb in (("score", (0x1C, 0x7E, 0xD6)), ("threshold", (0xE0, 0x31, 0x31))):
-        drawn = np.all(np.abs(pixels - np.array(rgb)) < 40, axis=-1).sum()
-        assert drawn > 20, f"the grasp plot draws no {name} line ({plot_shot})"
+    line_rgbs = {"score": (0x1C, 0x7E, 0xD6), "threshold": (0xE0, 0x31, 0x31)}
+
+    def plot_draws_both_lines() -> bool:
+        # the canvas's own pixels, not a screenshot of its place on the page (a toast may cover it)
+        png = browser.execute_script("return document.querySelector('.uplot canvas').toDataURL('image/png')")
+        plot_shot.write_bytes(base64.b64decode(png.split(",", 1)[1]))
+        pixels = iio.imread(plot_shot)[..., :3].astype(int)
+        return all(np.all(np.abs(pixels - np.array(rgb)) < 40, axis=-1).sum() > 20 for rgb in line_rgbs.values())
+
+    wait_until(plot_draws_both_lines, f"the grasp plot to draw its score and threshold lines ({plot_shot})")
 
     participant = browser.find_element(
         By.XPATH, "//label[text()='Participant']/ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input")

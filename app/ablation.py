@@ -5,8 +5,9 @@ A row is ``label=policy`` (any name ``handover trials --policy`` takes). The def
 the baselines and the snapshots the shipped training runs leave (``policy_<phase>.pt``, see
 policy/training/loop.py): the session-6 recipe without the goal auxiliary losses after BC and
 after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``); the shipped recipe after BC and its
-best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase); the same
-recipe with the object points of one camera frame instead of the last eight
+best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase); its recipe
+with 48 DAgger iterations instead of 40, run on an AMD Zen 5 (``checkpoints/gaddpg_session22``,
+shipped in session 22); that recipe with the object points of one camera frame instead of the last eight
 (``checkpoints/gaddpg_session21``, shipped in session 21), further without the library and
 weak-object weighting of the draws (``checkpoints/gaddpg_session17``, shipped in session 17)
 and without the final approach (``checkpoints/gaddpg_session15``); its run 8 DAgger
@@ -30,6 +31,7 @@ DEFAULT_ROWS = (
     "BC + DAgger=checkpoints/gaddpg_no_goal_aux/policy.pt",
     "BC + goal aux=checkpoints/gaddpg/policy_bc.pt",
     "BC + DAgger + goal aux=checkpoints/gaddpg/policy.pt",
+    "BC + DAgger + goal aux, 48 DAgger iterations, trained on Zen 5 (session 22)=checkpoints/gaddpg_session22/policy.pt",
     "BC + DAgger + goal aux, single-frame points (session 21)=checkpoints/gaddpg_session21/policy.pt",
     "BC + DAgger + goal aux, uniform object draws (session 17)=checkpoints/gaddpg_session17/policy.pt",
     "BC + DAgger + goal aux, no final approach (session 15)=checkpoints/gaddpg_session15/policy.pt",

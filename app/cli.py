@@ -147,7 +147,7 @@ def ablation(rows: tuple[str, ...] = (), objects: str = "all", settings: str = "
 
     Args:
         rows: label=policy pairs (policy as for `handover trials`); default: servo, expert and
-            the snapshots of checkpoints/gaddpg, gaddpg_session21, gaddpg_session17, gaddpg_session15, gaddpg_session13, gaddpg_session14,
+            the snapshots of checkpoints/gaddpg, gaddpg_session22, gaddpg_session21, gaddpg_session17, gaddpg_session15, gaddpg_session13, gaddpg_session14,
             gaddpg_lead_td3, gaddpg_session11, gaddpg_session6, gaddpg_no_goal_aux and
             gaddpg_no_hand.
         objects: 'all', or comma-separated library names / pool_NNN.

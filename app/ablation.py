@@ -7,8 +7,8 @@ policy/training/loop.py): the session-6 recipe without the goal auxiliary losses
 after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``); the shipped recipe after BC and its
 best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase); its recipe
 with 48 DAgger iterations instead of 40, run on an AMD Zen 5 (``checkpoints/gaddpg_session22``,
-shipped in session 22); that recipe with the object points of one camera frame instead of the last eight
-(``checkpoints/gaddpg_session21``, shipped in session 21), further without the library and
+shipped in session 22); that recipe with the object points of one camera frame instead of
+the last eight (``checkpoints/gaddpg_session21``, shipped in session 21), further without the library and
 weak-object weighting of the draws (``checkpoints/gaddpg_session17``, shipped in session 17)
 and without the final approach (``checkpoints/gaddpg_session15``); its run 8 DAgger
 iterations earlier (``checkpoints/gaddpg_session13``, shipped in session 13); the recipe with

@@ -157,4 +157,8 @@ def format_table(doc: dict) -> str:
             where = f", median {error * 100:.1f} cm from a grasp" if error is not None else ""
             return f"{reason} {g['n']} ({g['success_rate']:.0%} success{where})"
         lines.append("last close: " + "  ".join(close(reason, g) for reason, g in closes.items()))
+    limits = {k: g for k, g in (summary.get("joint_limits") or {}).items() if g["n"]}
+    if limits:
+        lines.append("over a rated joint limit (trials, largest fraction): " + "  ".join(
+            f"{kind.replace('_', ' ')} {g['over_limit']}/{g['n']} ({g['max_ratio']:.2f})" for kind, g in limits.items()))
     return "\n".join(lines)

@@ -24,6 +24,24 @@ def _final_close(rows: list[dict]) -> dict:
             "median_grasp_error_m": float(np.median(errors)) if errors else None}
 
 
+# the joint figures of a trial (TrialResult): commanded, measured, measured in free motion
+JOINT_FIGURES = {"commanded": "max_commanded_joint", "measured": "max_joint", "free_motion": "max_free_joint"}
+RATIO_ROUNDING = 1e-9  # a ruckig trajectory at its limit computes to 1 + 5e-15 of it
+
+
+def _joint_limits(rows: list[dict]) -> dict:
+    """For each kind of joint figure: how many trials went over a rated limit (velocity,
+    acceleration or jerk) and the largest fraction of a limit reached; trials without the
+    figures (no safety layer, errors) are left out."""
+    out = {}
+    for kind, prefix in JOINT_FIGURES.items():
+        peaks = [max(r[f"{prefix}_{q}_ratio"] for q in ("velocity", "acceleration", "jerk")) for r in rows
+                 if r.get(f"{prefix}_acceleration_ratio") is not None]
+        out[kind] = {"n": len(peaks), "over_limit": sum(p > 1 + RATIO_ROUNDING for p in peaks),
+                     "max_ratio": max(peaks) if peaks else None}
+    return out
+
+
 def summarize(trials: list[dict]) -> dict:
     """The Trials JSON ``summary``: every trial counts, error ones included."""
     by_setting, by_object, by_final_close = defaultdict(list), defaultdict(list), defaultdict(list)
@@ -45,4 +63,5 @@ def summarize(trials: list[dict]) -> dict:
         "mean_time_to_handover_s": float(np.mean(times)) if times else None,
         "mean_grasp_attempts": float(np.mean([t["grasp_attempts"] for t in trials])) if n else 0.0,
         "by_final_close_reason": {k: _final_close(v) for k, v in sorted(by_final_close.items())},
+        "joint_limits": _joint_limits(trials),
     }

@@ -144,6 +144,10 @@ class TrialResult:
     max_commanded_joint_velocity_ratio: float | None = None
     max_commanded_joint_acceleration_ratio: float | None = None
     max_commanded_joint_jerk_ratio: float | None = None
+    # the measured peaks over free motion: steps without a contact of the robot (JointMeter)
+    max_free_joint_velocity_ratio: float | None = None
+    max_free_joint_acceleration_ratio: float | None = None
+    max_free_joint_jerk_ratio: float | None = None
     # why each grasp attempt closed, in order (Action.close_reason; None where unknown)
     close_reasons: list[str | None] = dataclasses.field(default_factory=list)
     # at the last close, the hand's point-matching distance (Eq. 2) to the nearest grasp of the
@@ -165,6 +169,9 @@ class TrialResult:
             "max_commanded_joint_velocity_ratio": self.max_commanded_joint_velocity_ratio,
             "max_commanded_joint_acceleration_ratio": self.max_commanded_joint_acceleration_ratio,
             "max_commanded_joint_jerk_ratio": self.max_commanded_joint_jerk_ratio,
+            "max_free_joint_velocity_ratio": self.max_free_joint_velocity_ratio,
+            "max_free_joint_acceleration_ratio": self.max_free_joint_acceleration_ratio,
+            "max_free_joint_jerk_ratio": self.max_free_joint_jerk_ratio,
             "close_reasons": self.close_reasons, "final_close_grasp_error_m": self.final_close_grasp_error_m,
         }
 
@@ -328,7 +335,7 @@ class TrialRunner:
             self.protective_stops += 1
             self._event("protective_stop", reason="collision_reflex")
         self.judge.update(contacts)
-        self.joint_meter.update(w.joint_velocities())
+        self.joint_meter.update(w.joint_velocities(), contacts.robot_contact)
         self.command_meter.update(w.follower.dq)
         if self.first_contact_time is None and (any(contacts.finger_contacts) or contacts.robot_pushes_object):
             self.first_contact_time = w.time
@@ -396,6 +403,7 @@ class TrialRunner:
             final_close_grasp_error_m=self.final_close_grasp_error_m,
             **(self.joint_meter.ratios(self.rated_limits) if self.rated_limits is not None else {}),
             **(self.command_meter.ratios(self.rated_limits, "max_commanded_joint") if self.rated_limits is not None else {}),
+            **(self.joint_meter.free_ratios(self.rated_limits) if self.rated_limits is not None else {}),
         )
 
     def run(self, before_step: Callable[[HandoverWorld], None] | None = None) -> TrialResult:

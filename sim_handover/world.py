@@ -91,6 +91,7 @@ class ContactState:
     finger_region_contacts: tuple[bool, bool]  # ... inside the region between the fingers
     robot_pushes_object: bool  # a robot link other than the finger pads touches the object
     robot_hand_contact: bool  # any robot link touches the human hand
+    robot_contact: bool  # any robot link touches anything (the object, the hand, the table)
     object_table_contact: bool
     object_position: np.ndarray
     ee_position: np.ndarray
@@ -388,13 +389,16 @@ class HandoverWorld:
                 state = pb.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=cid)
                 local = transform_points(invert(pose_from_pb(state[4], state[5])), np.array(on_finger))
                 finger_region[i] = bool(np.all((local >= RELEASE_REGION_MIN) & (local <= RELEASE_REGION_MAX), axis=1).any())
+        robot_hand = len(pb.getContactPoints(self.robot, self.hand, physicsClientId=cid)) > 0
+        robot_table = len(pb.getContactPoints(self.robot, self.table, physicsClientId=cid)) > 0
         return ContactState(
             time=self.time,
             released=self.released,
             finger_contacts=(finger_any[0], finger_any[1]),
             finger_region_contacts=(finger_region[0], finger_region[1]),
             robot_pushes_object=any(c[3] not in FINGER_LINKS for c in robot_obj),
-            robot_hand_contact=len(pb.getContactPoints(self.robot, self.hand, physicsClientId=cid)) > 0,
+            robot_hand_contact=robot_hand,
+            robot_contact=bool(robot_obj) or robot_hand or robot_table,
             object_table_contact=len(pb.getContactPoints(self.object, self.table, physicsClientId=cid)) > 0,
             object_position=np.array(pb.getBasePositionAndOrientation(self.object, physicsClientId=cid)[0]),
             ee_position=np.array(pb.getLinkState(self.robot, HAND_LINK, computeForwardKinematics=True,

@@ -31,7 +31,8 @@ def state(t, *, released=False, fingers=(False, False), pushes=False, hand=False
           obj=(0.62, 0.0, 0.3), ee=FAR) -> ContactState:
     return ContactState(
         time=t, released=released, finger_contacts=tuple(fingers), finger_region_contacts=tuple(fingers),
-        robot_pushes_object=pushes, robot_hand_contact=hand, object_table_contact=table,
+        robot_pushes_object=pushes, robot_hand_contact=hand,
+        robot_contact=any(fingers) or pushes or hand, object_table_contact=table,
         object_position=np.asarray(obj, dtype=float), ee_position=np.asarray(ee, dtype=float))
 
 

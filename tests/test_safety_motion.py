@@ -82,6 +82,18 @@ def test_joint_motion_measured_in_a_trial_stays_within_the_rated_limits():
     assert any(d.speed_scale < 0.5 for _, d in safety.decisions)  # slowed near the hand
 
 
+def test_the_jolts_of_a_grasp_are_told_apart_from_free_motion():
+    """The towel taken from a moving hand: a finger meeting the towel jolts the wrist (2.2x the
+    rated acceleration in session 31's run, at a contact step), the arm's own motion stays within."""
+    result = TrialRunner(TrialKey("towel", "right_to_left", 0, 0), make_policy("expert"),
+                         to_joints=LockstepSafety()).run()
+    free = (result.max_free_joint_velocity_ratio, result.max_free_joint_acceleration_ratio,
+            result.max_free_joint_jerk_ratio)
+    assert all(0.0 < ratio < 1.0 for ratio in free)
+    assert result.max_joint_acceleration_ratio > result.max_free_joint_acceleration_ratio  # the peak is a contact's
+    assert result.max_joint_velocity_ratio >= result.max_free_joint_velocity_ratio
+
+
 def _toward(kinematics, distance_m):
     """A stage, the TCP now, and hand points ``distance_m`` ahead of the TCP along the approach."""
     model = PandaRobotModel(kinematics)

@@ -74,13 +74,13 @@ def perception_of(name: str) -> PerceptionConfig:
 
 def gate_config(name: str) -> GateConfig:
     """The gate a ``+gate`` policy closes by. ``gaddpg+gate``: an operating point chosen on the
-    validation trials (`handover gate-trials --seed 1 --repeats 3`, session 25, README "The
+    validation trials (`handover gate-trials --seed 1 --repeats 3`, session 31, README "The
     grasp-score gate"): at the evaluator's own threshold the score holds on the shipped policy's
-    approach states 3 cm and more from a grasp, and such closes often drop."""
+    approach states too far from a grasp, and such closes often drop (8 handovers lost, 2 won)."""
     from policy.grasp_gate import GateConfig
 
     if name == "gaddpg+gate":
-        return GateConfig(threshold=0.80, consecutive_steps=3)
+        return GateConfig(threshold=0.90, consecutive_steps=2)
     return GateConfig()
 
 

@@ -13,7 +13,7 @@ from typing import Literal
 import tyro
 
 from app.config import as_dict, differing_fields, load_config
-from app.policies import POLICY_NAMES, checkpoint_of, is_policy, make_policy, perception_of
+from app.policies import POLICY_NAMES, checkpoint_of, gate_config, is_policy, make_policy, perception_of
 from app.version import machine_description, software_version
 from sim_handover.motions import SETTINGS, load_trial_spec
 from sim_handover.objects import HOUSEHOLD_OBJECTS, load_object_spec, pool_split
@@ -600,6 +600,59 @@ def train_grasp_score(out: Path, samples: int = 1000, seed: int = 0, workers: in
           f"{out / 'metrics.json'}, {out / 'roc.png'}")
 
 
+def grasp_score_eval(data: Path, checkpoint: Path | None = None, thresholds: str = "", splits: str = "val,test",
+                     out: Path | None = None) -> None:
+    """A grasp evaluator on the held-out datasets of a `handover train-grasp-score` run directory:
+    ROC AUC, and precision and recall at its own threshold and at the operating point of each
+    +gate policy (or at --thresholds).
+
+    Args:
+        data: run directory holding data_{split}.npz.
+        checkpoint: the evaluator's weights (default: the shipped checkpoints/grasp_score/grasp_score.pt).
+        thresholds: comma-separated thresholds in [0, 1] (default: the evaluator's own and each +gate policy's).
+        splits: comma-separated splits to report (train, val, test).
+        out: write the report JSON here.
+    """
+    from policy.checkpoint import CheckpointError
+    from policy.grasp_data import SPLITS, load_dataset
+    from policy.grasp_score import DEFAULT_CHECKPOINT, GraspScorer, evaluate
+
+    path = checkpoint or DEFAULT_CHECKPOINT
+    names = [s.strip() for s in splits.split(",") if s.strip()]
+    unknown = sorted(set(names) - set(SPLITS))
+    if not names or unknown:
+        raise SystemExit(f"--splits: expected some of {', '.join(SPLITS)}, got {splits!r}")
+    try:
+        points = sorted({float(t) for t in thresholds.split(",") if t.strip()})
+    except ValueError:
+        raise SystemExit(f"--thresholds: expected comma-separated numbers, got {thresholds!r}") from None
+    if any(not 0.0 <= t <= 1.0 for t in points):
+        raise SystemExit(f"--thresholds: each must be in [0, 1], got {thresholds!r}")
+    try:
+        scorer = GraspScorer.from_checkpoint(path)
+        datasets = {s: load_dataset(data / f"data_{s}.npz") for s in names}
+    except (CheckpointError, FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"grasp-score-eval: {e}") from None
+    if not points:
+        gates = {n: gate_config(n).threshold for n in POLICY_NAMES if n.endswith("+gate")}
+        points = sorted({scorer.threshold, *(t for t in gates.values() if t is not None)})
+    report = evaluate(scorer.net, datasets, points)
+    for split, r in report.items():
+        ci = r["roc_auc_ci95"]
+        auc = "n/a" if r["roc_auc"] is None else f"{r['roc_auc']:.3f}" + (f" (95% CI {ci[0]:.2f}-{ci[1]:.2f})" if ci else "")
+        print(f"{split}: {r['n']} closes, {r['positives']} held, ROC AUC {auc}")
+        for p in r["operating_points"]:
+            pr = "n/a" if p["precision"] is None else f"{p['precision']:.2f}"
+            rc = "n/a" if p["recall"] is None else f"{p['recall']:.2f}"
+            own = " (the evaluator's own)" if p["threshold"] == scorer.threshold else ""
+            print(f"  at {p['threshold']:.3f}{own}: precision {pr}, recall {rc}, closes on {p['closes']}")
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"version": software_version(), "checkpoint": str(path), "data": str(data),
+                                   "own_threshold": scorer.threshold, "splits": report}, indent=1))
+        print(f"wrote {out}")
+
+
 def gate_trials(policies: str = "servo,servo+gate", objects: str = "all", settings: str = "all", repeats: int = 1,
                 seed: int = 0, workers: int = 1, near_m: float = 0.03, gate_threshold: float | None = None,
                 gate_steps: int | None = None, out: Path | None = None, progress: bool = True) -> None:
@@ -763,7 +816,7 @@ def main() -> None:
     tyro.extras.subcommand_cli_from_dict(
         {"trials": trials, "compare": compare, "bench": bench, "run": run, "node": node, "replay": replay,
          "export": export, "train": train, "train-plot": train_plot,
-         "train-grasp-score": train_grasp_score, "gate-trials": gate_trials, "ablation": ablation,
+         "train-grasp-score": train_grasp_score, "grasp-score-eval": grasp_score_eval, "gate-trials": gate_trials, "ablation": ablation,
          "trace": trace},
         description="Human-to-robot handover: simulation, evaluation and live sessions.",
     )

@@ -159,6 +159,27 @@ def split_metrics(scores: np.ndarray, targets: np.ndarray, threshold: float) -> 
             "threshold": threshold}
 
 
+def operating_points(scores: np.ndarray, targets: np.ndarray, thresholds: list[float]) -> list[dict]:
+    """Precision and recall at each threshold, with how many poses it would close on."""
+    rows = []
+    for t in thresholds:
+        precision, recall = precision_recall(scores, targets, t)
+        rows.append({"threshold": t, "precision": precision, "recall": recall, "closes": int((scores >= t).sum())})
+    return rows
+
+
+def evaluate(net: GraspScoreNet, datasets: dict[str, dict], thresholds: list[float]) -> dict:
+    """A trained evaluator on held-out datasets: per split, its ROC AUC (with the bootstrap
+    interval) and precision and recall at each operating point."""
+    report = {}
+    for split, data in datasets.items():
+        scores, targets = predict(net, *_tensors(data)[:2]), data["label"].astype(int)
+        report[split] = {"n": int(len(targets)), "positives": int(targets.sum()), "roc_auc": roc_auc(scores, targets),
+                         "roc_auc_ci95": bootstrap_auc_ci(scores, targets),
+                         "operating_points": operating_points(scores, targets, thresholds)}
+    return report
+
+
 def train_network(train: dict, val: dict, config: TrainScoreConfig, progress=None) -> tuple[GraspScoreNet, list[dict]]:
     """BCE with the positives weighted up to balance the classes; keeps the epoch with the
     best validation AUC. Returns the network and one row per epoch."""

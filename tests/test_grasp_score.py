@@ -17,6 +17,7 @@ from policy.grasp_score import (
     TrainScoreConfig,
     bce_loss,
     choose_threshold,
+    operating_points,
     precision_recall,
     roc_auc,
     train_network,
@@ -117,6 +118,52 @@ def test_roc_auc_threshold_and_precision_recall():
     assert roc_auc(scores, np.ones(5, int)) is None
     assert precision_recall(scores, targets, 0.75) == (1.0, pytest.approx(2 / 3))
     assert choose_threshold(scores, targets, beta=0.5) == pytest.approx(0.8)
+
+
+def test_operating_points_count_the_closes_each_threshold_would_make():
+    scores = np.array([0.95, 0.7, 0.6, 0.2])
+    targets = np.array([1, 0, 1, 0])
+    low, high, none = operating_points(scores, targets, [0.5, 0.9, 0.99])
+    assert (low["closes"], low["precision"], low["recall"]) == (3, pytest.approx(2 / 3), 1.0)
+    assert (high["closes"], high["precision"], high["recall"]) == (1, 1.0, 0.5)
+    assert (none["closes"], none["precision"], none["recall"]) == (0, None, 0.0)
+
+
+def test_grasp_score_eval_reports_the_shipped_evaluator_at_its_own_and_the_gates_thresholds(tmp_path, capsys):
+    import json
+
+    from app.cli import grasp_score_eval
+    from app.policies import gate_config
+
+    rng = np.random.default_rng(1)
+    for split in ("val", "test"):
+        data = _caged_clouds(40, rng)
+        np.savez(tmp_path / f"data_{split}.npz", object=np.array(["box"] * 40), **data)
+    grasp_score_eval(data=tmp_path, out=tmp_path / "report.json")
+    report = json.loads((tmp_path / "report.json").read_text())
+    own = GraspScorer.from_checkpoint().threshold
+    assert report["own_threshold"] == own
+    for split in ("val", "test"):
+        data = dict(np.load(tmp_path / f"data_{split}.npz"))
+        with torch.no_grad():
+            scores = torch.sigmoid(GraspScorer.from_checkpoint().net(torch.as_tensor(data["points"]),
+                                                                     torch.zeros(40, 64))).numpy()
+        rows = report["splits"][split]["operating_points"]
+        assert [r["threshold"] for r in rows] == sorted({own, gate_config("gaddpg+gate").threshold})
+        for r in rows:  # counted again here from the network's raw output
+            assert r["closes"] == int((scores >= r["threshold"]).sum())
+    assert "the evaluator's own" in capsys.readouterr().out
+
+
+def test_grasp_score_eval_names_what_is_wrong_with_its_input(tmp_path):
+    from app.cli import grasp_score_eval
+
+    with pytest.raises(SystemExit, match="--thresholds: each must be in"):
+        grasp_score_eval(data=tmp_path, thresholds="0.5,1.2")
+    with pytest.raises(SystemExit, match="--splits: expected some of"):
+        grasp_score_eval(data=tmp_path, splits="holdout")
+    with pytest.raises(SystemExit, match="data_test.npz: no such grasp-score dataset"):
+        grasp_score_eval(data=tmp_path, splits="test")
 
 
 def test_scorer_reads_world_points_in_the_hand_frame():

@@ -24,7 +24,8 @@ def test_a_record_without_a_close_may_lack_the_close_distance_but_not_one_with_a
                       sim_time_s=4.0, grip="axis0+", max_joint_velocity_ratio=0.5, max_joint_acceleration_ratio=0.5,
                       max_joint_jerk_ratio=0.5, max_commanded_joint_velocity_ratio=0.5,
                       max_commanded_joint_acceleration_ratio=0.5, max_commanded_joint_jerk_ratio=0.5,
-                      close_reasons=["cage"] * attempts, final_close_grasp_error_m=error,
+                      max_free_joint_velocity_ratio=0.5, max_free_joint_acceleration_ratio=0.5,
+                      max_free_joint_jerk_ratio=0.5, close_reasons=["cage"] * attempts, final_close_grasp_error_m=error,
                       events=[{"t_s": 4.0, "kind": "trial_end"}])
         return TrialResult(key=TrialKey("mug", "middle", 0, 0), **fields)
 

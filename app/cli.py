@@ -694,7 +694,8 @@ def gate_trials(policies: str = "servo,servo+gate", objects: str = "all", settin
         aps = f"{r['attempts_per_success']:.2f}" if r["attempts_per_success"] is not None else "n/a"
         wait = f"{r['arrival_to_close_s_median']:.2f} s" if r["arrival_to_close_s_median"] is not None else "n/a"
         print(f"{name:>14}: success {r['success_rate']:.1%} of {r['n']}, attempts/success {aps}, "
-              f"arrival->close median {wait} ({r['closed_trials']} closed), failures {r['failure_rates']}")
+              f"arrival->close median {wait} ({r['closed_trials']} closed), failures {r['failure_rates']}, "
+              f"first closes {r['first_close_reasons']}")
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"version": software_version(), "seed": seed, **doc}, indent=1))

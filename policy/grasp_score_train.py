@@ -4,6 +4,7 @@ grasp-score gate (it drives ``sim_handover``; inference lives in ``policy.grasp_
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 from pathlib import Path
 from typing import Callable
@@ -107,6 +108,14 @@ def _gate_trial(job: GateTrialJob) -> dict:
     return record
 
 
+def first_close_counts(trials: list[dict]) -> dict[str, int]:
+    """How many trials' first grasp attempt closed for each reason (``score``: the gate closed
+    before any fallback); ``none``: the trial never closed, ``unknown``: a close without a reason."""
+    counts = collections.Counter(
+        (t["close_reasons"][0] or "unknown") if t.get("close_reasons") else "none" for t in trials)
+    return dict(sorted(counts.items()))
+
+
 def compare_gate(keys: list[TrialKey], policies: tuple[str, ...], make_policy: Callable, make_to_joints: Callable | None,
                  config: TrialConfig = TrialConfig(), workers: int = 1, near_m: float = 0.03,
                  progress: bool = True) -> dict:
@@ -124,7 +133,7 @@ def compare_gate(keys: list[TrialKey], policies: tuple[str, ...], make_policy: C
             "n": len(trials), "success_rate": summary["success_rate"], "failure_rates": summary["failure_rates"],
             "grasp_attempts": sum(t["grasp_attempts"] for t in trials),
             "attempts_per_success": sum(t["grasp_attempts"] for t in trials) / successes if successes else None,
-            "closed_trials": len(waits),
+            "closed_trials": len(waits), "first_close_reasons": first_close_counts(trials),
             "arrival_to_close_s_median": float(np.median(waits)) if waits else None,
             "arrival_to_close_s_mean": float(np.mean(waits)) if waits else None,
             "mean_time_to_handover_s": summary["mean_time_to_handover_s"],

@@ -291,3 +291,4 @@ def test_the_gate_comparison_runs_in_worker_processes_after_the_parent_loaded_to
     report = doc["policies"][str(checkpoint)]
     assert report["n"] == 2
     assert sum(report["failure_rates"].values()) + report["success_rate"] == pytest.approx(1.0)
+    assert sum(report["first_close_reasons"].values()) == 2

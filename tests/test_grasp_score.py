@@ -22,7 +22,7 @@ from policy.grasp_score import (
     roc_auc,
     train_network,
 )
-from policy.grasp_score_train import arrival_to_close_s
+from policy.grasp_score_train import arrival_to_close_s, first_close_counts
 from policy.features import FeatureConfig
 from sim_handover.expert import ExpertPlanner
 from sim_handover.transforms import invert, make_pose
@@ -282,6 +282,12 @@ class _Obs:
     remaining_steps: int = 50
     time_s: float = 0.0
     frames: tuple = ()
+
+
+def test_first_closes_are_counted_by_the_reason_of_each_trials_first_attempt():
+    trials = [{"close_reasons": ["score", "cage"]}, {"close_reasons": ["cage"]}, {"close_reasons": ["score"]},
+              {"close_reasons": []}, {"close_reasons": [None]}]
+    assert first_close_counts(trials) == {"cage": 1, "none": 1, "score": 2, "unknown": 1}
 
 
 def test_arrival_to_close_is_measured_from_first_coming_near_where_it_closed():

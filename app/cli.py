@@ -634,8 +634,8 @@ def grasp_score_eval(data: Path, checkpoint: Path | None = None, thresholds: str
     except (CheckpointError, FileNotFoundError, ValueError) as e:
         raise SystemExit(f"grasp-score-eval: {e}") from None
     if not points:
-        gates = {n: gate_config(n).threshold for n in POLICY_NAMES if n.endswith("+gate")}
-        points = sorted({scorer.threshold, *(t for t in gates.values() if t is not None)})
+        gates = {gate_config(n).threshold for n in POLICY_NAMES if n.endswith("+gate")}
+        points = sorted({scorer.threshold} | gates - {None})
     report = evaluate(scorer.net, datasets, points)
     for split, r in report.items():
         ci = r["roc_auc_ci95"]

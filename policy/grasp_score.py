@@ -152,11 +152,15 @@ def bootstrap_auc_ci(scores: np.ndarray, targets: np.ndarray, resamples: int = 1
     return [float(np.percentile(aucs, 2.5)), float(np.percentile(aucs, 97.5))] if aucs else None
 
 
+def ranking_metrics(scores: np.ndarray, targets: np.ndarray) -> dict:
+    """What holds at every threshold: the counts and the ROC AUC with its bootstrap interval."""
+    return {"n": int(len(targets)), "positives": int(targets.sum()), "roc_auc": roc_auc(scores, targets),
+            "roc_auc_ci95": bootstrap_auc_ci(scores, targets)}
+
+
 def split_metrics(scores: np.ndarray, targets: np.ndarray, threshold: float) -> dict:
     precision, recall = precision_recall(scores, targets, threshold)
-    return {"n": int(len(targets)), "positives": int(targets.sum()), "roc_auc": roc_auc(scores, targets),
-            "roc_auc_ci95": bootstrap_auc_ci(scores, targets), "precision": precision, "recall": recall,
-            "threshold": threshold}
+    return {**ranking_metrics(scores, targets), "precision": precision, "recall": recall, "threshold": threshold}
 
 
 def operating_points(scores: np.ndarray, targets: np.ndarray, thresholds: list[float]) -> list[dict]:
@@ -174,8 +178,7 @@ def evaluate(net: GraspScoreNet, datasets: dict[str, dict], thresholds: list[flo
     report = {}
     for split, data in datasets.items():
         scores, targets = predict(net, *_tensors(data)[:2]), data["label"].astype(int)
-        report[split] = {"n": int(len(targets)), "positives": int(targets.sum()), "roc_auc": roc_auc(scores, targets),
-                         "roc_auc_ci95": bootstrap_auc_ci(scores, targets),
+        report[split] = {**ranking_metrics(scores, targets),
                          "operating_points": operating_points(scores, targets, thresholds)}
     return report
 

@@ -390,6 +390,11 @@ class TrialRunner:
         events += [{"t_s": float(w.time), "kind": "robot_motion_stop"}, {"t_s": float(w.time), "kind": "trial_end"}]
         return sorted(events, key=lambda e: e["t_s"])
 
+    def _joint_figures(self, limits: JointLimits) -> dict[str, float]:
+        """The Trials JSON joint figures: measured, commanded, and measured over free motion."""
+        return {**self.joint_meter.ratios(limits), **self.command_meter.ratios(limits, "max_commanded_joint"),
+                **self.joint_meter.free_ratios(limits)}
+
     def result(self) -> TrialResult:
         j = self.judge
         return TrialResult(
@@ -401,9 +406,7 @@ class TrialRunner:
             grip=f"axis{self.world.grip.held_axis}{'+' if self.world.grip.held_sign > 0 else '-'}",
             events=self.timeline(), close_reasons=list(self.close_reasons),
             final_close_grasp_error_m=self.final_close_grasp_error_m,
-            **(self.joint_meter.ratios(self.rated_limits) if self.rated_limits is not None else {}),
-            **(self.command_meter.ratios(self.rated_limits, "max_commanded_joint") if self.rated_limits is not None else {}),
-            **(self.joint_meter.free_ratios(self.rated_limits) if self.rated_limits is not None else {}),
+            **(self._joint_figures(self.rated_limits) if self.rated_limits is not None else {}),
         )
 
     def run(self, before_step: Callable[[HandoverWorld], None] | None = None) -> TrialResult:

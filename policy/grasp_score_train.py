@@ -23,10 +23,12 @@ from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
 
 @dataclasses.dataclass(frozen=True)
 class GraspScoreRunConfig:
-    """What `handover train-grasp-score --config` reads: ``[data]`` and ``[train]`` tables."""
+    """What `handover train-grasp-score --config` reads: ``[data]``, ``[train]`` and ``[trial]``
+    tables (``[trial]``: the simulated world the closes are tried in)."""
 
     data: GraspDataConfig = GraspDataConfig()
     train: TrainScoreConfig = TrainScoreConfig()
+    trial: TrialConfig = TrialConfig()
 
 
 def train_grasp_score(out: Path, samples: int, seed: int, config: GraspScoreRunConfig = GraspScoreRunConfig(),
@@ -36,7 +38,7 @@ def train_grasp_score(out: Path, samples: int, seed: int, config: GraspScoreRunC
     threshold on validation, report on test; returns the metrics document. ``max_data_s``
     time-boxes the data generation (what is done by then is used)."""
     if data_dir is None:
-        paths = build_datasets(out, samples, seed, TrialConfig(), config.data, workers=workers, progress=progress,
+        paths = build_datasets(out, samples, seed, config.trial, config.data, workers=workers, progress=progress,
                                version=version, max_wall_s=max_data_s)
     else:
         paths = {s: data_dir / f"data_{s}.npz" for s in SPLITS}
@@ -44,7 +46,8 @@ def train_grasp_score(out: Path, samples: int, seed: int, config: GraspScoreRunC
     meta = {"seed": seed, "version": version, "data": {s: str(p) for s, p in paths.items()},
             "data_counts": {s: {"n": int(len(d["label"])), "positives": int(d["label"].sum())}
                             for s, d in datasets.items()},
-            "train_config": dataclasses.asdict(config.train)}
+            "train_config": dataclasses.asdict(config.train),
+            **({"trial_config": dataclasses.asdict(config.trial)} if data_dir is None else {})}
 
     def show(row: dict) -> None:
         if progress:

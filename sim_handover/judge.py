@@ -18,6 +18,10 @@ class JudgeConfig:
     success_hold_s: float = 0.1
     timeout_s: float = 13.0
     table_top_z_m: float = 0.0
+    # HandoverSim ends an episode at its first failure. False keeps a trial going after the robot
+    # touched the person (the world before session 33), whose scripted hand then pressed on into
+    # the stopped arm with hundreds of newtons
+    end_at_hand_contact: bool = True
 
 
 class OutcomeJudge:
@@ -43,6 +47,9 @@ class OutcomeJudge:
         held = all(c.finger_contacts)
         if c.released and not held and (c.object_table_contact or c.object_position[2] < cfg.table_top_z_m):
             self._flag("drop", c.time)
+            self.done = True
+            return
+        if c.robot_hand_contact and cfg.end_at_hand_contact:
             self.done = True
             return
         at_goal = np.linalg.norm(c.ee_position - np.asarray(cfg.goal_position_m)) < cfg.goal_radius_m

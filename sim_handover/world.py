@@ -40,6 +40,8 @@ from sim_handover.transforms import invert, make_pose, transform_points
 
 FINGER_LINKS = (9, 10)
 ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
+# fingers still this long after a close command have not started yet, not stalled
+FINGER_START_S = 0.05
 # Release region in each finger's frame (HandoverSim): x +-11 mm, y +-9 mm, z 0..55 mm
 RELEASE_REGION_MIN = np.array([-0.011, -0.009, 0.0])
 RELEASE_REGION_MAX = np.array([0.011, 0.009, 0.055])
@@ -63,6 +65,15 @@ class WorldConfig:
     # resists the arm; it re-plans from where it is and brakes to rest (0: off)
     reflex_tracking_error_rad: float = 0.1
     gripper_force_n: float = 60.0  # per finger; the Panda gripper holds 70 N continuously
+    # Closing is the Panda gripper's grasp: the fingers move in pushing with at most
+    # gripper_contact_force_n, and the grip builds to gripper_force_n over gripper_force_ramp_s
+    # once both fingers touch the object or the fingers stall (one finger on an off-centre
+    # object, the other closed past it). A finger meeting the held object alone at full force
+    # pushed the wrist to twice its rated acceleration. Set equal to gripper_force_n, the
+    # fingers close at full force from the start, as the world did before session 33.
+    gripper_contact_force_n: float = 10.0
+    gripper_force_ramp_s: float = 0.1
+    finger_stall_mps: float = 0.005  # the two fingers' speeds together
     finger_friction: float = 1.5
     grip_force_n: float = 40.0  # the person's hold on the object
     table_size_m: tuple[float, float, float] = (0.9, 1.4, 0.05)
@@ -77,6 +88,11 @@ class WorldConfig:
     def __post_init__(self):
         if self.hand_opening_s < 0:
             raise ValueError(f"hand_opening_s must be at least 0, got {self.hand_opening_s}")
+        if not 0 < self.gripper_contact_force_n <= self.gripper_force_n:
+            raise ValueError(f"gripper_contact_force_n must be in (0, gripper_force_n = {self.gripper_force_n}], "
+                             f"got {self.gripper_contact_force_n}")
+        if self.gripper_force_ramp_s < 0:
+            raise ValueError(f"gripper_force_ramp_s must be at least 0, got {self.gripper_force_ramp_s}")
         if self.physics_hz < 240:
             raise ValueError(f"physics_hz of at least 240 (contacts need it), got {self.physics_hz}")
 
@@ -300,10 +316,31 @@ class HandoverWorld:
         if instant:
             for j in FINGER_JOINTS:
                 self.p.resetJointState(self.robot, j, target)
-        self.p.setJointMotorControlArray(self.robot, FINGER_JOINTS, pb.POSITION_CONTROL,
-                                         targetPositions=[target, target],
-                                         forces=[self.config.gripper_force_n] * 2,
-                                         targetVelocities=[0.0, 0.0], positionGains=[0.02, 0.02])
+        self.gripper_closed = closed
+        self._closed_at = self.time
+        self._grip_building_since: float | None = None  # when the grip began to build, closing
+        self._drive_fingers(self.config.gripper_contact_force_n if closed else self.config.gripper_force_n)
+
+    def _drive_fingers(self, force_n: float) -> None:
+        target = 0.0 if self.gripper_closed else FINGER_OPEN_M
+        pb.setJointMotorControlArray(self.robot, FINGER_JOINTS, pb.POSITION_CONTROL,
+                                     targetPositions=[target, target], forces=[force_n] * 2,
+                                     targetVelocities=[0.0, 0.0], positionGains=[0.02, 0.02],
+                                     physicsClientId=self._client_id)
+
+    def _grip_force(self, t: float) -> float:
+        """The closing fingers' force at time ``t`` once the grip builds."""
+        c = self.config
+        built = min((t - self._grip_building_since) / c.gripper_force_ramp_s, 1.0) if c.gripper_force_ramp_s > 0 else 1.0
+        return c.gripper_contact_force_n + built * (c.gripper_force_n - c.gripper_contact_force_n)
+
+    def _grip_may_build(self, contacts: ContactState) -> bool:
+        """Both fingers touch the object, or the fingers have stalled (the first steps after the
+        close command start them from rest)."""
+        if all(contacts.finger_contacts):
+            return True
+        return (self.time - self._closed_at >= FINGER_START_S - 1e-9
+                and self.finger_speed() < self.config.finger_stall_mps)
 
     # --- stepping -------------------------------------------------------------------------
 
@@ -348,6 +385,8 @@ class HandoverWorld:
             pb.setJointMotorControlArray(self.robot, ARM_JOINTS, pb.POSITION_CONTROL, targetPositions=q.tolist(),
                                          targetVelocities=dq.tolist(), forces=ARM_FORCES,
                                          positionGains=self._arm_gains, physicsClientId=cid)
+        if self.gripper_closed and self._grip_building_since is not None:
+            self._drive_fingers(self._grip_force(t_next))
         pb.stepSimulation(physicsClientId=cid)
         self.time = t_next
         if self.follower.moving and not self.follower.reflexing and self.config.reflex_tracking_error_rad > 0:
@@ -356,6 +395,8 @@ class HandoverWorld:
                 self.follower.reflex(q)
                 self.reflexes += 1
         contacts = self.contact_state()
+        if self.gripper_closed and self._grip_building_since is None and self._grip_may_build(contacts):
+            self._grip_building_since = self.time
         self._apply_release_rule(contacts)
         return contacts
 

@@ -22,6 +22,7 @@ from sim_handover.world import FINGER_LINKS, ContactState
 
 DT = 1.0 / 240
 CFG = JudgeConfig()
+GOES_ON = dataclasses.replace(CFG, end_at_hand_contact=False)  # the trial goes on after a touch
 GOAL = np.asarray(CFG.goal_position_m)
 FAR = np.array([0.45, 0.0, 0.5])  # the home hand position: well outside the goal sphere
 HOLD_STEPS = int(round(CFG.success_hold_s / DT))  # 24 steps of 1/240 s
@@ -148,12 +149,29 @@ def test_goal_is_judged_on_the_hand_position_not_the_object():
     assert j.outcome == "timeout"
 
 
-def test_hand_contact_then_success_is_hand_contact():
-    """The outcome is the first thing that happened: a failure before success wins."""
+def test_hand_contact_ends_the_trial_as_in_handover_sim():
     j, clock = OutcomeJudge(CFG, DT), Clock()
     feed(j, clock, 5)
+    assert not j.done
+    feed(j, clock, 1, hand=True)
+    assert j.done and j.failures == ["hand_contact"] and j.outcome == "hand_contact"
+    assert np.isclose(j.failure_times["hand_contact"], 6 * DT)
+    feed(j, clock, HOLD_STEPS, **HANDED_OVER)  # nothing after the end counts
+    assert j.success_time is None and j.failures == ["hand_contact"]
+
+
+def test_hand_contact_and_drop_in_one_step_are_both_flagged():
+    j, clock = OutcomeJudge(CFG, DT), Clock()
+    feed(j, clock, 1, hand=True, released=True, table=True)
+    assert j.done and j.failures == ["hand_contact", "drop"] and j.outcome == "hand_contact"
+
+
+def test_hand_contact_then_success_is_hand_contact():
+    """The outcome is the first thing that happened: a failure before success wins."""
+    j, clock = OutcomeJudge(GOES_ON, DT), Clock()
+    feed(j, clock, 5)
     feed(j, clock, 3, hand=True)
-    assert not j.done  # touching the person does not end the trial
+    assert not j.done  # with end_at_hand_contact off, touching the person does not end the trial
     assert j.failures == ["hand_contact"]
     assert np.isclose(j.failure_times["hand_contact"], 6 * DT)
     feed(j, clock, HOLD_STEPS, **HANDED_OVER)
@@ -172,7 +190,7 @@ def test_success_then_hand_contact_is_success():
 
 
 def test_hand_contact_then_timeout_keeps_both_in_order():
-    j, clock = OutcomeJudge(dataclasses.replace(CFG, timeout_s=0.5), DT), Clock()
+    j, clock = OutcomeJudge(dataclasses.replace(GOES_ON, timeout_s=0.5), DT), Clock()
     feed(j, clock, 10, hand=True)
     feed(j, clock, 200)
     assert j.done
@@ -213,7 +231,7 @@ def test_no_drop(kw):
 
 
 def test_hand_contact_then_drop():
-    j, clock = OutcomeJudge(CFG, DT), Clock()
+    j, clock = OutcomeJudge(GOES_ON, DT), Clock()
     feed(j, clock, 2, hand=True)
     feed(j, clock, 1, released=True, table=True)
     assert j.done and j.failures == ["hand_contact", "drop"] and j.outcome == "hand_contact"

@@ -322,6 +322,7 @@ class HandoverWorld:
         self._drive_fingers(self.config.gripper_contact_force_n if closed else self.config.gripper_force_n)
 
     def _drive_fingers(self, force_n: float) -> None:
+        self._finger_force_n = force_n
         target = 0.0 if self.gripper_closed else FINGER_OPEN_M
         pb.setJointMotorControlArray(self.robot, FINGER_JOINTS, pb.POSITION_CONTROL,
                                      targetPositions=[target, target], forces=[force_n] * 2,
@@ -386,7 +387,9 @@ class HandoverWorld:
                                          targetVelocities=dq.tolist(), forces=ARM_FORCES,
                                          positionGains=self._arm_gains, physicsClientId=cid)
         if self.gripper_closed and self._grip_building_since is not None:
-            self._drive_fingers(self._grip_force(t_next))
+            force = self._grip_force(t_next)
+            if force != self._finger_force_n:  # only while the grip builds, not every step after
+                self._drive_fingers(force)
         pb.stepSimulation(physicsClientId=cid)
         self.time = t_next
         if self.follower.moving and not self.follower.reflexing and self.config.reflex_tracking_error_rad > 0:

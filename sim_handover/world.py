@@ -2,9 +2,10 @@
 
 World frame = robot base (x toward the person, y to the robot's left, z up); the table top
 is the z = 0 plane in front of the robot. Until release, the object follows the person's
-hand through a force-limited fixed constraint (the hand's grip); the hand itself is a static
-body moved kinematically. After release the object is a free dynamic body and the hand pulls
-back toward the person.
+hand through the person's hold: a compliant wrench of limited strength (sim_handover/hold.py),
+or in the worlds before session 34 a force-limited fixed constraint; the hand itself is a
+static body moved kinematically. After release the hold loosens to nothing, the object is a
+free dynamic body and the hand pulls back toward the person.
 """
 
 from __future__ import annotations
@@ -30,15 +31,23 @@ from sim_handover.kinematics import (
     pose_from_pb,
     quiet_stdout,
 )
+from sim_handover.hold import BodyState, HoldGains, HoldTarget, hold_wrench
 from sim_handover.hand import Grip, HoldPose, R_world_hand, hand_parts_for
 from sim_handover.interface import JointLimits
 from sim_handover.motions import Motion
 from sim_handover.panda_dynamics import identified_panda_urdf
 from sim_handover.objects import MAX_PARTS, ObjectModel
 from sim_handover.shapes import Part, TriMesh, body_mesh
-from sim_handover.transforms import invert, make_pose, transform_points
+from sim_handover.transforms import (
+    invert,
+    make_pose,
+    quat_wxyz_from_xyzw,
+    rotation_from_quat,
+    transform_points,
+)
 
 FINGER_LINKS = (9, 10)
+GRAVITY = (0.0, 0.0, -9.81)
 ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 # fingers still this long after a close command have not started yet, not stalled
 FINGER_START_S = 0.05
@@ -75,7 +84,17 @@ class WorldConfig:
     gripper_force_ramp_s: float = 0.1
     finger_stall_mps: float = 0.005  # the two fingers' speeds together
     finger_friction: float = 1.5
-    grip_force_n: float = 40.0  # the person's hold on the object
+    grip_force_n: float = 40.0  # the person's hold on the object: the most force it puts up
+    # The hold is a spring and a damper about the person's path (sim_handover/hold.py), of the
+    # order of a human arm's endpoint stiffness and damping; it gives way to the fingers instead
+    # of answering their first touch with the whole grip_force_n. False: the rigid, force-capped
+    # constraint of the worlds before session 34.
+    compliant_hold: bool = True
+    hold_stiffness_n_per_m: float = 500.0
+    hold_damping_ns_per_m: float = 10.0
+    hold_rotational_stiffness_nm_per_rad: float = 2.0
+    hold_rotational_damping_nms_per_rad: float = 0.05
+    hold_torque_nm: float = 5.0  # HandoverSim's per-axis torque on its held objects
     table_size_m: tuple[float, float, float] = (0.9, 1.4, 0.05)
     table_centre_x_m: float = 0.6
     release_hold_s: float = 0.1
@@ -93,6 +112,10 @@ class WorldConfig:
                              f"got {self.gripper_contact_force_n}")
         if self.gripper_force_ramp_s < 0:
             raise ValueError(f"gripper_force_ramp_s must be at least 0, got {self.gripper_force_ramp_s}")
+        for name in ("hold_stiffness_n_per_m", "hold_damping_ns_per_m", "hold_rotational_stiffness_nm_per_rad",
+                     "hold_rotational_damping_nms_per_rad", "hold_torque_nm", "grip_force_n"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be at least 0, got {getattr(self, name)}")
         if self.physics_hz < 240:
             raise ValueError(f"physics_hz of at least 240 (contacts need it), got {self.physics_hz}")
 
@@ -137,7 +160,7 @@ class HandoverWorld:
         p = self.p
         p.setAdditionalSearchPath(pybullet_data.getDataPath())
         p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=50, deterministicOverlappingPairs=1)
-        p.setGravity(0, 0, -9.81)
+        p.setGravity(*GRAVITY)
 
         size = np.asarray(config.table_size_m)
         self.table_parts = [Part("box", tuple(size), make_pose((config.table_centre_x_m, 0, -size[2] / 2)))]
@@ -163,10 +186,23 @@ class HandoverWorld:
         T_obj = self.T_world_obj_held(0.0)
         pos, orn = pb_from_pose(T_obj)
         p.resetBasePositionAndOrientation(self.object, pos, orn)
-        self.hold_constraint: int | None = p.createConstraint(
-            self.object, -1, -1, -1, pb.JOINT_FIXED, jointAxis=[0, 0, 0], parentFramePosition=[0, 0, 0],
-            childFramePosition=pos, childFrameOrientation=orn)
-        p.changeConstraint(self.hold_constraint, maxForce=config.grip_force_n)
+        self.hold_constraint: int | None = None  # the rigid hold's constraint
+        if config.compliant_hold:
+            dynamics = p.getDynamicsInfo(self.object, -1)
+            R_com_inertia = rotation_from_quat(quat_wxyz_from_xyzw(dynamics[4]))
+            self._inertia_com = R_com_inertia @ np.diag(dynamics[2]) @ R_com_inertia.T  # in the object's frame
+            self._hold_gains = HoldGains(config.hold_stiffness_n_per_m, config.hold_damping_ns_per_m,
+                                         config.hold_rotational_stiffness_nm_per_rad,
+                                         config.hold_rotational_damping_nms_per_rad, config.grip_force_n,
+                                         config.hold_torque_nm)
+        else:
+            self.hold_constraint = p.createConstraint(
+                self.object, -1, -1, -1, pb.JOINT_FIXED, jointAxis=[0, 0, 0], parentFramePosition=[0, 0, 0],
+                childFramePosition=pos, childFrameOrientation=orn)
+            p.changeConstraint(self.hold_constraint, maxForce=config.grip_force_n)
+        # the person's path at the last two steps (the compliant hold's feedforward)
+        self._path = (self.motion.position(-self.dt), self.motion.position(0.0))
+        self.hold_strength_n: float | None = config.grip_force_n  # the most force the hold puts up; None: let go
         self._place_hand(T_obj @ self.T_obj_hand)
         T_world_hand = T_obj @ self.T_obj_hand
         self._held_orn_xyzw = orn
@@ -343,6 +379,46 @@ class HandoverWorld:
         return (self.time - self._closed_at >= FINGER_START_S - 1e-9
                 and self.finger_speed() < self.config.finger_stall_mps)
 
+    # --- the person's hold -----------------------------------------------------------------
+
+    def _hold(self, position: np.ndarray, moving: bool, strength: float) -> None:
+        """Hold the object at ``position`` over the next step with ``strength`` of the full
+        hold (0: the hand has let go); ``moving``: the person's path goes on to there."""
+        cid = self._client_id
+        if not strength > 0:
+            if self.hold_constraint is not None:
+                self.p.removeConstraint(self.hold_constraint)
+                self.hold_constraint = None
+            self.hold_strength_n = None
+            return
+        self.hold_strength_n = self.config.grip_force_n * strength
+        if self.hold_constraint is not None:
+            if moving:
+                pb.changeConstraint(self.hold_constraint, jointChildPivot=position,
+                                    jointChildFrameOrientation=self._held_orn_xyzw, maxForce=self.hold_strength_n,
+                                    physicsClientId=cid)
+            else:
+                pb.changeConstraint(self.hold_constraint, maxForce=self.hold_strength_n, physicsClientId=cid)
+        else:
+            before, now = self._path
+            if moving:
+                velocity = (position - now) / self.dt
+                acceleration = (position - 2 * now + before) / self.dt**2
+            else:
+                velocity = acceleration = np.zeros(3)
+            com, orn = pb.getBasePositionAndOrientation(self.object, physicsClientId=cid)
+            linear, angular = pb.getBaseVelocity(self.object, physicsClientId=cid)
+            R = rotation_from_quat(quat_wxyz_from_xyzw(orn))
+            force, torque = hold_wrench(
+                BodyState(np.asarray(com), np.asarray(linear), R, np.asarray(angular)),
+                HoldTarget(position, velocity, acceleration, self.R_world_obj),
+                self._hold_gains.scaled(strength), self.obj.mass_kg, R @ self._inertia_com @ R.T,
+                GRAVITY, self.dt)
+            pb.applyExternalForce(self.object, -1, force.tolist(), com, pb.WORLD_FRAME, physicsClientId=cid)
+            pb.applyExternalTorque(self.object, -1, torque.tolist(), pb.WORLD_FRAME, physicsClientId=cid)
+        if moving:
+            self._path = (self._path[1], position)
+
     # --- stepping -------------------------------------------------------------------------
 
     def step(self) -> ContactState:
@@ -353,20 +429,15 @@ class HandoverWorld:
         if not self.released:
             # the held orientation is fixed, so per step only the two positions change
             position = self.motion.position(t_next)
-            pb.changeConstraint(self.hold_constraint, jointChildPivot=position,
-                                jointChildFrameOrientation=self._held_orn_xyzw, maxForce=self.config.grip_force_n,
-                                physicsClientId=cid)
+            self._hold(position, moving=True, strength=1.0)
             pb.resetBasePositionAndOrientation(self.hand, position + self._hand_offset_world, self._hand_orn_xyzw,
                                                physicsClientId=cid)
         else:
             opening = t_next - self.release_time
-            if self.hold_constraint is not None:
-                if opening < self.config.hand_opening_s:
-                    pb.changeConstraint(self.hold_constraint, physicsClientId=cid,
-                                        maxForce=self.config.grip_force_n * (1 - opening / self.config.hand_opening_s))
-                else:
-                    self.p.removeConstraint(self.hold_constraint)
-                    self.hold_constraint = None
+            if self.hold_strength_n is not None:
+                # the hand stays where it let go
+                self._hold(self._path[1], moving=False, strength=max(1 - opening / self.config.hand_opening_s, 0.0)
+                           if self.config.hand_opening_s > 0 else 0.0)
             retract = self.T_world_hand_at_release.copy()
             back = self.config.hand_retract_speed_mps * min(max(opening - self.config.hand_opening_s, 0.0), 1.0)
             retract[:3, 3] += retract[:3, 0] * back

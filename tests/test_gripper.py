@@ -15,6 +15,9 @@ from sim_handover.world import FINGER_JOINTS, WorldConfig
 
 KEY = TrialKey("medicine_box", "middle", 0, 0)  # a still hand: the grasp below stays put
 OFF_CENTRE_M = 0.012  # the hand this far to one side: one finger meets the box first
+# the person's rigid hold keeps the box where the first finger meets it, so the forces measured
+# are the gripper's alone (a compliant hold lets the box give way to the finger)
+GRIPPER_WORLD = WorldConfig(compliant_hold=False)
 
 
 def _close(world_config: WorldConfig, off_centre_m: float, approach: bool = True, seconds: float = 0.6):
@@ -44,7 +47,7 @@ def _close(world_config: WorldConfig, off_centre_m: float, approach: bool = True
 
 
 def test_one_finger_pushes_lightly_then_the_grip_builds_over_the_ramp():
-    c = WorldConfig()
+    c = GRIPPER_WORLD
     steps, dt = _close(c, OFF_CENTRE_M)
     one_finger = [s for s in steps if sum(s[1]) == 1 and s[2] is None]
     assert len(one_finger) >= 10, "the off-centre hand should meet the box with one finger first"
@@ -64,14 +67,14 @@ def test_one_finger_pushes_lightly_then_the_grip_builds_over_the_ramp():
 def test_at_full_force_from_the_start_the_first_finger_pushes_hard():
     """The world before session 33 (gripper_contact_force_n = gripper_force_n): the first finger
     to meet the box pushes it, and so the wrist, with far more than the light push."""
-    c = WorldConfig()
+    c = GRIPPER_WORLD
     steps, _ = _close(dataclasses.replace(c, gripper_contact_force_n=c.gripper_force_n), OFF_CENTRE_M)
     one_finger = [max(f) for _, touching, _, f in steps if sum(touching) == 1]
-    assert one_finger and max(one_finger) > 3 * WorldConfig().gripper_contact_force_n
+    assert one_finger and max(one_finger) > 3 * c.gripper_contact_force_n
 
 
 def test_fingers_closing_on_nothing_build_the_grip_once_they_stall():
-    c = WorldConfig()
+    c = GRIPPER_WORLD
     steps, dt = _close(c, 0.0, approach=False, seconds=1.5)
     assert not any(any(touching) for _, touching, _, _ in steps)
     moving = [max(f) for _, _, since, f in steps if since is None]

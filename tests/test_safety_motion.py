@@ -14,7 +14,7 @@ from app.robot_model import PANDA_JOINT_LIMITS, PandaRobotModel
 from safety.stage import PersonView, SafetyStage
 from sim_handover.follower import JointFollower
 from sim_handover.kinematics import PandaKinematics
-from sim_handover.trial import TrialKey, TrialRunner
+from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
 from sim_handover.world import WorldConfig
 
 HOME = np.array(WorldConfig().home_joints)
@@ -156,8 +156,11 @@ def test_stale_perception_stops_and_fresh_perception_resumes():
 def test_collision_reflex_bounds_the_tracking_error_when_a_contact_holds_the_arm():
     # the expert's fingers strike the held newspaper on this trial: without the reflex the wrist
     # fell far behind its reference and kept pushing against the person's grip; a reflex that
-    # jumped the reference to the measured state commanded 25 times the rated acceleration
-    runner = TrialRunner(TrialKey("newspaper", "middle", 2, 0), make_policy("expert"), to_joints=LockstepSafety())
+    # jumped the reference to the measured state commanded 25 times the rated acceleration. The
+    # person's grip here is the rigid hold of the worlds before session 34: the compliant hold
+    # gives way to the fingers, and the arm is never held back
+    runner = TrialRunner(TrialKey("newspaper", "middle", 2, 0), make_policy("expert"),
+                         TrialConfig(world=WorldConfig(compliant_hold=False)), to_joints=LockstepSafety())
     threshold = runner.world.config.reflex_tracking_error_rad
     worst = 0.0
     step = runner.physics_step

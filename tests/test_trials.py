@@ -30,6 +30,7 @@ from sim_handover.outcomes import FAILURES, OUTCOMES, summarize
 from sim_handover.hand import candidate_grips
 from sim_handover.objects import HOUSEHOLD_OBJECTS, household_object
 from sim_handover.trial import TrialConfig, TrialKey, TrialResult, TrialRunner, build_world, grasp_set
+from sim_handover.world import WorldConfig
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_TRIES = 3
@@ -174,10 +175,11 @@ def test_contact_and_release_are_events_as_they_happen():
     assert result.to_json()["final_close_grasp_error_m"] == result.final_close_grasp_error_m
 
 
-def test_the_person_opens_the_hand_over_the_opening_time_then_withdraws():
+@pytest.mark.parametrize("compliant_hold", [True, False])
+def test_the_person_opens_the_hand_over_the_opening_time_then_withdraws(compliant_hold):
     """Released, the hold's force ramps to zero over hand_opening_s while the hand stays where
     it let go; only then is the hold gone and the hand withdrawing."""
-    config = TrialConfig()
+    config = TrialConfig(world=WorldConfig(compliant_hold=compliant_hold))
     runner = TrialRunner(TrialKey("mug", "middle", 0, 0), ExpertPlanner(), config)
     w = runner.world
     forces, hand_moves, at_release = [], [], []
@@ -189,8 +191,9 @@ def test_the_person_opens_the_hand_over_the_opening_time_then_withdraws():
             if not at_release:
                 at_release.append(w.T_world_hand()[:3, 3])
             opening = w.time - w.release_time
-            held = w.hold_constraint is not None
-            forces.append((opening, w.p.getConstraintInfo(w.hold_constraint)[10] if held else None))
+            if w.hold_constraint is not None:  # the rigid hold's force cap is its constraint's
+                assert w.p.getConstraintInfo(w.hold_constraint)[10] == pytest.approx(w.hold_strength_n)
+            forces.append((opening, w.hold_strength_n))
             hand_moves.append((opening, float(np.linalg.norm(w.T_world_hand()[:3, 3] - at_release[0]))))
         return going_on
 

@@ -219,18 +219,23 @@ def _realtime_trials(keys, policy: str, trial_config: TrialConfig, config: Path 
     return results
 
 
-def compare(a: tyro.conf.Positional[Path], b: tyro.conf.Positional[Path]) -> None:
+def compare(a: tyro.conf.Positional[Path], b: tyro.conf.Positional[Path], plot: Path | None = None) -> None:
     """Compare two Trials JSON files trial by trial (lockstep against realtime, or two policies on
-    the same scenes: the successes each has alone and their exact McNemar p-value).
+    the same scenes: the successes each has alone and their exact McNemar p-value, and the trials
+    whose measured joint figures go over a rated limit).
 
     Args:
         a: first Trials JSON (``handover trials --out``).
         b: second Trials JSON.
+        plot: also write a PNG of each trial's measured joint peak in a against b.
     """
-    from app.compare import compare_trials, format_comparison, load_trials_document, machine_note
+    from app.compare import compare_trials, format_comparison, load_trials_document, machine_note, plot_joint_peaks
 
     doc_a, doc_b = load_trials_document(a), load_trials_document(b)
-    print(format_comparison(compare_trials(doc_a, doc_b), a.name, b.name))
+    comparison = compare_trials(doc_a, doc_b)
+    print(format_comparison(comparison, a.name, b.name))
+    if plot is not None:
+        print(f"wrote {plot_joint_peaks(comparison, a.name, b.name, plot)}")
     note = machine_note(doc_a, doc_b, a.name, b.name)
     if note:
         print(note)

@@ -16,7 +16,10 @@ import json
 import math
 from pathlib import Path
 
+from sim_handover.outcomes import joint_peak, over_limit
+
 KEY_FIELDS = ("object", "setting", "repeat", "seed")
+PLOT_FLOOR = 0.2  # a trial the arm hardly moved in (a stop at once) would stretch the log axes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +31,9 @@ class Comparison:
     disagreements: list[dict]  # {"object", "setting", "repeat", "seed", "a", "b"}
     success_a: int  # of the matched trials
     success_b: int
+    # the matched trials' measured joint peaks (largest fraction of a rated limit), where both
+    # records have them: (object, setting, repeat, seed, peak in a, peak in b)
+    joint_peaks: list[tuple] = dataclasses.field(default_factory=list)
 
     @property
     def agreement(self) -> float | None:
@@ -64,9 +70,11 @@ def compare_trials(doc_a: dict, doc_b: dict) -> Comparison:
     common = sorted(a.keys() & b.keys())
     differ = [dict(zip(KEY_FIELDS, k), a=a[k]["outcome"], b=b[k]["outcome"]) for k in common
               if a[k]["outcome"] != b[k]["outcome"]]
+    peaks = [(*k, joint_peak(a[k]), joint_peak(b[k])) for k in common]
     return Comparison(len(common), len(common) - len(differ), len(a.keys() - b.keys()), len(b.keys() - a.keys()),
                       differ, sum(a[k]["outcome"] == "success" for k in common),
-                      sum(b[k]["outcome"] == "success" for k in common))
+                      sum(b[k]["outcome"] == "success" for k in common),
+                      [row for row in peaks if row[-2] is not None and row[-1] is not None])
 
 
 def machine_note(doc_a: dict, doc_b: dict, name_a: str, name_b: str) -> str | None:
@@ -98,6 +106,51 @@ def format_comparison(c: Comparison, name_a: str, name_b: str) -> str:
         lines.append(f"success {name_a} {100 * c.success_a / c.matched:.1f}%, {name_b} "
                      f"{100 * c.success_b / c.matched:.1f}%; success only in {name_a}: {c.success_only_a}, "
                      f"only in {name_b}: {c.success_only_b}; exact McNemar p = {c.mcnemar_p:.3f} (two-sided)")
+    if c.joint_peaks:
+        def over(peaks: list[float]) -> str:
+            return f"{sum(map(over_limit, peaks))} (largest {max(peaks):.2f})"
+        lines.append(f"measured joint figures over a rated limit, of {len(c.joint_peaks)} trials with them: "
+                     f"{name_a} {over([r[-2] for r in c.joint_peaks])}, {name_b} {over([r[-1] for r in c.joint_peaks])}")
     lines += [f"  {d['object']}/{d['setting']}/r{d['repeat']} (seed {d['seed']}): {d['a']} vs {d['b']}"
               for d in c.disagreements]
     return "\n".join(lines)
+
+
+def plot_joint_peaks(c: Comparison, name_a: str, name_b: str, out: Path) -> Path:
+    """Each matched trial's measured joint peak in one document against the other (log axes),
+    the rated limit drawn on both: a trial above the diagonal went further toward a limit in b."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullFormatter
+
+    if not c.joint_peaks:
+        raise SystemExit("error: no trial in both documents has its joint figures (run with the safety layer on)")
+    a = [r[-2] for r in c.joint_peaks]
+    b = [r[-1] for r in c.joint_peaks]
+    low, high = PLOT_FLOOR, max(max(a + b) * 1.25, 1.5)
+    fig, ax = plt.subplots(figsize=(5.5, 5.2))
+    ax.scatter([max(x, low) for x in a], [max(y, low) for y in b], s=14, alpha=0.6, color="tab:blue", edgecolors="none")
+    ax.plot([low, high], [low, high], color="0.6", lw=0.8, ls=":")
+    ax.axvline(1.0, color="tab:red", lw=1.0)
+    ax.axhline(1.0, color="tab:red", lw=1.0)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlim(low, high)
+    ax.set_ylim(low, high)
+    ticks = [t for t in (0.2, 0.5, 1, 2, 5, 10, 20, 50, 100) if low <= t <= high]
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_major_locator(FixedLocator(ticks))
+        axis.set_major_formatter(FormatStrFormatter("%g"))
+        axis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel(f"{name_a}: {sum(map(over_limit, a))} of {len(a)} trials over a limit")
+    ax.set_ylabel(f"{name_b}: {sum(map(over_limit, b))} of {len(b)} trials over a limit")
+    ax.set_title("each trial's measured joint peak, fraction of the rated limit\n"
+                 f"(velocity, acceleration or jerk; red: the limit; below {PLOT_FLOOR} drawn at it)", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -29,15 +29,26 @@ JOINT_FIGURES = {"commanded": "max_commanded_joint", "measured": "max_joint", "f
 RATIO_ROUNDING = 1e-9  # a ruckig trajectory at its limit computes to 1 + 5e-15 of it
 
 
+def joint_peak(row: dict, kind: str = "measured") -> float | None:
+    """A trial's largest fraction of a rated joint limit (velocity, acceleration or jerk) of one
+    kind of joint figure; None for a record without the figures (no safety layer, errors)."""
+    prefix = JOINT_FIGURES[kind]
+    if row.get(f"{prefix}_acceleration_ratio") is None:
+        return None
+    return max(row[f"{prefix}_{q}_ratio"] for q in ("velocity", "acceleration", "jerk"))
+
+
+def over_limit(peak: float) -> bool:
+    return peak > 1 + RATIO_ROUNDING
+
+
 def _joint_limits(rows: list[dict]) -> dict:
-    """For each kind of joint figure: how many trials went over a rated limit (velocity,
-    acceleration or jerk) and the largest fraction of a limit reached; trials without the
-    figures (no safety layer, errors) are left out."""
+    """For each kind of joint figure: how many trials went over a rated limit and the largest
+    fraction of a limit reached; trials without the figures are left out."""
     out = {}
-    for kind, prefix in JOINT_FIGURES.items():
-        peaks = [max(r[f"{prefix}_{q}_ratio"] for q in ("velocity", "acceleration", "jerk")) for r in rows
-                 if r.get(f"{prefix}_acceleration_ratio") is not None]
-        out[kind] = {"n": len(peaks), "over_limit": sum(p > 1 + RATIO_ROUNDING for p in peaks),
+    for kind in JOINT_FIGURES:
+        peaks = [p for p in (joint_peak(r, kind) for r in rows) if p is not None]
+        out[kind] = {"n": len(peaks), "over_limit": sum(map(over_limit, peaks)),
                      "max_ratio": max(peaks) if peaks else None}
     return out
 

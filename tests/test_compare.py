@@ -6,7 +6,14 @@ import json
 
 import pytest
 
-from app.compare import compare_trials, format_comparison, load_trials_document, machine_note, mcnemar_exact_p
+from app.compare import (
+    compare_trials,
+    format_comparison,
+    load_trials_document,
+    machine_note,
+    mcnemar_exact_p,
+    plot_joint_peaks,
+)
 
 
 def doc(*outcomes_by_key):
@@ -58,3 +65,31 @@ def test_documents_from_different_machines_get_a_note():
     assert "a.json ran on Xeon, 2 cores, b.json on EPYC, 2 cores" in machine_note(xeon, zen, "a.json", "b.json")
     assert machine_note(xeon, dict(xeon), "a", "b") is None
     assert machine_note(xeon, doc(), "a", "b") is None  # a document from before machines were recorded
+
+
+def _with_joint_peaks(document: dict, *peaks) -> dict:
+    """The document's trials given measured joint figures, each trial's peak on one quantity."""
+    for trial, (quantity, peak) in zip(document["trials"], peaks):
+        trial.update({f"max_joint_{q}_ratio": 0.1 for q in ("velocity", "acceleration", "jerk")})
+        trial[f"max_joint_{quantity}_ratio"] = peak
+    return document
+
+
+def test_trials_over_a_rated_joint_limit_are_counted_and_plotted(tmp_path):
+    keys = (("mug", "left", 1, "success"), ("pen", "left", 2, "drop"), ("plate", "left", 3, "success"))
+    a = _with_joint_peaks(doc(*keys), ("acceleration", 1.5), ("jerk", 2.0), ("velocity", 0.9))
+    b = _with_joint_peaks(doc(*keys), ("acceleration", 0.8), ("jerk", 0.7), ("velocity", 1.0))  # at the limit: not over
+    c = compare_trials(a, b)
+    assert [row[-2:] for row in c.joint_peaks] == [(1.5, 0.8), (2.0, 0.7), (0.9, 1.0)]
+    text = format_comparison(c, "a.json", "b.json")
+    assert "over a rated limit, of 3 trials with them: a.json 2 (largest 2.00), b.json 0 (largest 1.00)" in text
+    png = plot_joint_peaks(c, "a.json", "b.json", tmp_path / "figures" / "peaks.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_trials_without_joint_figures_are_left_out_and_cannot_be_plotted(tmp_path):
+    keys = (("mug", "left", 1, "success"),)
+    c = compare_trials(_with_joint_peaks(doc(*keys), ("jerk", 3.0)), doc(*keys))  # b: no safety layer
+    assert c.joint_peaks == [] and "joint figures" not in format_comparison(c, "a", "b")
+    with pytest.raises(SystemExit, match="no trial in both documents has its joint figures"):
+        plot_joint_peaks(c, "a", "b", tmp_path / "peaks.png")

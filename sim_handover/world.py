@@ -38,13 +38,7 @@ from sim_handover.motions import Motion
 from sim_handover.panda_dynamics import identified_panda_urdf
 from sim_handover.objects import MAX_PARTS, ObjectModel
 from sim_handover.shapes import Part, TriMesh, body_mesh
-from sim_handover.transforms import (
-    invert,
-    make_pose,
-    quat_wxyz_from_xyzw,
-    rotation_from_quat,
-    transform_points,
-)
+from sim_handover.transforms import invert, make_pose, transform_points
 
 FINGER_LINKS = (9, 10)
 GRAVITY = (0.0, 0.0, -9.81)
@@ -85,9 +79,9 @@ class WorldConfig:
     finger_stall_mps: float = 0.005  # the two fingers' speeds together
     finger_friction: float = 1.5
     grip_force_n: float = 40.0  # the person's hold on the object: the most force it puts up
-    # The hold is a spring and a damper about the person's path (sim_handover/hold.py), of the
-    # order of a human arm's endpoint stiffness and damping; it gives way to the fingers instead
-    # of answering their first touch with the whole grip_force_n. False: the rigid, force-capped
+    # The hold is a spring and a damper about the person's path (sim_handover/hold.py; the gains
+    # are a modelling choice, not fitted to people); it gives way to the fingers instead of
+    # answering their first touch with the whole grip_force_n. False: the rigid, force-capped
     # constraint of the worlds before session 34.
     compliant_hold: bool = True
     hold_stiffness_n_per_m: float = 500.0
@@ -118,6 +112,13 @@ class WorldConfig:
                 raise ValueError(f"{name} must be at least 0, got {getattr(self, name)}")
         if self.physics_hz < 240:
             raise ValueError(f"physics_hz of at least 240 (contacts need it), got {self.physics_hz}")
+
+
+def hold_gains(config: WorldConfig) -> HoldGains:
+    """The compliant hold's full gains, its strength grip_force_n."""
+    return HoldGains(config.hold_stiffness_n_per_m, config.hold_damping_ns_per_m,
+                     config.hold_rotational_stiffness_nm_per_rad, config.hold_rotational_damping_nms_per_rad,
+                     config.grip_force_n, config.hold_torque_nm)
 
 
 @dataclasses.dataclass
@@ -189,12 +190,9 @@ class HandoverWorld:
         self.hold_constraint: int | None = None  # the rigid hold's constraint
         if config.compliant_hold:
             dynamics = p.getDynamicsInfo(self.object, -1)
-            R_com_inertia = rotation_from_quat(quat_wxyz_from_xyzw(dynamics[4]))
+            R_com_inertia = pose_from_pb((0.0, 0.0, 0.0), dynamics[4])[:3, :3]
             self._inertia_com = R_com_inertia @ np.diag(dynamics[2]) @ R_com_inertia.T  # in the object's frame
-            self._hold_gains = HoldGains(config.hold_stiffness_n_per_m, config.hold_damping_ns_per_m,
-                                         config.hold_rotational_stiffness_nm_per_rad,
-                                         config.hold_rotational_damping_nms_per_rad, config.grip_force_n,
-                                         config.hold_torque_nm)
+            self._hold_gains = hold_gains(config)
         else:
             self.hold_constraint = p.createConstraint(
                 self.object, -1, -1, -1, pb.JOINT_FIXED, jointAxis=[0, 0, 0], parentFramePosition=[0, 0, 0],
@@ -408,12 +406,12 @@ class HandoverWorld:
                 velocity = acceleration = np.zeros(3)
             com, orn = pb.getBasePositionAndOrientation(self.object, physicsClientId=cid)
             linear, angular = pb.getBaseVelocity(self.object, physicsClientId=cid)
-            R = rotation_from_quat(quat_wxyz_from_xyzw(orn))
+            R = pose_from_pb(com, orn)[:3, :3]
+            gains = self._hold_gains if strength == 1.0 else self._hold_gains.scaled(strength)
             force, torque = hold_wrench(
                 BodyState(np.asarray(com), np.asarray(linear), R, np.asarray(angular)),
                 HoldTarget(position, velocity, acceleration, self.R_world_obj),
-                self._hold_gains.scaled(strength), self.obj.mass_kg, R @ self._inertia_com @ R.T,
-                GRAVITY, self.dt)
+                gains, self.obj.mass_kg, R @ self._inertia_com @ R.T, GRAVITY, self.dt)
             pb.applyExternalForce(self.object, -1, force.tolist(), com, pb.WORLD_FRAME, physicsClientId=cid)
             pb.applyExternalTorque(self.object, -1, torque.tolist(), pb.WORLD_FRAME, physicsClientId=cid)
         if moving:

@@ -9,14 +9,12 @@ from hypothesis import given, settings, strategies as st
 from sim_handover.hold import BodyState, HoldGains, HoldTarget, hold_wrench
 from sim_handover.transforms import rotation_about_axis, rotation_angle
 from sim_handover.trial import TrialConfig, TrialKey, build_world
-from sim_handover.world import GRAVITY, WorldConfig
+from sim_handover.world import GRAVITY, WorldConfig, hold_gains
 
 DT = 1 / 240
 G = np.array(GRAVITY)
 DEFAULTS = WorldConfig()
-GAINS = HoldGains(DEFAULTS.hold_stiffness_n_per_m, DEFAULTS.hold_damping_ns_per_m,
-                  DEFAULTS.hold_rotational_stiffness_nm_per_rad, DEFAULTS.hold_rotational_damping_nms_per_rad,
-                  DEFAULTS.grip_force_n, DEFAULTS.hold_torque_nm)
+GAINS = hold_gains(DEFAULTS)
 PEN_MASS = 0.02
 PEN_INERTIA = np.diag([1e-7, 2e-5, 2e-5])  # a thin rod along x
 

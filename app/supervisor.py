@@ -63,6 +63,9 @@ class NodeSpec:
             raise ValueError(f"node {self.name!r}: argv must be a non-empty tuple of strings, got {self.argv!r}")
 
 
+_LEAST_COUNTS = {"max_restarts": 0, "node_math_threads": 1}  # SupervisorConfig's counts, not seconds
+
+
 @dataclasses.dataclass(frozen=True)
 class SupervisorConfig:
     """All the supervisor's numbers (seconds unless named otherwise)."""
@@ -76,13 +79,20 @@ class SupervisorConfig:
     backoff_max_s: float = 8.0
     stop_timeout_s: float = 5.0  # SIGTERM -> SIGKILL at shutdown
     poll_s: float = 0.05  # supervision loop period
+    # threads each node's numeric libraries may run (torch's and Open3D's OpenMP, OpenBLAS,
+    # MKL): batch-1 inference is no faster on two (the shipped actor and grasp evaluator
+    # take about 1 ms either way), and with two the pipeline's capture-to-command p99 was
+    # twice as long (README), likely as OpenMP's workers spin a while after each call on the
+    # core the next node in the chain wakes on
+    node_math_threads: int = 1
 
     def __post_init__(self):
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
-            if field.name == "max_restarts":
-                if not isinstance(value, int) or value < 0:
-                    raise ValueError(f"SupervisorConfig.max_restarts must be an integer >= 0, got {value!r}")
+            if field.name in _LEAST_COUNTS:
+                least = _LEAST_COUNTS[field.name]
+                if not isinstance(value, int) or value < least:
+                    raise ValueError(f"SupervisorConfig.{field.name} must be an integer >= {least}, got {value!r}")
             elif not (isinstance(value, (int, float)) and value > 0):
                 raise ValueError(f"SupervisorConfig.{field.name} must be > 0 seconds, got {value!r}")
         if self.hung_after_s < self.stale_after_s:
@@ -91,6 +101,12 @@ class SupervisorConfig:
         if self.backoff_max_s < self.backoff_initial_s:
             raise ValueError(f"SupervisorConfig.backoff_max_s ({self.backoff_max_s}) must be >= "
                              f"backoff_initial_s ({self.backoff_initial_s})")
+
+
+def math_thread_env(threads: int) -> dict[str, str]:
+    """The environment that caps a new process's numeric libraries at ``threads`` threads
+    (read when each library loads; OpenBLAS falls back on ``OMP_NUM_THREADS``)."""
+    return {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
 
 
 def hang_reason(now_s: float, started_s: float, last_beat_s: float | None, config: SupervisorConfig) -> str | None:
@@ -220,7 +236,7 @@ class Supervisor:
             self._stop_all()
 
     def _start(self, child: _Child) -> None:
-        env = dict(os.environ, **{SUPERVISED_ENV: "1"})
+        env = dict(os.environ, **{SUPERVISED_ENV: "1"}, **math_thread_env(self.config.node_math_threads))
         try:
             proc = subprocess.Popen(child.spec.argv, stdin=subprocess.PIPE, env=env, start_new_session=True)
         except OSError as e:

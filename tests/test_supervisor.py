@@ -63,6 +63,7 @@ def test_describe_exit():
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"max_restarts": -1}, "max_restarts"),
+    ({"node_math_threads": 0}, "node_math_threads must be an integer >= 1"),
     ({"hung_after_s": 0.0}, "hung_after_s"),
     ({"stale_after_s": 1.0, "hung_after_s": 0.5}, "must be >= stale_after_s"),
     ({"backoff_initial_s": 2.0, "backoff_max_s": 1.0}, "backoff_max_s"),
@@ -235,6 +236,16 @@ def supervisor_process(endpoint: str):
         for pid in pids:  # never leave a child behind, whatever failed
             if running(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_nodes_start_with_the_configured_math_threads(endpoint, tmp_path, threads):
+    report = tmp_path / "threads.json"
+    spec = NodeSpec("policy", child_argv("policy", endpoint, "--report-threads", str(report)))
+    config = SupervisorConfig(**{**FAST.__dict__, "node_math_threads": threads})
+    with supervising([spec], config, endpoint) as (supervisor, monitor):
+        wait_for(report.exists, "the node's thread report")
+    assert json.loads(report.read_text()) == {"torch": threads, "OMP_NUM_THREADS": str(threads)}
 
 
 def test_sigint_to_the_supervisor_stops_every_node(endpoint):

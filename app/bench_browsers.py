@@ -1,16 +1,18 @@
 """Does watching slow the loop? ``handover bench pipeline --browsers N`` (issue 6: with two
 browsers connected, the end-to-end latency p99 may rise by at most 10%).
 
-Each round runs :func:`app.bench_stages.bench_pipeline_stages` three times on fresh
+Each round runs :func:`app.bench_stages.bench_pipeline_stages` four times on fresh
 pipelines: as it is; with a dashboard node process (started as ``handover run`` starts it)
 subscribed to the same namespace and N websocket clients that take every message it pushes and
 render nothing (viewers whose browsers run on other machines, as in a study: what serving them
-costs this machine); and with the dashboard and N headless Chromium browsers (Debian's chromium
-and chromium-driver, driven by selenium) showing its page. Rounds cycle the conditions
-(A/B/C/A/B/C), so the drift of a shared machine falls on all, and the figures are medians over
-rounds. The browsers render WebGL in software (no GPU here): what the watchers cost this
+costs this machine); with the dashboard and N headless Chromium browsers (Debian's chromium
+and chromium-driver, driven by selenium) showing its page; and with no dashboard beside N
+processes that only spin, started as the browsers are (the lowest priority there is): CPU
+taken by something that neither draws nor talks to the pipeline. Rounds cycle the conditions
+(A/B/C/D/A/B/C/D), so the drift of a shared machine falls on all, and the figures are medians
+over rounds. The browsers render WebGL in software (no GPU here): what the watchers cost this
 machine's cores is reported beside the latencies (``watch_cpu_cores``), since it is not the
-dashboard's throttle but the CPU they take from the pipeline.
+dashboard's throttle but the CPU they take from the pipeline, as the busy loops tell.
 """
 
 from __future__ import annotations
@@ -212,6 +214,36 @@ def watched_by_streams(session, namespace: str, clients: int, record: dict) -> I
                 viewers.kill()
 
 
+def _spin(spinning) -> None:
+    os.setsid()
+    idle_session()
+    spinning.release()
+    while True:
+        pass
+
+
+@contextlib.contextmanager
+def busy_loops(count: int, record: dict) -> Iterator[list[int]]:
+    """``count`` processes that only spin, each in a session of its own at the lowest priority
+    (:func:`app.priority.idle_session`, as the bench's browsers), running before this yields
+    their pids; ``record["watch_cpu_cores"]``: the CPU they took meanwhile."""
+    context = mp.get_context("spawn")
+    spinning = context.Semaphore(0)
+    loops = [context.Process(target=_spin, args=(spinning,), daemon=True) for _ in range(count)]
+    for loop in loops:
+        loop.start()
+    try:
+        for _ in loops:
+            if not spinning.acquire(timeout=PAGE_TIMEOUT_S):
+                raise RuntimeError(f"a busy loop did not start within {PAGE_TIMEOUT_S:.0f} s")
+        with _timed_cpu([psutil.Process(loop.pid) for loop in loops], record):
+            yield [loop.pid for loop in loops]
+    finally:
+        for loop in loops:
+            loop.kill()
+            loop.join()
+
+
 def _median_of(runs: list[dict], field: str) -> float:
     return float(np.median([r[LATENCY][field] for r in runs]))
 
@@ -237,16 +269,18 @@ def _ratio(base: dict, watched: dict, without: list[dict], with_watchers: list[d
 
 def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int = 2, rounds: int = 2,
                             browser_priority: str = "idle") -> dict:
-    """Bench JSON entries: ``pipeline_no_dashboard_ms``, ``pipeline_<N>_stream_viewers_ms`` and
-    ``pipeline_<N>_browsers_ms`` (capture to command, medians over ``rounds`` rounds of
-    ``frames`` frames each, the conditions in turn) and ``pipeline_stream_viewers_p99_ratio``,
-    ``pipeline_browsers_p99_ratio`` (watched / alone, against :data:`P99_RATIO_LIMIT`)."""
+    """Bench JSON entries: ``pipeline_no_dashboard_ms``, ``pipeline_<N>_stream_viewers_ms``,
+    ``pipeline_<N>_browsers_ms`` and ``pipeline_<N>_busy_loops_ms`` (capture to command,
+    medians over ``rounds`` rounds of ``frames`` frames each, the conditions in turn) and
+    ``pipeline_stream_viewers_p99_ratio``, ``pipeline_browsers_p99_ratio``,
+    ``pipeline_busy_loops_p99_ratio`` (with / alone, against :data:`P99_RATIO_LIMIT`)."""
     if browsers < 1 or rounds < 1:
         raise ValueError(f"browsers and rounds must be >= 1, got {browsers} and {rounds}")
-    without, streamed, browsed, stream_records, browser_records = [], [], [], [], []
+    without, streamed, browsed, spun, stream_records, browser_records, spin_records = [], [], [], [], [], [], []
     for i in range(rounds):
         print(f"round {i + 1}/{rounds}: the pipeline alone, then watched by a dashboard and {browsers} "
-              f"websocket viewers, then by a dashboard and {browsers} browsers", flush=True)
+              f"websocket viewers, then by a dashboard and {browsers} browsers, then beside {browsers} "
+              "busy loops", flush=True)
         without.append(bench_pipeline_stages(frames=frames, fps=fps))
         stream_records.append({})
         streamed.append(bench_pipeline_stages(
@@ -254,6 +288,9 @@ def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int
         browser_records.append({})
         browsed.append(bench_pipeline_stages(frames=frames, fps=fps, watchers=lambda s, ns: watched_by_browsers(
             s, ns, browsers, browser_records[-1], browser_priority)))
+        spin_records.append({})
+        spun.append(bench_pipeline_stages(frames=frames, fps=fps,
+                                          watchers=lambda s, ns: busy_loops(browsers, spin_records[-1])))
     base = _condition(without, "no dashboard")
     streams = _condition(
         streamed, f"dashboard node (nice 10, own session) + {browsers} websocket viewers that render "
@@ -265,6 +302,8 @@ def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int
                  f"{browser_priority} priority)",
         watch_cpu_cores=float(np.median([r["watch_cpu_cores"] for r in browser_records])),
         browser_priority=browser_priority)
+    loops = _condition(spun, f"no dashboard; {browsers} processes that only spin, idle priority (CPU load alone)",
+                       watch_cpu_cores=float(np.median([r["watch_cpu_cores"] for r in spin_records])))
     return {
         "pipeline_no_dashboard_ms": base,
         f"pipeline_{browsers}_stream_viewers_ms": streams,
@@ -272,4 +311,6 @@ def bench_pipeline_browsers(frames: int = 1000, fps: float = 30.0, browsers: int
         "pipeline_stream_viewers_p99_ratio": _ratio(base, streams, without, streamed, rounds,
                                                     f"{browsers} websocket viewers"),
         "pipeline_browsers_p99_ratio": _ratio(base, pages, without, browsed, rounds, f"{browsers} browsers"),
+        f"pipeline_{browsers}_busy_loops_ms": loops,
+        "pipeline_busy_loops_p99_ratio": _ratio(base, loops, without, spun, rounds, f"{browsers} busy loops"),
     }

@@ -8,8 +8,8 @@ import time
 import psutil
 import pytest
 
-from app.bench_browsers import (LATENCY, bench_pipeline_browsers, headless_chromium, listening_endpoint,
-                                watched_by_streams)
+from app.bench_browsers import (LATENCY, bench_pipeline_browsers, busy_loops, headless_chromium,
+                                listening_endpoint, watched_by_streams)
 from app.bench_pipeline import free_loopback_port
 from app.priority import autogroup_nice
 from app.bench_stages import bench_pipeline_stages
@@ -50,6 +50,19 @@ def test_websocket_viewers_receive_the_dashboard_stream():
     assert result[LATENCY]["n"] > 30  # the pipeline ran while watched
     assert record["viewer_kbps"] > 10.0  # each viewer got the live scene, not just the first push
     assert 0.0 < record["watch_cpu_cores"] < 2.0
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux scheduling classes")
+def test_busy_loops_spin_at_the_idle_priority_and_stop():
+    record: dict = {}
+    with busy_loops(2, record) as pids:
+        loops = [psutil.Process(pid) for pid in pids]
+        assert len(loops) == 2
+        assert {os.sched_getscheduler(p.pid) for p in loops} == {os.SCHED_IDLE}
+        assert {autogroup_nice(p.pid) for p in loops} <= {None, 19}
+        time.sleep(0.5)
+    assert record["watch_cpu_cores"] > 0.2  # they spun, on however few cores the machine spares
+    assert not any(p.is_running() and p.status() != psutil.STATUS_ZOMBIE for p in loops)
 
 
 def _scheduling_classes(driver) -> list[int]:

@@ -147,7 +147,7 @@ def bench_perception(config: TrialConfig, repeats: int, seed: int) -> dict:
 
 def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int = 10,
                    pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0,
-                   browser_priority: str = "idle") -> dict:
+                   browser_priority: str = "idle", browser_rounds: int = 2) -> dict:
     config = TrialConfig()
     results = {}
     if which == "faults":  # node processes and wall-clock trials: on its own
@@ -163,7 +163,7 @@ def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int
             from app.bench_browsers import bench_pipeline_browsers
 
             results.update(bench_pipeline_browsers(frames=pipeline_frames, fps=30.0, browsers=browsers,
-                                                   browser_priority=browser_priority))
+                                                   browser_priority=browser_priority, rounds=browser_rounds))
         else:
             results.update(bench_pipeline_stages(frames=pipeline_frames, fps=30.0))
     if which in ("policy", "all"):  # two threads: before pinning this process to a core

@@ -244,7 +244,7 @@ def compare(a: tyro.conf.Positional[Path], b: tyro.conf.Positional[Path], plot: 
 def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "policy", "faults", "all"]] = "all",
           out: Path | None = None, trials: int = 6, frames: int = 200, objects: int = 10,
           pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0,
-          browser_priority: Literal["idle", "normal"] = "idle",
+          browser_priority: Literal["idle", "normal"] = "idle", browser_rounds: int = 2,
           seed: int = 0) -> None:
     """Benchmarks; prints a table and writes the Bench JSON.
 
@@ -264,17 +264,20 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
         pipeline_frames: clouds sent at 30 fps through the pipeline bench.
         soak_s: stretch the pipeline bench to at least this long (300 for the 5-minute soak).
         browsers: with pipeline, time the stages alone, with a dashboard node and this many
-            websocket viewers that render nothing (browsers elsewhere), and with the dashboard
-            and this many headless Chromium pages, in turn, and report the p99 ratios.
+            websocket viewers that render nothing (browsers elsewhere), with the dashboard
+            and this many headless Chromium pages, and with no dashboard beside this many
+            busy loops at the lowest priority (CPU load alone), in turn, and report the p99
+            ratios.
         browser_priority: CPU priority of those browsers: idle (Linux's SCHED_IDLE class, as
             viewers on other machines would cost this one nothing) or normal (as they start).
+        browser_rounds: rounds of those conditions (the figures are medians over rounds).
         seed: seed of the benchmark trials.
     """
     from app.bench import run_benchmarks
 
     doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed, objects=objects,
                          pipeline_frames=pipeline_frames, soak_s=soak_s, browsers=browsers,
-                         browser_priority=browser_priority)
+                         browser_priority=browser_priority, browser_rounds=browser_rounds)
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(doc, indent=1))

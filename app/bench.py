@@ -147,7 +147,7 @@ def bench_perception(config: TrialConfig, repeats: int, seed: int) -> dict:
 
 def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int = 10,
                    pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0,
-                   browser_priority: str = "idle", browser_rounds: int = 2) -> dict:
+                   browser_priority: str = "idle", browser_rounds: int = 2, policy_threads: int = 2) -> dict:
     config = TrialConfig()
     results = {}
     if which == "faults":  # node processes and wall-clock trials: on its own
@@ -166,11 +166,11 @@ def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int
                                                    browser_priority=browser_priority, rounds=browser_rounds))
         else:
             results.update(bench_pipeline_stages(frames=pipeline_frames, fps=30.0))
-    if which in ("policy", "all"):  # two threads: before pinning this process to a core
+    if which in ("policy", "all"):  # its threads: before pinning this process to a core
         from app.bench_policy import bench_policy
         from app.policies import DEFAULT_CHECKPOINT
 
-        results.update(bench_policy(seed=seed, checkpoint=DEFAULT_CHECKPOINT))
+        results.update(bench_policy(threads=policy_threads, seed=seed, checkpoint=DEFAULT_CHECKPOINT))
     _one_core()
     if which in ("sim", "all"):
         results.update(bench_camera(config, frames, seed))

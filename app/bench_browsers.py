@@ -20,7 +20,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import multiprocessing as mp
-import os
 import shutil
 import subprocess
 import time
@@ -33,7 +32,7 @@ from app.bench_pipeline import free_loopback_port
 from app.bench_stages import bench_pipeline_stages
 from app.heartbeat import HeartbeatMonitor
 from app.live_session import node_argv
-from app.priority import idle_session
+from app.priority import enter_idle_session, idle_session
 from app.realtime import wait_alive
 from app.supervisor import SupervisorConfig
 
@@ -181,8 +180,7 @@ async def _drain(url: str, clients: int, connected, stop, received) -> None:
 def _stream_viewers(url: str, clients: int, connected, stop, received) -> None:
     # they stand in for browsers on other machines, which cost this one nothing: the lowest
     # priority there is, in a session of their own, as the bench's browsers
-    os.setsid()
-    idle_session()
+    enter_idle_session()
     asyncio.run(_drain(url, clients, connected, stop, received))
 
 
@@ -215,8 +213,7 @@ def watched_by_streams(session, namespace: str, clients: int, record: dict) -> I
 
 
 def _spin(spinning) -> None:
-    os.setsid()
-    idle_session()
+    enter_idle_session()
     spinning.release()
     while True:
         pass

@@ -245,7 +245,7 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
           out: Path | None = None, trials: int = 6, frames: int = 200, objects: int = 10,
           pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0,
           browser_priority: Literal["idle", "normal"] = "idle", browser_rounds: int = 2,
-          seed: int = 0) -> None:
+          policy_threads: int = 2, seed: int = 0) -> None:
     """Benchmarks; prints a table and writes the Bench JSON.
 
     Args:
@@ -254,8 +254,8 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
             to perception track over Zenoh on loopback, the perception node in its own
             process; then capture to a command at the robot per stage, through perception,
             policy and safety node processes), policy (GA-DDPG actor batch-1 inference at
-            1024 points and at the shipped checkpoint's input size, one training update, 2
-            threads), faults (the safety layer's fault cases: safe state, time to reach it,
+            1024 points and at the shipped checkpoint's input size, one training update, on
+            policy_threads threads), faults (the safety layer's fault cases: safe state, time to reach it,
             record complete; not part of all).
         out: write the Bench JSON here.
         trials: headless expert trials timed for throughput.
@@ -271,13 +271,16 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
         browser_priority: CPU priority of those browsers: idle (Linux's SCHED_IDLE class, as
             viewers on other machines would cost this one nothing) or normal (as they start).
         browser_rounds: rounds of those conditions (the figures are medians over rounds).
+        policy_threads: torch threads of the policy bench (live nodes run with one,
+            SupervisorConfig.node_math_threads).
         seed: seed of the benchmark trials.
     """
     from app.bench import run_benchmarks
 
     doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed, objects=objects,
                          pipeline_frames=pipeline_frames, soak_s=soak_s, browsers=browsers,
-                         browser_priority=browser_priority, browser_rounds=browser_rounds)
+                         browser_priority=browser_priority, browser_rounds=browser_rounds,
+                         policy_threads=policy_threads)
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(doc, indent=1))

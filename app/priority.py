@@ -27,6 +27,13 @@ def idle_session() -> None:
     os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
 
 
+def enter_idle_session() -> None:
+    """This process, already running, into a session of its own at the lowest priority, as
+    :func:`idle_session` puts a child started with ``start_new_session``."""
+    os.setsid()
+    idle_session()
+
+
 def autogroup_nice(pid: int) -> int | None:
     """The nice value of ``pid``'s session (None without autogroups)."""
     try:

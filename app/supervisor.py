@@ -80,8 +80,9 @@ class SupervisorConfig:
     stop_timeout_s: float = 5.0  # SIGTERM -> SIGKILL at shutdown
     poll_s: float = 0.05  # supervision loop period
     # threads each node's numeric libraries may run (torch's and Open3D's OpenMP, OpenBLAS,
-    # MKL): batch-1 inference is no faster on two (the shipped actor and grasp evaluator
-    # take about 1 ms either way), and with two the pipeline's capture-to-command p99 was
+    # MKL): batch-1 inference is no faster on two (the shipped actor takes about 1 ms a call
+    # either way, `handover bench policy --policy-threads N`), and with two the pipeline's
+    # capture-to-command p99 was
     # twice as long (README), likely as OpenMP's workers spin a while after each call on the
     # core the next node in the chain wakes on
     node_math_threads: int = 1

@@ -12,8 +12,9 @@ Each physics step the hold's wrench is the one a backward (implicit) Euler step 
 and damper gives: stable for every object's mass and inertia. An explicit spring with these
 gains diverges on a 20 g pen, whose damping alone (D dt / m above 2) overshoots in one step.
 Held against a steady push F, the object settles at F / K times 1 + (D + K dt) dt / m (1.17 for
-a 0.3 kg mug at the defaults), as a backward-Euler spring does. The person carries the object's weight and its planned acceleration (feedforward), so the spring
-answers only what pushes the object off the person's path. The force and the torque are each
+a 0.3 kg mug at the defaults), as a backward-Euler spring does. The person carries the object's
+weight and its planned acceleration (feedforward), so the spring answers only what pushes the
+object off the person's path. The force and the torque are each
 clipped to the hold's strength: a stronger push makes the object slip in the hand.
 """
 

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 from perception.pipeline import PerceptionConfig
 from policy.servo import ServoConfig, ServoPolicy
 from sim_handover.expert import ExpertConfig, ExpertPlanner
-from sim_handover.interface import Policy
+from core.interface import Policy
 
 if TYPE_CHECKING:  # the gate's module loads torch: only where a +gate policy is made
     from policy.grasp_gate import GateConfig

@@ -29,8 +29,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.bench_browsers import headless_chromium, open_dashboard  # noqa: E402
-from app.bench_pipeline import free_loopback_port  # noqa: E402
+from app.bench.browsers import headless_chromium, open_dashboard  # noqa: E402
+from app.bench.pipeline import free_loopback_port  # noqa: E402
 from study.store import StudyStore  # noqa: E402
 
 #: state seen before the shot -> (file, states accepted just after it, only in the trial that
@@ -106,7 +106,7 @@ def first_success(db: Path) -> tuple[str, str, int] | None:
 def record(folder: Path, timeout_s: float, policy: str | None) -> tuple[Path, tuple[str, str, int]]:
     """A live session's MCAP recording up to its first successful handover, and that trial."""
     db, mcap = folder / "study.db", folder / "session.mcap"
-    argv = [sys.executable, "-m", "app.cli", "run", "--port", str(free_loopback_port()), "--db", str(db),
+    argv = [sys.executable, "-m", "app.cli.main", "run", "--port", str(free_loopback_port()), "--db", str(db),
             "--mcap", str(mcap)] + (["--policy", policy] if policy else [])
     session = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL)
     try:
@@ -153,14 +153,14 @@ def take(out: Path, timeout_s: float, policy: str | None = None, speed: float = 
         mcap, success = record(Path(tmp), timeout_s, policy)
         port, endpoint = free_loopback_port(), f"tcp/127.0.0.1:{free_loopback_port()}"
         url = f"http://127.0.0.1:{port}"
-        dashboard = subprocess.Popen([sys.executable, "-m", "app.cli", "node", "dashboard", "--port", str(port),
+        dashboard = subprocess.Popen([sys.executable, "-m", "app.cli.main", "node", "dashboard", "--port", str(port),
                                       "--listen", endpoint], cwd=ROOT, stdout=subprocess.DEVNULL)
         try:
             wait_for_page(url, dashboard, timeout_s)
             with headless_chromium(WINDOW) as driver:
                 open_dashboard(driver, url)
                 zoom_in(driver)
-                replay = subprocess.Popen([sys.executable, "-m", "app.cli", "replay", str(mcap), "--speed", str(speed),
+                replay = subprocess.Popen([sys.executable, "-m", "app.cli.main", "replay", str(mcap), "--speed", str(speed),
                                            "--connect", endpoint, "--wait-for", "dashboard"], cwd=ROOT,
                                           stdout=subprocess.DEVNULL)
                 try:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_handover.transforms import invert, transform_points
+from core.transforms import invert, transform_points
 
 # Cage region between the fingers in the hand frame (REFERENCE.md section 1)
 CAGE_MIN = np.array([-0.02, -0.05, 0.06])

@@ -16,7 +16,7 @@ import numpy as np
 
 from perception.cloud import resample
 from perception.pipeline import Track
-from sim_handover.transforms import invert, transform_points
+from core.transforms import invert, transform_points
 
 
 @dataclasses.dataclass(frozen=True)

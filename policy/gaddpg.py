@@ -30,8 +30,8 @@ from policy.fused_actor import FusedActor
 from policy.networks import ActionBounds, Actor, Critic
 from policy.perceive import PerceptionFeed
 from policy.pointnet import TrunkConfig
-from sim_handover.interface import Action, Observation
-from sim_handover.transforms import delta_from_pose, make_pose
+from core.interface import Action, Observation
+from core.transforms import delta_from_pose, make_pose
 
 CHECKPOINT_SCHEMA = "handover.gaddpg/1"
 

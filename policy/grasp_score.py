@@ -9,7 +9,7 @@ hand-frame points is enough; the GA-DDPG PointNet++ trunk would cost far more pe
 channel marks hand points.
 
 Inference (``GraspScorer``) imports no simulator; training (``train_grasp_score``) reads the
-datasets ``policy.grasp_data`` writes.
+datasets ``policy.training.grasp_data`` writes.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ Inputs shared by both networks (B = batch, N = points, 1024 in the paper):
 
 Action ``(B, 6)`` = ``[dx, dy, dz, rx, ry, rz]`` in metres / radians (Euler xyz, R = Rx Ry Rz,
 applied ``T_new = T_cur @ delta``); goal ``(B, 7)`` = ``[qw, qx, qy, qz, tx, ty, tz]`` with a
-unit quaternion. See ``policy.losses`` for the pose conversions.
+unit quaternion. See ``policy.training.losses`` for the pose conversions.
 
 Every forward takes an optional ``groups``: the sampling and grouping indices of the points,
 ``sample_groups(points, trunk_config)``. They depend on the points only, so compute them

@@ -12,7 +12,7 @@ import dataclasses
 from collections import deque
 
 from perception.pipeline import Perception, PerceptionConfig, Track
-from sim_handover.camera import frame_to_points
+from core.camera import frame_to_points
 
 
 class PerceptionFeed:

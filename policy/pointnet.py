@@ -29,7 +29,7 @@ Where the time goes, and what is done about it (all exact, not approximations):
 * Sampling and grouping indices depend on the points only, never on features or weights,
   so ``sample_groups`` computes them once (under no_grad) and every trunk that sees the same
   points (actor, both critic twins, their targets) reuses them; a replay buffer computes
-  them once when it stores a state and keeps them (``policy/stored_groups.py``).
+  them once when it stores a state and keeps them (``policy/training/stored_groups.py``).
 * One cloud on the CPU (the policy's batch-1 inference) is sampled and grouped in numpy, where
   a small op costs a fraction of a torch op, and SA1's ball query takes its distances from
   the rows FPS computed for its picks; the indices are the batched torch path's (tests).

@@ -16,9 +16,9 @@ import numpy as np
 from perception.pipeline import PerceptionConfig, Track
 from policy.cage import cage_count
 from policy.perceive import PerceptionFeed
-from sim_handover.expert import limit_delta
-from sim_handover.interface import Action, Observation
-from sim_handover.transforms import delta_from_pose, invert, make_pose, rotation_angle
+from core.transforms import limit_delta
+from core.interface import Action, Observation
+from core.transforms import delta_from_pose, invert, make_pose, rotation_angle
 
 PALM_FRONT_M = 0.066  # the palm's front face along the approach axis of the hand frame
 

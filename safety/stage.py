@@ -42,7 +42,7 @@ IKSolver = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, float, float]]
 
 
 class RobotModel(Protocol):
-    """The arm's geometry as the safety stage needs it (app/robot_model.py: the Panda's)."""
+    """The arm's geometry as the safety stage needs it (safety/robot_model.py: the Panda's)."""
 
     def surface_points(self, q: np.ndarray) -> np.ndarray:
         """(N, 3) world points on the arm and gripper at joints q, for separation distances;

@@ -5,8 +5,8 @@ A policy action is a 6-d delta pose ``[dx, dy, dz, rx, ry, rz]`` in the hand fra
 Anything else is rejected with one reason from :data:`REASONS`; the caller then holds the
 robot's pose (:func:`action_or_hold`) and a :class:`ValidationCounters` counts the reason.
 
-The validator accepts a mapping, a msgspec struct (``app.messages.PolicyAction``), a
-dataclass (``sim_handover.interface.Action``, whose delta field is named ``delta``) or any
+The validator accepts a mapping, a msgspec struct (``app.runtime.messages.PolicyAction``), a
+dataclass (``core.interface.Action``, whose delta field is named ``delta``) or any
 object with those attributes. It never raises on bad input.
 """
 

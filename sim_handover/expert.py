@@ -19,13 +19,13 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from sim_handover.grasps import with_finger_swaps
-from sim_handover.interface import Action, Observation
-from sim_handover.transforms import (
+from core.interface import Action, Observation
+from core.transforms import (
     delta_from_pose,
     invert,
+    limit_delta,
     make_pose,
     point_matching_distances,
     rotation_angle,
@@ -49,22 +49,6 @@ class ExpertConfig:
     max_approach_dot_z: float = 0.5  # nor steeply from below
     policy_dt_s: float = 0.15
     reach_checks: int = 20  # IK checks per step, nearest grasps first
-
-
-def limit_delta(T_delta: np.ndarray, max_translation: float, max_rotation: float) -> np.ndarray:
-    """Shorten a relative pose along its screw path until it fits the per-step bounds."""
-    t = T_delta[:3, 3]
-    angle = rotation_angle(T_delta[:3, :3])
-    s = 1.0
-    if np.abs(t).max() > max_translation:
-        s = min(s, max_translation / np.abs(t).max())
-    if angle > max_rotation:
-        s = min(s, max_rotation / angle)
-    if s >= 1.0:
-        return T_delta
-    # geodesic fraction: scale the axis-angle and the translation together
-    rotvec = Rotation.from_matrix(T_delta[:3, :3]).as_rotvec()
-    return make_pose(t * s, Rotation.from_rotvec(rotvec * s).as_matrix())
 
 
 class ExpertPlanner:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError
 
-from sim_handover.interface import JointLimits
+from core.interface import JointLimits
 
 N_JOINTS = 7
 _PLANNED = (Result.Working, Result.Finished)

@@ -13,7 +13,7 @@ import dataclasses
 import numpy as np
 
 from sim_handover.shapes import Part, TriMesh
-from sim_handover.transforms import make_pose, rotation_about_axis
+from core.transforms import make_pose, rotation_about_axis
 
 FINGER_WIDTH_M = 0.080  # four fingers side by side
 FINGER_THICKNESS_M = 0.018

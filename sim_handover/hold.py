@@ -24,7 +24,7 @@ import dataclasses
 
 import numpy as np
 
-from sim_handover.transforms import rotvec_from_rotation
+from core.transforms import rotvec_from_rotation
 
 
 @dataclasses.dataclass(frozen=True)

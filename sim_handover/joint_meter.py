@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_handover.interface import JointLimits
+from core.interface import JointLimits
 
 
 class JointMeter:

@@ -18,16 +18,10 @@ import pybullet as pb
 import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
-from sim_handover.transforms import make_pose, quat_from_rotation, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz, rotvec_from_rotation
+from core.panda import ARM_JOINTS, FINGER_OPEN_M, HAND_LINK, Q_MAX, Q_MIN
+from core.transforms import make_pose, quat_from_rotation, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz, rotvec_from_rotation
 
 PANDA_URDF = "franka_panda/panda.urdf"
-ARM_JOINTS = tuple(range(7))
-FINGER_JOINTS = (9, 10)
-HAND_LINK = 8
-FINGER_OPEN_M = 0.04  # per finger; 0.08 m total opening
-# Panda joint limits (REFERENCE.md section 3)
-Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
-Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 IK_DAMPING = 0.02  # damped least squares: keeps steps sane near singularities
 DAMPING_6 = IK_DAMPING**2 * np.eye(6)
 

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_handover.specs import Fields, SpecError, load_toml
+from sim_handover.specs import Fields
+from core.config import SpecError, load_toml
 
 SETTINGS: tuple[str, ...] = ("left", "middle", "right", "left_to_right", "right_to_left")
 MOVING_SETTINGS: tuple[str, ...] = ("left_to_right", "right_to_left")

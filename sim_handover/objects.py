@@ -17,8 +17,9 @@ import numpy as np
 import pybullet_data
 
 from sim_handover.shapes import Part, TriMesh, body_mesh
-from sim_handover.specs import Fields, SpecError, load_toml
-from sim_handover.transforms import make_pose, rotation_from_euler_xyz
+from sim_handover.specs import Fields
+from core.config import SpecError, load_toml
+from core.transforms import make_pose, rotation_from_euler_xyz
 
 
 @dataclasses.dataclass(frozen=True)

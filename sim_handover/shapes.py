@@ -13,7 +13,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from sim_handover.transforms import transform_points
+from core.transforms import transform_points
 
 PartKind = Literal["box", "cylinder", "sphere", "hull"]
 CYLINDER_SEGMENTS = 24

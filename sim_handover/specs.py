@@ -2,31 +2,10 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any
 
-
-class SpecError(ValueError):
-    """A spec file is malformed: the message says which file, which field and what was expected."""
-
-    def __init__(self, path: Path | str, field: str, expected: str, got: Any = None):
-        self.path, self.field, self.expected = str(path), field, expected
-        detail = "" if got is None else f", got {got!r}"
-        super().__init__(f"{path}: field '{field}': expected {expected}{detail}")
-
-
-def load_toml(path: Path | str) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise SpecError(path, "<file>", "an existing TOML file")
-    try:
-        with path.open("rb") as f:
-            return tomllib.load(f)
-    except tomllib.TOMLDecodeError as e:
-        raise SpecError(path, "<file>", f"valid TOML ({e})") from None
-    except UnicodeDecodeError as e:
-        raise SpecError(path, "<file>", f"UTF-8 text ({e.reason} at byte {e.start})") from None
+from core.config import SpecError
 
 
 class Fields:

@@ -18,7 +18,7 @@ writes, under ``out_dir``:
   and mean fluency per group;
 - ``likert.csv/.parquet``: per statement, the answer counts and agreement shares;
 - ``summary.json``: the overall numbers under the same names and definitions as
-  ``sim_handover.batch.summarize`` (so they match the Trials JSON of the same runs: n,
+  ``sim_handover.trial.batch.summarize`` (so they match the Trials JSON of the same runs: n,
   success_rate, by_setting, by_object, failure_rates, error_rate, mean_time_to_handover_s,
   mean_grasp_attempts), plus the grouped tables, fluency, questionnaire and sessions;
 - the figures (:mod:`study.figures`) and ``report.html`` (:mod:`study.report`).
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_handover.outcomes import summarize
+from core.outcomes import summarize
 from study import metrics
 from study.questionnaire import Questionnaire, load_questionnaire
 from study.schema import FAILURES, SCHEMA_VERSION

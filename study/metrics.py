@@ -2,7 +2,7 @@
 
 Trial dicts are Trials JSON records or :class:`study.store.StudyStore` rows (which also
 carry ``policy`` and ``participant_id``). Every trial counts in a denominator, ``error``
-and ``aborted`` ones included (as ``sim_handover.batch.summarize`` does); filter first to
+and ``aborted`` ones included (as ``sim_handover.trial.batch.summarize`` does); filter first to
 exclude them. An undefined statistic (no trials, no successes) is ``None``.
 
 Objective fluency follows Hoffman, G. (2019), "Evaluating Fluency in Human-Robot

@@ -35,7 +35,7 @@ from __future__ import annotations
 import sqlite3
 
 # the simulator's outcome vocabulary: a pure module, no simulator comes with it
-from sim_handover.outcomes import FAILURES, OUTCOMES  # noqa: F401  (study.store imports them from here)
+from core.outcomes import FAILURES, OUTCOMES  # noqa: F401  (study.store imports them from here)
 
 SCHEMA_VERSION = 2
 

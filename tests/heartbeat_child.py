@@ -14,9 +14,9 @@ import os
 import signal
 import threading
 
-from app.heartbeat import HeartbeatPublisher
-from app.supervisor import exit_with_supervisor
-from app.transport import TransportConfig, declare_liveliness, open_session
+from app.runtime.heartbeat import HeartbeatPublisher
+from app.runtime.supervisor import exit_with_supervisor
+from app.runtime.transport import TransportConfig, declare_liveliness, open_session
 
 
 def main() -> None:

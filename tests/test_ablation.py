@@ -4,9 +4,9 @@ from pathlib import Path
 
 import pytest
 
-from app.ablation import DEFAULT_ROWS, ablation_markdown, parse_rows, row_summary
+from app.eval.ablation import DEFAULT_ROWS, ablation_markdown, parse_rows, row_summary
 from app.policies import POLICY_NAMES
-from sim_handover.outcomes import summarize
+from core.outcomes import summarize
 
 
 def _trial(setting: str, outcome: str, tth=None, attempts=1) -> dict:
@@ -44,7 +44,7 @@ def test_markdown_has_the_command_and_one_line_per_row():
 
 
 def test_ablation_command_runs_every_row_on_the_same_trials(tmp_path, monkeypatch, capsys):
-    from app.cli import ablation
+    from app.cli.main import ablation
 
     monkeypatch.setattr("sys.argv", ["handover", "ablation", "--objects", "mug"])
     out = tmp_path / "ablation.md"

@@ -8,12 +8,12 @@ import time
 import psutil
 import pytest
 
-from app.bench_browsers import (LATENCY, bench_pipeline_browsers, busy_loops, headless_chromium,
+from app.bench.browsers import (LATENCY, bench_pipeline_browsers, busy_loops, headless_chromium,
                                 listening_endpoint, watched_by_streams)
-from app.bench_pipeline import free_loopback_port
-from app.priority import autogroup_nice
-from app.bench_stages import bench_pipeline_stages
-from app.transport import TransportConfig, open_session
+from app.bench.pipeline import free_loopback_port
+from app.runtime.priority import autogroup_nice
+from app.bench.stages import bench_pipeline_stages
+from app.runtime.transport import TransportConfig, open_session
 
 
 def test_listening_endpoint_is_where_the_peers_joined():

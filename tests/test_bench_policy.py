@@ -7,8 +7,8 @@ from pathlib import Path
 
 import torch
 
-from app.bench_policy import POINTS, bench_policy
-from app.config import load_config
+from app.bench.policy import POINTS, bench_policy
+from core.config import load_config
 from policy.features import FeatureConfig
 from policy.gaddpg import build_actor, save_policy
 from policy.training.config import TrainConfig

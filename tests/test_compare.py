@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from app.compare import (
+from app.eval.compare import (
     compare_trials,
     format_comparison,
     load_trials_document,

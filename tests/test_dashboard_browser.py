@@ -22,13 +22,13 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from app.dashboard_bench import SyntheticSession
-from app.dashboard_draw import POINT_COLORS
-from app.messages import Codec, Decoder, EStop, Header, SafetyStatus, SessionControl, topics
-from app.bench_browsers import headless_chromium
+from app.bench.dashboard import SyntheticSession
+from app.dashboard.draw import POINT_COLORS
+from app.runtime.messages import Codec, Decoder, EStop, Header, SafetyStatus, SessionControl, topics
+from app.bench.browsers import headless_chromium
 from app.nodes.dashboard_node import DashboardNode, DashboardNodeConfig
-from app.transport import TransportConfig, open_session
-from sim_handover.camera import Label
+from app.runtime.transport import TransportConfig, open_session
+from core.camera import Label
 
 CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
 pytestmark = pytest.mark.skipif(

@@ -1,13 +1,13 @@
-"""Drawing helpers of the dashboard (app/dashboard_draw.py) and the live session's trial order."""
+"""Drawing helpers of the dashboard (app/dashboard/draw.py) and the live session's trial order."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from app.dashboard_draw import POINT_COLORS, point_colors, pose_to_viser, view_points
+from app.dashboard.draw import POINT_COLORS, point_colors, pose_to_viser, view_points
 from app.nodes.sim_node import endless_keys
-from sim_handover.camera import Label
-from sim_handover.transforms import make_pose, rotation_from_quat
+from core.camera import Label
+from core.transforms import make_pose, rotation_from_quat
 
 
 def test_point_colours_by_label():

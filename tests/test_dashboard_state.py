@@ -6,20 +6,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.dashboard_bench import STAGE_AGES_S, SyntheticSession
-from app.dashboard_controls import (
+from app.bench.dashboard import STAGE_AGES_S, SyntheticSession
+from app.dashboard.controls import (
     answers_from_params,
     estop_message,
     questionnaire_params,
     session_message,
     session_params,
 )
-from app.dashboard_draw import box_edge_segments, covariance_ellipsoid, gripper_outline_segments, has_estimate
-from app.dashboard_state import DashboardConfig, DashboardState
-from app.dashboard_text import grasp_markdown, latency_markdown, safety_markdown, trials_markdown
-from app.messages import Array, Header, PolicyAction, RobotState, SafetyStatus, TrialEvent, topics
-from app.trial_events import TrialEventError
-from sim_handover.transforms import GRIPPER_KEYPOINTS, make_pose, rotation_from_quat
+from app.dashboard.draw import box_edge_segments, covariance_ellipsoid, gripper_outline_segments, has_estimate
+from app.dashboard.state import DashboardConfig, DashboardState
+from app.dashboard.text import grasp_markdown, latency_markdown, safety_markdown, trials_markdown
+from app.runtime.messages import Array, Header, PolicyAction, RobotState, SafetyStatus, TrialEvent, topics
+from app.recording.trial_events import TrialEventError
+from core.transforms import GRIPPER_KEYPOINTS, make_pose, rotation_from_quat
 
 
 @pytest.fixture(scope="module")

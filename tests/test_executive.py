@@ -1,11 +1,11 @@
-"""The grasp executive's phases, from proprioception alone (sim_handover/executive.py)."""
+"""The grasp executive's phases, from proprioception alone (policy/executive.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from sim_handover.executive import ExecutiveConfig, GraspExecutive, RobotSnapshot
-from sim_handover.interface import Action
+from policy.executive import ExecutiveConfig, GraspExecutive, RobotSnapshot
+from core.interface import Action
 
 DT = 0.15
 GOAL = (0.1, 0.0, 0.6)

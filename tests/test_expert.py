@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sim_handover.expert import ExpertConfig, ExpertPlanner
-from sim_handover.transforms import invert, make_pose, rotation_about_axis, rotation_angle, rotation_from_euler_xyz
+from core.transforms import invert, make_pose, rotation_about_axis, rotation_angle, rotation_from_euler_xyz
 
 # approach direction +x in the world (toward the person), fingers along world y
 GRASP = make_pose((0.6, 0.0, 0.3), rotation_about_axis([0, 1, 0], np.pi / 2))
@@ -77,8 +77,8 @@ def test_the_action_is_continuous_along_the_approach_line():
 
 
 def test_nearest_grasps_are_the_candidates_nearest_the_hand_where_the_object_will_be():
-    from sim_handover.interface import Observation, PrivilegedState
-    from sim_handover.transforms import point_matching_distances
+    from core.interface import Observation, PrivilegedState
+    from core.transforms import point_matching_distances
 
     # three grasps along the approach line, 1, 5 and 20 cm further on; and one the filter drops
     # (approach against +x: from the person's side)

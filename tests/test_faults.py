@@ -1,4 +1,4 @@
-"""Fault injection (app/bench_faults.py): each case asserts the safe state the robot reaches,
+"""Fault injection (app/bench/faults.py): each case asserts the safe state the robot reaches,
 how soon, and that the trial's record is complete. Lock-step cases run in simulated time; the
 live cases run one servo pipeline of node processes (policy node killed and restarted, safety
 node killed, e-stop). The watchdog steps of the nodes are tested on a virtual clock."""
@@ -10,11 +10,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.bench_faults import FAULT_AT_S, lockstep_case, live_case, live_servo_pipeline, record_complete
-from app.messages import Array, Header, PerceptionTrack, SafetyCommand
+from app.bench.faults import FAULT_AT_S, lockstep_case, live_case, live_servo_pipeline, record_complete
+from app.runtime.messages import Array, Header, PerceptionTrack, SafetyCommand
 from app.nodes.safety_node import feed_watchdog, keepalive, node_watchdog
 from app.nodes.sim_node import CommandWatch
-from sim_handover.trial import TrialKey, TrialResult
+from sim_handover.trial.runner import TrialKey, TrialResult
 
 
 def test_a_record_without_a_close_may_lack_the_close_distance_but_not_one_with_a_close():

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from sim_handover.follower import N_JOINTS, JointFollower
-from sim_handover.interface import JointLimits
+from core.interface import JointLimits
 
 DT = 1.0 / 240.0
 LIMITS = JointLimits(velocity=np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]),

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from app.config import load_config
-from app.live_session import pipeline_specs
+from core.config import load_config
+from app.runtime.graph import pipeline_specs
 from app.policies import make_policy, perception_of
 from perception.pipeline import PerceptionConfig, Track
 from policy.gaddpg import AttemptBudget, GADDPGPolicy, Observed, build_actor, save_policy
@@ -18,11 +18,11 @@ from policy.cage import CAGE_MAX, CAGE_MIN
 from policy.features import FeatureConfig, aggregated_object_points, policy_input
 from policy.perceive import PerceptionFeed
 from policy.training.config import TrainConfig
-from sim_handover.interface import Observation
+from core.interface import Observation
 from sim_handover.judge import JudgeConfig
-from sim_handover.outcomes import OUTCOMES
-from sim_handover.transforms import make_pose, transform_points
-from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
+from core.outcomes import OUTCOMES
+from core.transforms import make_pose, transform_points
+from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.toml"
 
@@ -269,7 +269,7 @@ def test_parallel_trials_of_a_learned_policy_finish(checkpoint, tmp_path):
     import sys
 
     out = tmp_path / "trials.json"
-    done = subprocess.run([sys.executable, "-m", "app.cli", "trials", "--policy", str(checkpoint), "--objects", "mug",
+    done = subprocess.run([sys.executable, "-m", "app.cli.main", "trials", "--policy", str(checkpoint), "--objects", "mug",
                            "--settings", "middle,left", "--workers", "2", "--no-progress", "--out", str(out)],
                           cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -280,8 +280,8 @@ def test_parallel_trials_of_a_learned_policy_finish(checkpoint, tmp_path):
 def test_the_gate_comparison_runs_in_worker_processes_after_the_parent_loaded_torch(checkpoint):
     """`handover gate-trials --workers 2` loads the policy in the parent first (to fail early);
     with forked workers the children hung on the torch thread pools' inherited locks."""
-    from app.lockstep import LockstepSafety
-    from policy.grasp_score_train import compare_gate
+    from sim_handover.trial.lockstep import LockstepSafety
+    from policy.training.grasp_score_train import compare_gate
 
     make_policy(str(checkpoint))  # the parent loads the policy first, as the CLI does
     torch.ones(64, 64) @ torch.ones(64, 64)  # ... and its torch thread pools are up

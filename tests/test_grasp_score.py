@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from policy.grasp_data import GraspDataConfig, SampleSpec, generate_sample, split_objects
+from policy.training.grasp_data import GraspDataConfig, SampleSpec, generate_sample, split_objects
 from policy.grasp_gate import CloseGate, GateConfig, GateDecision, ScoreGate
 from policy.grasp_score import (
     GraspScoreNet,
@@ -22,11 +22,11 @@ from policy.grasp_score import (
     roc_auc,
     train_network,
 )
-from policy.grasp_score_train import arrival_to_close_s, first_close_counts
+from policy.training.grasp_score_train import arrival_to_close_s, first_close_counts
 from policy.features import FeatureConfig
 from sim_handover.expert import ExpertPlanner
-from sim_handover.transforms import invert, make_pose
-from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
+from core.transforms import invert, make_pose
+from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
 # ------------------------------------------------------------------ labels from the simulator
 
@@ -132,7 +132,7 @@ def test_operating_points_count_the_closes_each_threshold_would_make():
 def test_grasp_score_eval_reports_the_shipped_evaluator_at_its_own_and_the_gates_thresholds(tmp_path, capsys):
     import json
 
-    from app.cli import grasp_score_eval
+    from app.cli.main import grasp_score_eval
     from app.policies import gate_config
 
     rng = np.random.default_rng(1)
@@ -156,7 +156,7 @@ def test_grasp_score_eval_reports_the_shipped_evaluator_at_its_own_and_the_gates
 
 
 def test_grasp_score_eval_names_what_is_wrong_with_its_input(tmp_path):
-    from app.cli import grasp_score_eval
+    from app.cli.main import grasp_score_eval
 
     with pytest.raises(SystemExit, match="--thresholds: each must be in"):
         grasp_score_eval(data=tmp_path, thresholds="0.5,1.2")
@@ -310,7 +310,7 @@ def test_a_gate_policy_closes_by_its_own_gate_unless_its_fields_are_overridden()
 
 
 def test_gate_trials_refuses_a_threshold_outside_zero_to_one_before_running_a_trial():
-    from app.cli import gate_trials
+    from app.cli.main import gate_trials
 
     with pytest.raises(SystemExit, match="threshold must be in"):
         gate_trials(policies="servo+gate", gate_threshold=1.5, progress=False)

@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
 import pybullet as pb
 import pytest
 
-from sim_handover.trial import TrialConfig, TrialKey, build_world, grasp_set
-from sim_handover.transforms import make_pose
+from sim_handover.trial.runner import TrialConfig, TrialKey, build_world, grasp_set
+from core.transforms import make_pose
 from sim_handover.world import FINGER_JOINTS, WorldConfig
 
 KEY = TrialKey("medicine_box", "middle", 0, 0)  # a still hand: the grasp below stays put

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from sim_handover.hold import BodyState, HoldGains, HoldTarget, hold_wrench
-from sim_handover.transforms import rotation_about_axis, rotation_angle
-from sim_handover.trial import TrialConfig, TrialKey, build_world
+from core.transforms import rotation_about_axis, rotation_angle
+from sim_handover.trial.runner import TrialConfig, TrialKey, build_world
 from sim_handover.world import GRAVITY, WorldConfig, hold_gains
 
 DT = 1 / 240

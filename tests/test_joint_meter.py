@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from sim_handover.interface import JointLimits
+from core.interface import JointLimits
 from sim_handover.joint_meter import JointMeter
-from sim_handover.outcomes import summarize
+from core.outcomes import summarize
 
 DT = 0.01
 LIMITS = JointLimits(velocity=np.ones(2), acceleration=np.ones(2) * 10.0, jerk=np.ones(2) * 1000.0)

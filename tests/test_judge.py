@@ -13,11 +13,11 @@ import pytest
 
 import sim_handover.judge as judge_module
 from sim_handover.expert import ExpertPlanner
-from sim_handover.interface import Action
+from core.interface import Action
 from sim_handover.judge import JudgeConfig, OutcomeJudge
-from sim_handover.outcomes import FAILURES, OUTCOMES
-from sim_handover.trial import TrialConfig, TrialKey, TrialRunner, build_world
-from sim_handover.transforms import make_pose
+from core.outcomes import FAILURES, OUTCOMES
+from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner, build_world
+from core.transforms import make_pose
 from sim_handover.world import FINGER_LINKS, ContactState
 
 DT = 1.0 / 240

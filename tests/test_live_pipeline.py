@@ -1,5 +1,5 @@
 """The live pipeline: policy and safety steps on messages, and whole trials through real node
-processes over Zenoh on loopback (app/realtime.py), against the same trials in lock-step."""
+processes over Zenoh on loopback (app/runtime/realtime.py), against the same trials in lock-step."""
 
 from __future__ import annotations
 
@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.messages import Array, Codec, EStop, Header, PerceptionTrack, RobotState, topics
+from app.runtime.messages import Array, Codec, EStop, Header, PerceptionTrack, RobotState, topics
 from app.nodes.policy_node import PolicyStage, gate_threshold_of, policy_step
 from app.nodes.sim_node import SimNode
 from app.policies import gate_config, make_policy
-from app.realtime import live_pipeline, run_realtime_trials
+from app.runtime.realtime import live_pipeline, run_realtime_trials
 from policy.grasp_score import GraspScorer
-from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
+from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
 HOME_T = np.array([[0.0, 0.0, 1.0, 0.3], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.5], [0, 0, 0, 1.0]])
 
@@ -53,7 +53,7 @@ def test_policy_step_answers_a_state_with_an_action_of_its_trial():
 def test_the_learned_policy_acts_on_the_perception_node_track(tmp_path):
     import torch
 
-    from app.config import load_config
+    from core.config import load_config
     from policy.gaddpg import build_actor, save_policy
     from policy.training.config import TrainConfig
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import psutil
 
-from app.bench_pipeline import free_loopback_port
+from app.bench.pipeline import free_loopback_port
 from study.store import StudyStore
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def test_live_session_runs_records_serves_and_stops_cleanly(tmp_path):
     port, db = free_loopback_port(), tmp_path / "study.db"
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "run", "--port", str(port), "--db", str(db)], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli.main", "run", "--port", str(port), "--db", str(db)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     children: list[psutil.Process] = []
     try:
@@ -48,7 +48,7 @@ def test_live_session_runs_records_serves_and_stops_cleanly(tmp_path):
 
 
 def test_keyboard_estop_words():
-    from app.live_session import keyboard_command
+    from app.runtime.graph import keyboard_command
 
     assert keyboard_command("\n") is True and keyboard_command(" E \n") is True and keyboard_command("stop") is True
     assert keyboard_command("reset\n") is False

@@ -19,16 +19,16 @@ import zenoh
 from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
-from app import mcap_viewer
-from app.bench_pipeline import free_loopback_port, synthetic_cloud
-from app.heartbeat import HeartbeatPublisher
-from app.mcap_io import (RAW_ENCODING, McapConfig, McapFileError, RecordedMessage, RecordingReader,
+from app.recording import mcap_viewer
+from app.bench.pipeline import free_loopback_port, synthetic_cloud
+from app.runtime.heartbeat import HeartbeatPublisher
+from app.recording.mcap_io import (RAW_ENCODING, McapConfig, McapFileError, RecordedMessage, RecordingReader,
                          SessionMcapWriter, next_free_path)
-from app.messages import (Array, Codec, EStop, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand,
+from app.runtime.messages import (Array, Codec, EStop, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand,
                           SafetyStatus, SessionControl, TrialEvent, topics)
 from app.nodes.mcap_node import McapNode
-from app.replay import replay_messages, run_replay
-from app.transport import TransportConfig, open_session
+from app.recording.replay import replay_messages, run_replay
+from app.runtime.transport import TransportConfig, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -321,7 +321,7 @@ def test_replay_republishes_a_recording_over_zenoh_with_its_spacing(tmp_path):
 RECORDER = textwrap.dedent("""
     import sys
     from app.nodes.mcap_node import run_mcap_node
-    from app.transport import TransportConfig
+    from app.runtime.transport import TransportConfig
     out, endpoint, ns = sys.argv[1:]
     run_mcap_node(out, TransportConfig(listen=(endpoint,), namespace=ns))
 """)
@@ -370,7 +370,7 @@ def test_sigkilled_recorder_keeps_the_messages_of_its_completed_chunks(tmp_path)
 
 
 def test_node_cli_records_to_out_and_needs_it(tmp_path, capsys):
-    from app.cli import node
+    from app.cli.main import node
 
     with pytest.raises(SystemExit, match="--out FILE.mcap goes with `node mcap`"):
         node("mcap")
@@ -385,7 +385,7 @@ def test_node_cli_records_to_out_and_needs_it(tmp_path, capsys):
 
 
 def test_replay_refuses_unknown_topics_and_missing_files(tmp_path):
-    from app.cli import replay
+    from app.cli.main import replay
 
     with pytest.raises(SystemExit, match="no such MCAP file"):
         replay(tmp_path / "missing.mcap")
@@ -395,7 +395,7 @@ def test_replay_refuses_unknown_topics_and_missing_files(tmp_path):
 
 
 def test_live_session_adds_the_mcap_node_and_trials_wait_for_it(tmp_path):
-    from app.live_session import session_specs
+    from app.runtime.graph import session_specs
 
     common = dict(host="127.0.0.1", port=8080, seed=0, db=None, config_file=None, gui=False)
     specs = {s.name: s for s in session_specs("expert", "tcp/127.0.0.1:7447", "ns1", mcap=tmp_path / "s.mcap",

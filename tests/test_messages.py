@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from app.messages import (
+from app.runtime.messages import (
     ALLOWED_DTYPES,
     SCHEMA_VERSION,
     Array,
@@ -129,7 +129,7 @@ def test_encoding_is_pinned():
 
 
 def decode_dropped(decoder: Decoder, payload: bytes, reason: str, caplog):
-    with caplog.at_level(logging.WARNING, logger="app.messages"):
+    with caplog.at_level(logging.WARNING, logger="app.runtime.messages"):
         assert decoder.decode(payload) is None
     assert decoder.counters[reason] == 1
     assert sum(decoder.counters.values()) == 1
@@ -200,7 +200,7 @@ def test_other_field_errors_are_invalid(caplog):
 
 def test_drop_logs_are_rate_limited(caplog):
     decoder = Decoder(CameraCloud, log_interval_s=60.0)
-    with caplog.at_level(logging.WARNING, logger="app.messages"):
+    with caplog.at_level(logging.WARNING, logger="app.runtime.messages"):
         for _ in range(50):
             decoder.decode(b"\xc1")
     assert decoder.counters["malformed"] == 50

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.config import as_dict, load_config
+from core.config import as_dict, load_config
 from sim_handover.motions import (
     MOVING_SETTINGS,
     SETTINGS,
@@ -19,8 +19,8 @@ from sim_handover.motions import (
     load_trial_spec,
     setting_motion,
 )
-from sim_handover.specs import SpecError
-from sim_handover.trial import TrialConfig
+from core.config import SpecError
+from sim_handover.trial.runner import TrialConfig
 
 CFG = MotionConfig()
 STATIC_Y = {"left": CFG.lateral_m, "middle": 0.0, "right": -CFG.lateral_m}
@@ -168,7 +168,7 @@ def test_trial_spec_defaults(tmp_path):
 
 
 def test_trial_spec_runs_in_build_world(tmp_path):
-    from sim_handover.trial import TrialKey, build_world
+    from sim_handover.trial.runner import TrialKey, build_world
 
     spec = load_trial_spec(write(tmp_path, "wave.toml", VALID_SPEC))
     world, _ = build_world(TrialKey("pen", spec.name, 0, 0), TrialConfig(), spec)
@@ -258,7 +258,7 @@ def test_load_config_overrides(tmp_path):
 
 
 def test_config_override_reaches_the_world(tmp_path):
-    from sim_handover.trial import TrialKey, build_world
+    from sim_handover.trial.runner import TrialKey, build_world
 
     cfg = load_config(TrialConfig, write(tmp_path, "hz.toml", "[world]\nphysics_hz = 480\n"))
     world, _ = build_world(TrialKey("pen", "middle", 0, 0), cfg)
@@ -274,7 +274,7 @@ def test_the_expert_section_reaches_the_expert_and_the_training_teacher(tmp_path
     from app.policies import make_policy
     from policy.training.config import TrainConfig
     from policy.training.rollout import RecordingPolicy, RolloutJob
-    from sim_handover.trial import TrialKey
+    from sim_handover.trial.runner import TrialKey
 
     cfg = load_config(TrialConfig, write(tmp_path, "e.toml", "[expert]\napproach_blend = 5.0\n"))
     assert make_policy("expert", expert=cfg.expert).config.approach_blend == 5.0
@@ -293,7 +293,7 @@ def test_every_trial_config_in_the_repository_loads_and_changes_something(path):
 def test_differing_fields_names_what_a_record_ran_otherwise():
     import json
 
-    from app.config import differing_fields
+    from core.config import differing_fields
 
     record = json.loads(json.dumps(as_dict(TrialConfig())))
     assert differing_fields(record, TrialConfig()) == []
@@ -337,8 +337,8 @@ def test_malformed_config_names_dotted_field(tmp_path, case):
 
 
 def test_config_consistency_checks_name_the_file(tmp_path):
-    from app.config import load_config
-    from sim_handover.trial import TrialConfig
+    from core.config import load_config
+    from sim_handover.trial.runner import TrialConfig
 
     slow = tmp_path / "slow.toml"
     slow.write_text("[world]\nphysics_hz = 100\n")

@@ -10,16 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
-from app.bench_pipeline import free_loopback_port, synthetic_cloud
-from app.messages import Codec, Decoder, PerceptionTrack, topics
-from app.transport import TransportConfig, open_session
+from app.bench.pipeline import free_loopback_port, synthetic_cloud
+from app.runtime.messages import Codec, Decoder, PerceptionTrack, topics
+from app.runtime.transport import TransportConfig, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_node_cli_answers_clouds_and_stops_on_sigint():
     port = free_loopback_port()
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "node", "perception", "--listen",
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli.main", "node", "perception", "--listen",
                              f"tcp/127.0.0.1:{port}", "--namespace", "clitest"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     session = None

@@ -11,7 +11,7 @@ import pybullet as pb
 import pybullet_data
 import pytest
 
-from app.robot_model import PANDA_JOINT_LIMITS
+from safety.robot_model import PANDA_JOINT_LIMITS
 from safety.trajectory import DEFAULT_PROFILE
 from sim_handover.joint_meter import JointMeter
 from sim_handover.kinematics import PANDA_URDF
@@ -22,7 +22,7 @@ from sim_handover.panda_dynamics import (
     identified_panda_urdf,
     identified_urdf_text,
 )
-from sim_handover.trial import TrialConfig, TrialKey, build_world
+from sim_handover.trial.runner import TrialConfig, TrialKey, build_world
 
 SOURCE = Path(pybullet_data.getDataPath()) / PANDA_URDF
 

@@ -9,10 +9,10 @@ import time
 
 import numpy as np
 
-from app.bench_pipeline import bench_transport_perception, free_loopback_port, synthetic_cloud
-from app.messages import Codec, Decoder, PerceptionTrack, RobotState, Array, Header, topics
+from app.bench.pipeline import bench_transport_perception, free_loopback_port, synthetic_cloud
+from app.runtime.messages import Codec, Decoder, PerceptionTrack, RobotState, Array, Header, topics
 from app.nodes.perception_node import PerceptionNode, perception_step, run_perception_node
-from app.transport import TransportConfig, open_session
+from app.runtime.transport import TransportConfig, open_session
 from perception.pipeline import Perception, PerceptionConfig
 
 NS = "pytest-perception"

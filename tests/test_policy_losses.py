@@ -1,4 +1,4 @@
-"""policy.losses: torch pose conversions and losses agree with sim_handover.transforms."""
+"""policy.training.losses: torch pose conversions and losses agree with core.transforms."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from policy import losses
+from policy.training import losses
 from policy.networks import ActionBounds
-from sim_handover import transforms as tf
+from core import transforms as tf
 
 SETTINGS = settings(max_examples=25, deadline=None)
 angle = st.floats(-math.pi, math.pi, allow_nan=False)

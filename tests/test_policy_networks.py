@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from policy import losses
+from policy.training import losses
 from policy.networks import ActionBounds, Actor, Critic
 from policy.pointnet import (
     PointNet2Trunk,

@@ -13,15 +13,15 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.config import load_config
+from core.config import load_config
 from policy.features import FeatureConfig, policy_input
 from policy.gaddpg import build_actor, load_policy, network_inputs
-from policy.losses import bc_loss
-from policy.replay import GOAL_CANDIDATES, ReplayBuffer
+from policy.training.losses import bc_loss
+from policy.training.replay import GOAL_CANDIDATES, ReplayBuffer
 from policy.training.agent import Agent
 from policy.training.config import SceneConfig, TrainConfig
 from policy.training.loop import iteration_jobs, scene_objects, train
-from sim_handover.transforms import make_pose, rotation_from_euler_xyz, transform_points
+from core.transforms import make_pose, rotation_from_euler_xyz, transform_points
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.toml"
 
@@ -345,8 +345,8 @@ def test_hindsight_needs_objects():
 
 def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame():
     from policy.training.rollout import RecordingPolicy, RolloutJob
-    from sim_handover.transforms import quat_from_rotation
-    from sim_handover.trial import TrialKey
+    from core.transforms import quat_from_rotation
+    from sim_handover.trial.runner import TrialKey
 
     config = _tiny()
     recorder = RecordingPolicy(RolloutJob(TrialKey("mug", "middle", 0, 0), "hindsight", config.policy, config.trial,
@@ -380,7 +380,7 @@ def test_a_run_with_parallel_workers_finishes_and_exits(tmp_path):
     config = tmp_path / "two_workers.toml"
     config.write_text(f'extends = "{TINY}"\nworkers = 2\n[schedule]\nbc_iterations = 1\ndagger_iterations = 0\n'
                       'td3_iterations = 0\ndemos_per_iteration = 2\nupdates_per_iteration = 5\n')
-    done = subprocess.run([sys.executable, "-m", "app.cli", "train", "--config", str(config), "--out", str(tmp_path / "run"),
+    done = subprocess.run([sys.executable, "-m", "app.cli.main", "train", "--config", str(config), "--out", str(tmp_path / "run"),
                            "--no-progress"], cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True,
                           timeout=240)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -605,7 +605,7 @@ def test_object_weights_refuse_an_object_the_scenes_do_not_train_on():
 def test_the_shipped_checkpoint_is_what_the_readmes_training_command_makes():
     import re
 
-    from app.config import differing_fields
+    from core.config import differing_fields
 
     root = TINY.parents[2]
     commands = set(re.findall(r"handover train --config (\S+) --out checkpoints/gaddpg\b", (root / "README.md").read_text()))

@@ -1,4 +1,4 @@
-"""The lowest priority for a child and all it starts (app/priority.py), checked in a child."""
+"""The lowest priority for a child and all it starts (app/runtime/priority.py), checked in a child."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from app.priority import LOWEST_NICE, autogroup_nice, idle_session
+from app.runtime.priority import LOWEST_NICE, autogroup_nice, idle_session
 
 CHILD = "import os, time; print(os.getpid(), flush=True); time.sleep(30)"
 

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from app.dashboard_controls import questionnaire_params, session_message
-from app.messages import Codec, Decoder, Header, SessionControl, TrialEvent, topics
+from app.dashboard.controls import questionnaire_params, session_message
+from app.runtime.messages import Codec, Decoder, Header, SessionControl, TrialEvent, topics
 from app.nodes.recorder_node import RecorderNode, questionnaire_step, recorder_step
-from app.trial_events import TrialEventError, trial_end_detail, trial_start_detail, trial_stream
-from app.transport import TransportConfig, open_session
+from app.recording.trial_events import TrialEventError, trial_end_detail, trial_start_detail, trial_stream
+from app.runtime.transport import TransportConfig, open_session
 from study.store import StudyStore, to_trial_json
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -96,7 +96,7 @@ def store(tmp_path):
 @pytest.mark.parametrize("record", [
     result(),
     result(outcome="drop", failures=["drop", "timeout"], time_to_handover_s=None, grasp_attempts=3),
-    # the shape of sim_handover.batch.error_trial: nulls, no sim_time_s, an 'error' message
+    # the shape of sim_handover.trial.batch.error_trial: nulls, no sim_time_s, an 'error' message
     {k: v for k, v in result(outcome="error", time_to_handover_s=None, grasp_attempts=0, min_hand_distance_m=None,
                              max_ee_speed_mps=None, error="Traceback: boom").items() if k != "sim_time_s"},
 ])
@@ -211,7 +211,7 @@ def test_stream_contract_errors_name_the_field():
 # --- over Zenoh ---------------------------------------------------------------------------
 
 def _free_port() -> int:
-    from app.bench_pipeline import free_loopback_port
+    from app.bench.pipeline import free_loopback_port
 
     return free_loopback_port()
 
@@ -259,9 +259,9 @@ def test_node_records_a_trial_its_questionnaire_and_counts_bad_payloads(tmp_path
 PUBLISHER = textwrap.dedent("""
     import json, sys, time
     import zenoh
-    from app.messages import Codec, Header, TrialEvent, topics
-    from app.trial_events import trial_stream
-    from app.transport import TransportConfig, open_session
+    from app.runtime.messages import Codec, Header, TrialEvent, topics
+    from app.recording.trial_events import trial_stream
+    from app.runtime.transport import TransportConfig, open_session
     endpoint, ns, plan = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
     session = open_session(TransportConfig(listen=(), connect=(endpoint,), namespace=ns))
     deadline = time.monotonic() + 30
@@ -291,7 +291,7 @@ def test_recorder_killed_mid_trial_loses_no_finished_trial(tmp_path):
     endpoint = f"tcp/127.0.0.1:{port}"
     plan = [{"start": start(i), "result": result(i), "timeline": TIMELINE} for i in range(3)]
     plan.append({"start": start(3), "result": result(3), "timeline": TIMELINE, "cut_after": 4})
-    recorder_cmd = [sys.executable, "-m", "app.cli", "node", "recorder", "--db", str(db), "--namespace", ns]
+    recorder_cmd = [sys.executable, "-m", "app.cli.main", "node", "recorder", "--db", str(db), "--namespace", ns]
     recorder = subprocess.Popen(recorder_cmd + ["--listen", endpoint], cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
     publisher = subprocess.Popen([sys.executable, "-c", PUBLISHER, endpoint, ns, json.dumps(plan)], cwd=ROOT,
@@ -334,7 +334,7 @@ def test_recorder_killed_mid_trial_loses_no_finished_trial(tmp_path):
 
 
 def test_node_cli_needs_db_for_the_recorder_only():
-    from app.cli import node
+    from app.cli.main import node
 
     with pytest.raises(SystemExit, match="--db PATH goes with `node recorder`"):
         node("recorder")

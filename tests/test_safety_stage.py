@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from safety.limits import PANDA_LIMITS
 from safety.stage import SafetyStage, SafetyStageConfig, delta_to_pose
 from sim_handover.kinematics import PandaKinematics
-from sim_handover.transforms import invert, pose_from_delta, rotation_angle
+from core.transforms import invert, pose_from_delta, rotation_angle
 from sim_handover.world import WorldConfig
 
 HOME = np.array(WorldConfig().home_joints)
@@ -99,7 +99,7 @@ def test_a_new_trial_starts_with_the_gripper_open(kinematics):
 
 def test_world_ik_is_the_kinematic_model(kinematics):
     """The simulator's IK and the safety node's are one model: same answer from the same posture."""
-    from sim_handover.trial import TrialKey, build_world, TrialConfig
+    from sim_handover.trial.runner import TrialKey, build_world, TrialConfig
 
     world, _ = build_world(TrialKey("mug", "middle", 0, 0), TrialConfig())
     try:

@@ -43,7 +43,7 @@ def test_rejections(raw, reason):
 
 
 @dataclass
-class SimAction:  # shape of sim_handover.interface.Action
+class SimAction:  # shape of core.interface.Action
     delta: np.ndarray
     close: bool = False
     T_ee_goal: np.ndarray | None = None
@@ -99,7 +99,7 @@ def test_joint_target():
 
 
 def test_wire_policy_action_message():
-    messages = pytest.importorskip("app.messages")
+    messages = pytest.importorskip("app.runtime.messages")
     header = messages.Header(source="policy", seq=1, capture_time_s=0.0)
     goal = np.eye(4)
     arr = messages.Array(dtype="float64", shape=(4, 4), data=goal.astype("<f8").tobytes())

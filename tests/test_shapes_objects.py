@@ -17,8 +17,8 @@ from sim_handover.objects import (
     resolve_object,
 )
 from sim_handover.shapes import Part, TriMesh, body_mesh
-from sim_handover.specs import SpecError
-from sim_handover.transforms import make_pose
+from core.config import SpecError
+from core.transforms import make_pose
 
 
 # --- library objects -------------------------------------------------------------------------
@@ -363,7 +363,7 @@ def test_urdf_origin_with_two_numbers_is_a_spec_error(tmp_path):
 
 
 def test_accepted_urdf_object_can_be_simulated(tmp_path, box_obj):
-    from sim_handover.trial import TrialConfig, TrialKey, build_world
+    from sim_handover.trial.runner import TrialConfig, TrialKey, build_world
 
     write(tmp_path / "two.urdf", """\
         <robot name="two"><link name="two">

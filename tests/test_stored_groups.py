@@ -9,10 +9,10 @@ import dataclasses
 import numpy as np
 import torch
 
-from app.bench_policy import synthetic_episode
+from app.bench.policy import synthetic_episode
 from policy.pointnet import TrunkConfig, sample_groups
-from policy.replay import ReplayBuffer
-from policy.stored_groups import group_fields
+from policy.training.replay import ReplayBuffer
+from policy.training.stored_groups import group_fields
 from policy.training.agent import Agent
 from tests.test_policy_training import _tiny
 

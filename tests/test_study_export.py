@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run_trials(db: Path, participant: str, out: Path, seed: int) -> dict:
-    cmd = [sys.executable, "-m", "app.cli", "trials", "--policy", "expert", "--objects", "pen,remote",
+    cmd = [sys.executable, "-m", "app.cli.main", "trials", "--policy", "expert", "--objects", "pen,remote",
            "--settings", "middle,left_to_right", "--db", str(db), "--participant", participant,
            "--out", str(out), "--seed", str(seed), "--no-progress"]
     subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True, timeout=120)
@@ -40,7 +40,7 @@ def study(tmp_path_factory):
         s.add_answers(ids["P01"], {st.id: 1 + i % 7 for i, st in enumerate(q.statements)}, scale=q.points)
         s.add_answers(ids["P02"], {st.id: 7 - i % 7 for i, st in enumerate(q.statements)}, scale=q.points)
     out = tmp / "export"
-    proc = subprocess.run([sys.executable, "-m", "app.cli", "export", "--db", str(db), "--out", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "app.cli.main", "export", "--db", str(db), "--out", str(out)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "report.html" in proc.stdout
@@ -76,7 +76,7 @@ def test_files_written_and_readable(study):
 
 
 def test_numbers_match_the_trials_json(study):
-    from sim_handover.batch import summarize
+    from sim_handover.trial.batch import summarize
 
     db, out, docs = study
     trials = docs[0]["trials"] + docs[1]["trials"]
@@ -217,10 +217,10 @@ def test_cli_bad_questionnaire_and_missing_db(tmp_path):
     bad.write_text("[scale]\npoints = 0\n")
     db = tmp_path / "legacy.db"
     _write_v0(db)
-    p = subprocess.run([sys.executable, "-m", "app.cli", "export", "--db", str(db), "--out", str(tmp_path / "o"),
+    p = subprocess.run([sys.executable, "-m", "app.cli.main", "export", "--db", str(db), "--out", str(tmp_path / "o"),
                         "--questionnaire", str(bad)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode != 0 and "scale.points" in p.stderr
-    p = subprocess.run([sys.executable, "-m", "app.cli", "export", "--db", str(tmp_path / "none.db"),
+    p = subprocess.run([sys.executable, "-m", "app.cli.main", "export", "--db", str(tmp_path / "none.db"),
                         "--out", str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode != 0 and "no such study database" in p.stderr
 

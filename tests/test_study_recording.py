@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def test_trials_cli_records_into_the_study_store(tmp_path):
     db, out = tmp_path / "study.db", tmp_path / "trials.json"
-    cmd = [sys.executable, "-m", "app.cli", "trials", "--policy", "expert", "--objects", "pen,remote",
+    cmd = [sys.executable, "-m", "app.cli.main", "trials", "--policy", "expert", "--objects", "pen,remote",
            "--settings", "middle,left_to_right", "--db", str(db), "--participant", "P07", "--out", str(out),
            "--no-progress"]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)

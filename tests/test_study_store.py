@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def trial_record(**over) -> dict:
-    """A record shaped like sim_handover.trial.TrialResult.to_json()."""
+    """A record shaped like sim_handover.trial.runner.TrialResult.to_json()."""
     t = {"object": "mug", "setting": "s0", "repeat": 2, "seed": 1234, "outcome": "success", "failures": [],
          "time_to_handover_s": 3.25, "grasp_attempts": 1, "min_hand_distance_m": 0.084,
          "max_ee_speed_mps": 0.61, "protective_stops": 0, "sim_time_s": 4.5, "grip": "side"}
@@ -93,7 +93,7 @@ def test_error_record_and_document_import(store):
     doc = {"schema": "handover.trials/1", "policy": "expert", "checkpoint": None, "version": "0.1.0", "seed": 3,
            "mode": "lockstep", "config": {"repeats": 1},
            "trials": [trial_record(),
-                      # the shape of sim_handover.batch.error_trial: no sim_time_s, nulls, an 'error'
+                      # the shape of sim_handover.trial.batch.error_trial: no sim_time_s, nulls, an 'error'
                       {"object": "bowl", "setting": "s1", "repeat": 0, "seed": 9, "outcome": "error", "failures": [],
                        "time_to_handover_s": None, "grasp_attempts": 0, "min_hand_distance_m": None,
                        "max_ee_speed_mps": None, "protective_stops": 0, "error": "boom"}],
@@ -176,7 +176,7 @@ def test_trial_with_bad_event_is_not_half_written(store, bad):
 
 
 def test_outcomes_are_the_simulators():
-    from sim_handover import outcomes
+    from core import outcomes
 
     assert schema.OUTCOMES is outcomes.OUTCOMES and schema.FAILURES is outcomes.FAILURES
 

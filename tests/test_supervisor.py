@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from app.bench_pipeline import free_loopback_port
-from app.heartbeat import HeartbeatMonitor
-from app.supervisor import (
+from app.bench.pipeline import free_loopback_port
+from app.runtime.heartbeat import HeartbeatMonitor
+from app.runtime.supervisor import (
     NodeSpec,
     Supervisor,
     SupervisorConfig,
@@ -27,7 +27,7 @@ from app.supervisor import (
     hang_reason,
     restart_delay,
 )
-from app.transport import TransportConfig, open_session
+from app.runtime.transport import TransportConfig, open_session
 
 NS = "pytest-supervisor"
 CHILD = str(Path(__file__).resolve().parent / "heartbeat_child.py")
@@ -147,7 +147,7 @@ def endpoint():
 
 @pytest.fixture(autouse=True)
 def supervisor_logs(caplog):
-    caplog.set_level(logging.INFO, logger="app.supervisor")
+    caplog.set_level(logging.INFO, logger="app.runtime.supervisor")
     return caplog
 
 
@@ -202,8 +202,8 @@ def test_gives_up_after_the_restart_limit_and_stops_the_rest(endpoint, caplog):
 
 SUPERVISOR_MAIN = """
 import json, logging, sys
-from app.supervisor import NodeSpec, SupervisorConfig, run_supervised
-from app.transport import TransportConfig
+from app.runtime.supervisor import NodeSpec, SupervisorConfig, run_supervised
+from app.runtime.transport import TransportConfig
 logging.basicConfig(level=logging.INFO, format="%(name)s %(message)s")
 specs = [NodeSpec(name, tuple(argv)) for name, argv in json.loads(sys.argv[1])]
 config = SupervisorConfig(stale_after_s=0.3, hung_after_s=5.0, startup_timeout_s=30.0, stop_timeout_s=1.0)

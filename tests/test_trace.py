@@ -8,13 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from app.lockstep import LockstepSafety
+from sim_handover.trial.lockstep import LockstepSafety
 from app.policies import make_policy
-from app.trace import TracingPolicy, plot_trace, trace_document, trace_row
-from sim_handover.interface import Action, Observation, PrivilegedState
+from app.eval.trace import TracingPolicy, plot_trace, trace_document, trace_row
+from core.interface import Action, Observation, PrivilegedState
 from sim_handover.judge import JudgeConfig
-from sim_handover.transforms import make_pose
-from sim_handover.trial import TrialConfig, TrialKey, TrialRunner
+from core.transforms import make_pose
+from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
 
 def _obs(T_world_ee: np.ndarray) -> Observation:
@@ -65,7 +65,7 @@ def test_a_traced_trial_ends_as_the_same_trial_untraced(tmp_path):
 
 
 def test_trace_follows_the_trials_of_a_trials_file_under_their_configuration(tmp_path, capsys):
-    from app.cli import trace, trials
+    from app.cli.main import trace, trials
 
     config = tmp_path / "short.toml"
     config.write_text("[judge]\ntimeout_s = 3.0\n")
@@ -88,7 +88,7 @@ def test_trace_follows_the_trials_of_a_trials_file_under_their_configuration(tmp
 
 
 def test_trace_refuses_what_is_not_one_trial(tmp_path):
-    from app.cli import trace
+    from app.cli.main import trace
 
     for kwargs, message in (({"object": "all", "setting": "left"}, "one object per trial"),
                             ({"object": "mug", "setting": "sideways"}, "unknown setting"),
@@ -99,7 +99,7 @@ def test_trace_refuses_what_is_not_one_trial(tmp_path):
 
 
 def test_approach_summary_splits_the_approach_at_the_standoff():
-    from app.trace import approach_summary
+    from app.eval.trace import approach_summary
 
     def row(step, hand, cosine, ratio, **extra):
         return {"step": step, "gripper_closed": False, "close": False, "hand_to_grasp_m": hand, "step_cosine": cosine,

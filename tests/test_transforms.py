@@ -1,4 +1,4 @@
-"""Property tests of the rigid-transform helpers (sim_handover.transforms)."""
+"""Property tests of the rigid-transform helpers (core.transforms)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from sim_handover.transforms import (
+from core.transforms import (
     GRIPPER_KEYPOINTS,
     delta_from_pose,
     euler_xyz_from_rotation,
@@ -213,7 +213,7 @@ def test_rotation_angle_of_axis_rotation(axis, a):
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.floats(-1, 1), min_size=3, max_size=3), st.floats(0.0, np.pi))
 def test_rotvec_from_rotation_inverts_rodrigues(axis, angle):
-    from sim_handover.transforms import rotvec_from_rotation
+    from core.transforms import rotvec_from_rotation
 
     axis = np.asarray(axis)
     assume(np.linalg.norm(axis) > 1e-3)

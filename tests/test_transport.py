@@ -15,8 +15,8 @@ import psutil
 import pytest
 import zenoh
 
-from app.messages import Array, CameraCloud, Codec, Decoder, Header, topics
-from app.transport import TransportConfig, check_endpoint, declare_liveliness, open_session, zenoh_config
+from app.runtime.messages import Array, CameraCloud, Codec, Decoder, Header, topics
+from app.runtime.transport import TransportConfig, check_endpoint, declare_liveliness, open_session, zenoh_config
 
 NS = "pytest"
 TIMEOUT_S = 5.0

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sim_handover.trial as trial_module
+import sim_handover.trial.runner as trial_module
 from app.policies import make_policy
-from sim_handover.batch import (
+from sim_handover.trial.batch import (
     TRIALS_SCHEMA,
     BatchJob,
     expand_trials,
@@ -26,10 +26,10 @@ from sim_handover.batch import (
     trials_document,
 )
 from sim_handover.expert import ExpertPlanner
-from sim_handover.outcomes import FAILURES, OUTCOMES, summarize
+from core.outcomes import FAILURES, OUTCOMES, summarize
 from sim_handover.hand import candidate_grips
 from sim_handover.objects import HOUSEHOLD_OBJECTS, household_object
-from sim_handover.trial import TrialConfig, TrialKey, TrialResult, TrialRunner, build_world, grasp_set
+from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult, TrialRunner, build_world, grasp_set
 from sim_handover.world import WorldConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -325,7 +325,7 @@ def test_make_policy():
 
 
 def cli(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "app.cli", "trials", *map(str, args)], cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "app.cli.main", "trials", *map(str, args)], cwd=REPO,
                           capture_output=True, text=True, timeout=timeout)
 
 

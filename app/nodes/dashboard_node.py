@@ -2,10 +2,10 @@
 
 It subscribes to ``camera/cloud``, ``perception/track``, ``robot/state``, ``policy/action``,
 ``safety/status`` and ``trial/event``, and publishes only control messages
-(``control/session``, ``control/estop``; app/dashboard_controls.py). Zenoh callbacks only
+(``control/session``, ``control/estop``; app/dashboard/controls.py). Zenoh callbacks only
 decode (bad payloads are counted by each topic's :class:`Decoder`) and update the pure
 :class:`DashboardState` under a lock; a render thread takes a snapshot at ``render_hz``
-and pushes it to viser (app/dashboard_view.py), so a slow or absent browser never holds up
+and pushes it to viser (app/dashboard/view.py), so a slow or absent browser never holds up
 a callback, and a burst of messages costs one redraw.
 """
 
@@ -21,14 +21,14 @@ import time
 
 import numpy as np
 
-from app.dashboard_controls import estop_message, session_message
-from app.dashboard_draw import check_bindable, server_url
-from app.dashboard_state import DashboardConfig, DashboardState
-from app.dashboard_view import DashboardView, ViewConfig
-from app.messages import Codec, Decoder, topics
-from app.trial_events import TrialEventError
-from app.nodes.shell import run_node, undeclare_all
-from app.transport import TransportConfig
+from app.dashboard.controls import estop_message, session_message
+from app.dashboard.draw import check_bindable, server_url
+from app.dashboard.state import DashboardConfig, DashboardState
+from app.dashboard.view import DashboardView, ViewConfig
+from app.runtime.messages import Codec, Decoder, topics
+from app.recording.trial_events import TrialEventError
+from app.runtime.node import run_node, undeclare_all
+from app.runtime.transport import TransportConfig
 
 _log = logging.getLogger(__name__)
 
@@ -210,7 +210,7 @@ class DashboardNode:
 
 def run_dashboard_node(transport: TransportConfig = TransportConfig(), config: DashboardNodeConfig = DashboardNodeConfig(),
                        *, on_start=None, **run) -> dict:
-    """A dashboard process (see :func:`app.nodes.shell.run_node` for ``run``'s keywords);
+    """A dashboard process (see :func:`app.runtime.node.run_node` for ``run``'s keywords);
     ``on_start`` gets the page's URL once it is served."""
     os.nice(config.nice)  # this process only, before its server threads start
 

@@ -1,4 +1,4 @@
-"""Session MCAP recorder node: every pipeline topic in, one MCAP file out (app/mcap_io.py).
+"""Session MCAP recorder node: every pipeline topic in, one MCAP file out (app/recording/mcap_io.py).
 
 Zenoh's callback threads only stamp the receive time and queue the payload; a worker thread
 owns the writer, so the file is written in receive order. The queue is unbounded: the
@@ -16,10 +16,10 @@ import threading
 import time
 from pathlib import Path
 
-from app.mcap_io import RECORDED_TOPICS, McapConfig, SessionMcapWriter, next_free_path
-from app.messages import topics
-from app.nodes.shell import run_node, undeclare_all
-from app.transport import TransportConfig
+from app.recording.mcap_io import RECORDED_TOPICS, McapConfig, SessionMcapWriter, next_free_path
+from app.runtime.messages import topics
+from app.runtime.node import run_node, undeclare_all
+from app.runtime.transport import TransportConfig
 
 _log = logging.getLogger(__name__)
 
@@ -89,6 +89,6 @@ class McapNode:
 
 def run_mcap_node(out: str | Path, transport: TransportConfig = TransportConfig(), config: McapConfig = McapConfig(),
                   **run) -> dict:
-    """Blocking entry point of an MCAP recorder process (:func:`app.nodes.shell.run_node`:
+    """Blocking entry point of an MCAP recorder process (:func:`app.runtime.node.run_node`:
     liveliness token ``node/mcap`` once subscribed); returns the final :meth:`McapNode.stats`."""
     return run_node(NODE_NAME, lambda session, namespace: McapNode(session, namespace, out, config), transport, **run)

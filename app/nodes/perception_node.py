@@ -17,9 +17,9 @@ import zlib
 
 import numpy as np
 
-from app.messages import Array, CameraCloud, Codec, Header, PerceptionTrack, topics
-from app.nodes.shell import Inbox, run_node, undeclare_all
-from app.transport import TransportConfig
+from app.runtime.messages import Array, CameraCloud, Codec, Header, PerceptionTrack, topics
+from app.runtime.node import Inbox, run_node, undeclare_all
+from app.runtime.transport import TransportConfig
 from perception.pipeline import Perception, PerceptionConfig
 
 _log = logging.getLogger(__name__)
@@ -131,5 +131,5 @@ class PerceptionNode:
 
 def run_perception_node(transport: TransportConfig = TransportConfig(), config: PerceptionConfig = PerceptionConfig(),
                         **run) -> dict:
-    """A perception process (see :func:`app.nodes.shell.run_node` for ``run``'s keywords)."""
+    """A perception process (see :func:`app.runtime.node.run_node` for ``run``'s keywords)."""
     return run_node(NODE_NAME, lambda session, namespace: PerceptionNode(session, namespace, config), transport, **run)

@@ -1,6 +1,6 @@
 """Policy node: ``robot/state`` and ``perception/track`` in, ``policy/action`` out.
 
-:class:`PolicyStage` is the policy with its grasp executive (sim_handover/executive.py), one
+:class:`PolicyStage` is the policy with its grasp executive (policy/executive.py), one
 trial at a time; :func:`policy_step` answers one robot state with one action message, using
 the latest track of the same trial. The simulator node runs the same stage in-process for a
 privileged policy (the expert reads the simulator's truth, which no wire carries).
@@ -18,14 +18,14 @@ from typing import Callable
 
 import numpy as np
 
-from app.messages import Array, Codec, Header, PerceptionTrack, PolicyAction, RobotState, topics
-from app.nodes.shell import Inbox, run_node, undeclare_all
-from app.transport import TransportConfig
+from app.runtime.messages import Array, Codec, Header, PerceptionTrack, PolicyAction, RobotState, topics
+from app.runtime.node import Inbox, run_node, undeclare_all
+from app.runtime.transport import TransportConfig
 from perception.pipeline import Track
-from sim_handover.executive import ArmCommand, GraspExecutive, RobotSnapshot
-from sim_handover.interface import Observation, Policy
-from sim_handover.transforms import delta_from_pose, invert
-from sim_handover.trial import TrialConfig
+from policy.executive import ArmCommand, GraspExecutive, RobotSnapshot
+from core.interface import Observation, Policy
+from core.transforms import delta_from_pose, invert
+from sim_handover.trial.runner import TrialConfig
 
 _log = logging.getLogger(__name__)
 

@@ -20,11 +20,11 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from app.dashboard_controls import answers_from_params
-from app.messages import Decoder, SessionControl, TrialEvent, topics
-from app.nodes.shell import run_node, undeclare_all
-from app.transport import TransportConfig
-from app.trial_events import (TIMELINE_KINDS, TrialEventError, parse_trial_start, result_from_end_detail, stamp,
+from app.dashboard.controls import answers_from_params
+from app.runtime.messages import Decoder, SessionControl, TrialEvent, topics
+from app.runtime.node import run_node, undeclare_all
+from app.runtime.transport import TransportConfig
+from app.recording.trial_events import (TIMELINE_KINDS, TrialEventError, parse_trial_start, result_from_end_detail, stamp,
                               stored_event)
 from app.version import software_version
 from study.store import KEY_FIELDS, StudyDataError, StudyStore, validate_answers
@@ -106,7 +106,7 @@ def recorder_step(store: StudyStore, event: TrialEvent, *, version: str | None =
 
 
 def questionnaire_step(store: StudyStore, control: SessionControl, *, session_id: int | None) -> Recorded:
-    """Store the answers of a ``questionnaire`` command (app/dashboard_controls.py) for its
+    """Store the answers of a ``questionnaire`` command (app/dashboard/controls.py) for its
     participant (by code, added if new) and ``session_id`` (None: no session known). Nothing
     is written unless every answer is valid; bad params come back as ``dropped`` (``invalid``)."""
     if control.command != "questionnaire":
@@ -236,7 +236,7 @@ class RecorderNode:
 
 
 def run_recorder_node(db: str | Path, transport: TransportConfig = TransportConfig(), **run) -> dict:
-    """Blocking entry point of a recorder process (:func:`app.nodes.shell.run_node`: liveliness
+    """Blocking entry point of a recorder process (:func:`app.runtime.node.run_node`: liveliness
     token ``node/recorder`` and heartbeat once subscribed; ``run``: ``duration_s``,
     ``stop_event``, ``ready_event``, ...); returns the final :meth:`RecorderNode.stats`."""
     return run_node(NODE_NAME, lambda session, namespace: RecorderNode(session, namespace, db), transport, **run)

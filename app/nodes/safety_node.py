@@ -19,7 +19,7 @@ the stop its watchdog asks for, until the input is fresh again. Watched per tria
 - ``perception``: the newest track of the trial, by its capture time; stale after 150 ms:
   protective stop (the separation monitor is blind). None yet: the robot waits at rest.
 - ``policy``: the liveliness of the node whose actions the trial gets (its heartbeat and
-  token, app/heartbeat.py), if that node announces itself; lost or stale: smooth halt.
+  token, app/runtime/heartbeat.py), if that node announces itself; lost or stale: smooth halt.
 """
 
 from __future__ import annotations
@@ -33,11 +33,11 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
-from app.heartbeat import HeartbeatMonitor
-from app.messages import Codec, EStop, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand, SafetyStatus, topics
-from app.nodes.shell import Inbox, run_node, undeclare_all
-from app.robot_model import PandaRobotModel
-from app.transport import TransportConfig
+from app.runtime.heartbeat import HeartbeatMonitor
+from app.runtime.messages import Codec, EStop, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand, SafetyStatus, topics
+from app.runtime.node import Inbox, run_node, undeclare_all
+from safety.robot_model import PandaRobotModel
+from app.runtime.transport import TransportConfig
 from safety.estop import RESET_COMMAND, EStopLatch
 from safety.stage import JointDecision, PersonView, SafetyStage, SafetyStageConfig, centroid_velocity
 from safety.watchdog import HALT, PROTECTIVE_STOP, InputSpec, Watchdog, WatchdogConfig, WatchdogStatus

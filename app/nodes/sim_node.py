@@ -36,9 +36,9 @@ from typing import Callable, Iterable, Iterator
 import numpy as np
 import zenoh
 
-from app import trial_events
-from app.heartbeat import HeartbeatMonitor
-from app.messages import (
+from app.recording import trial_events
+from app.runtime.heartbeat import HeartbeatMonitor
+from app.runtime.messages import (
     Array,
     CameraCloud,
     Codec,
@@ -53,13 +53,13 @@ from app.messages import (
     topics,
 )
 from app.nodes.policy_node import PolicyStage, action_message
-from app.nodes.shell import Inbox, run_node, undeclare_all
+from app.runtime.node import Inbox, run_node, undeclare_all
 from app.policies import PRIVILEGED_POLICIES
-from app.robot_model import PANDA_JOINT_LIMITS
-from app.transport import TransportConfig
-from sim_handover.camera import frame_to_points
-from sim_handover.interface import JointCommand, Policy
-from sim_handover.trial import TrialConfig, TrialKey, TrialResult, TrialRunner
+from safety.robot_model import PANDA_JOINT_LIMITS
+from app.runtime.transport import TransportConfig
+from core.camera import frame_to_points
+from core.interface import JointCommand, Policy
+from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult, TrialRunner
 
 _log = logging.getLogger(__name__)
 
@@ -297,7 +297,7 @@ def endless_keys(objects: list[str], settings: list[str], seed: int) -> Iterator
 
 class SimSession:
     """The simulator node as a process of ``handover run``: trials one after another until
-    closed, steered by ``control/session`` (app/dashboard_controls.py): ``abort`` ends the
+    closed, steered by ``control/session`` (app/dashboard/controls.py): ``abort`` ends the
     trial in progress (outcome ``aborted``) and pauses; ``next`` ends it too, if one runs, and
     goes on with the next; ``start`` begins a new study session (a new session id, the
     participant code of its params, only the object and setting named, if any) and goes on."""

@@ -20,7 +20,7 @@ import numpy as np
 from policy.gaddpg import GADDPGConfig
 from sim_handover.motions import SETTINGS
 from sim_handover.objects import HOUSEHOLD_OBJECTS, pool_split
-from sim_handover.trial import TrialConfig
+from sim_handover.trial.runner import TrialConfig
 
 PHASES = ("bc", "dagger", "td3", "hindsight")
 
@@ -126,7 +126,7 @@ class OptimConfig:
     goal_aux: bool = True  # goal auxiliary losses on actor (and critic in td3)
     # the goal heads' label: "expert", the grasp the expert aims at (chosen with hysteresis, so a
     # function of the trajectory's history); "set", the nearest of the expert's goal and the
-    # candidate grasps nearest the hand (policy.replay.GOAL_CANDIDATES): any of them is right
+    # candidate grasps nearest the hand (policy.training.replay.GOAL_CANDIDATES): any of them is right
     goal_loss: str = "expert"
     bc_weight: float = 0.2  # lambda of the td3 actor loss
     gamma: float = 0.95

@@ -34,14 +34,14 @@ import torch
 from tqdm import tqdm
 
 from policy.gaddpg import save_policy
-from policy.replay import ReplayBuffer
+from policy.training.replay import ReplayBuffer
 from policy.training.agent import Agent
 from policy.training.config import SceneConfig, TrainConfig
 from policy.training.plot import plot_training, read_metrics
 from policy.training.rollout import RolloutJob, RolloutResult, holdable, run_rollout, worker_init
 from policy.training.validation import best_row, due, validate
 from sim_handover.objects import HOUSEHOLD_OBJECTS, pool_split
-from sim_handover.trial import TrialKey
+from sim_handover.trial.runner import TrialKey
 
 STATE_SCHEMA = "handover.train-state/1"
 SEARCHED_SCENES = ("objects", "pool_objects")  # the scene fields that decide the training objects

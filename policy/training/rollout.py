@@ -28,12 +28,12 @@ import numpy as np
 import torch
 
 from policy.gaddpg import GADDPGConfig, GADDPGPolicy, PolicyObserver, load_policy
-from policy.replay import GOAL_CANDIDATES
+from policy.training.replay import GOAL_CANDIDATES
 from sim_handover.expert import ExpertPlanner
-from sim_handover.interface import Action, Observation
+from core.interface import Action, Observation
 from sim_handover.objects import resolve_object
-from sim_handover.transforms import invert, point_matching_distance, quat_from_rotation
-from sim_handover.trial import TrialConfig, TrialKey, TrialRunner, build_world
+from core.transforms import invert, point_matching_distance, quat_from_rotation
+from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner, build_world
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +62,7 @@ class RolloutResult:
     key: TrialKey
     behaviour: str
     outcome: str  # the judge's outcome, or "error"
-    episode: dict[str, np.ndarray]  # replay fields (policy.replay), one row per recorded step
+    episode: dict[str, np.ndarray]  # replay fields (policy.training.replay), one row per recorded step
     goal_error_m: float | None  # learner goal head vs the expert's goal, mean point-matching distance
     cpu_s: float  # CPU time of the rollout in its worker (load-independent cost)
     error: str | None = None
@@ -210,7 +210,7 @@ def run_rollout(job: RolloutJob) -> RolloutResult:
         recorder = RecordingPolicy(job, learner)
         to_joints = None
         if job.safety_layer:
-            from app.lockstep import LockstepSafety  # the evaluation's robot side, in training too
+            from sim_handover.trial.lockstep import LockstepSafety  # the evaluation's robot side, in training too
 
             to_joints = LockstepSafety()
         result = TrialRunner(job.key, recorder, job.trial, model=resolve_object(job.key.object),

@@ -19,8 +19,8 @@ import torch
 
 from policy.gaddpg import GADDPGPolicy
 from policy.training.config import TrainConfig
-from sim_handover.batch import BatchJob, expand_trials, run_job, trial_record
-from sim_handover.outcomes import summarize
+from sim_handover.trial.batch import BatchJob, expand_trials, run_job, trial_record
+from core.outcomes import summarize
 
 
 def due(config: TrainConfig, iteration: int) -> bool:
@@ -36,7 +36,7 @@ def due(config: TrainConfig, iteration: int) -> bool:
 
 def validation_jobs(config: TrainConfig, actor_path: Path) -> list[BatchJob]:
     """The validation trials of one snapshot, as `handover trials` builds them."""
-    from app.lockstep import LockstepSafety  # the evaluation's robot side
+    from sim_handover.trial.lockstep import LockstepSafety  # the evaluation's robot side
 
     v = config.validation
     make = functools.partial(GADDPGPolicy.from_checkpoint, str(actor_path), device=torch.device("cpu"))

@@ -1,0 +1,116 @@
+"""``handover run``: the live session, every node a supervised process on loopback Zenoh.
+
+The simulator (camera and robot), perception, policy, safety, study recorder and dashboard
+nodes start under app/runtime/supervisor.py, each connected to the supervisor's session on a
+loopback port of its own choosing; Ctrl-C stops them all. A privileged policy (the expert)
+runs inside the simulator node, so no policy node starts for it.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import zenoh
+
+from app.bench.pipeline import free_loopback_port
+from app.policies import PRIVILEGED_POLICIES
+from app.runtime.supervisor import NodeSpec, SupervisorConfig, run_supervised
+from app.runtime.messages import Codec, EStop, Header, topics
+from app.runtime.transport import TransportConfig, open_session
+
+
+def node_argv(name: str, connect: str, namespace: str, *extra: str) -> tuple[str, ...]:
+    """How the supervisor starts a node: ``handover node NAME`` in this interpreter."""
+    return (sys.executable, "-m", "app.cli.main", "node", name, "--connect", connect, "--namespace", namespace, *extra)
+
+
+def pipeline_specs(policy: str, connect: str, namespace: str, config_file: Path | None = None,
+                   latch_file: Path | None = None) -> list[NodeSpec]:
+    """The nodes between camera and robot; no policy node for a privileged policy. With a
+    ``latch_file`` the safety node keeps its e-stop latch there (every restart reads it)."""
+    config = ("--config", str(config_file)) if config_file else ()
+    latch = ("--latch-file", str(latch_file)) if latch_file else ()
+    specs = [NodeSpec("perception", node_argv("perception", connect, namespace, "--policy", policy)),
+             NodeSpec("safety", node_argv("safety", connect, namespace, *latch))]
+    if policy not in PRIVILEGED_POLICIES:
+        specs.append(NodeSpec("policy", node_argv("policy", connect, namespace, "--policy", policy, *config)))
+    return specs
+
+
+def session_specs(policy: str, connect: str, namespace: str, *, host: str, port: int, seed: int,
+                  db: Path | None, config_file: Path | None, gui: bool, mcap: Path | None = None,
+                  latch_file: Path | None = None) -> list[NodeSpec]:
+    config = ("--config", str(config_file)) if config_file else ()
+    others = [*pipeline_specs(policy, connect, namespace, config_file, latch_file),
+              NodeSpec("dashboard", node_argv("dashboard", connect, namespace, "--host", host, "--port", str(port)))]
+    if db is not None:
+        others.append(NodeSpec("recorder", node_argv("recorder", connect, namespace, "--db", str(db))))
+    if mcap is not None:
+        others.append(NodeSpec("mcap", node_argv("mcap", connect, namespace, "--out", str(mcap))))
+    # trials start once every other node is up: none is lost to the recorder or the dashboard
+    sim_extra = ("--policy", policy, "--seed", str(seed), *config, *(("--gui",) if gui else ()),
+                 "--wait-for", *(s.name for s in others))
+    return [NodeSpec("sim", node_argv("sim", connect, namespace, *sim_extra)), *others]
+
+
+def run_live_session(*, host: str, port: int, policy: str, seed: int, db: Path | None, config_file: Path | None,
+                     gui: bool = False, mcap: Path | None = None,
+                     supervisor: SupervisorConfig = SupervisorConfig()) -> int:
+    """Blocks until Ctrl-C (0) or a node keeps failing (1)."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    zenoh_port = free_loopback_port()
+    namespace = f"live{uuid.uuid4().hex[:6]}"
+    connect = f"tcp/127.0.0.1:{zenoh_port}"
+    # the e-stop latch of this session outlives a restarted safety node, not the session
+    session_dir = Path(tempfile.mkdtemp(prefix=f"handover-{namespace}-"))
+    specs = session_specs(policy, connect, namespace, host=host, port=port, seed=seed, db=db,
+                          config_file=config_file, gui=gui, mcap=mcap, latch_file=session_dir / "estop_latch.json")
+    print(f"live session: policy {policy}, nodes {', '.join(s.name for s in specs)}; "
+          f"dashboard on http://{host}:{port} (Ctrl-C to stop)", flush=True)
+    if sys.stdin is not None and sys.stdin.isatty():
+        start_keyboard_estop(TransportConfig(listen=(), connect=(connect,), namespace=namespace))
+    try:
+        return run_supervised(specs, supervisor, TransportConfig(listen=(connect,), namespace=namespace))
+    finally:
+        shutil.rmtree(session_dir, ignore_errors=True)
+
+
+def keyboard_command(line: str) -> bool | None:
+    """A typed line as an e-stop command: True engages (``e``, ``s``, ``stop``, or just Enter),
+    False releases (``reset``: an explicit word, never a stray key), None ignores it."""
+    word = line.strip().lower()
+    if word in ("", "e", "s", "stop", "estop"):
+        return True
+    if word == "reset":
+        return False
+    return None
+
+
+def start_keyboard_estop(transport: TransportConfig) -> None:
+    """The terminal's e-stop: Enter (or ``e``) latches a stop through ``control/estop``, as the
+    dashboard's button does; ``reset`` releases it. A daemon thread with a session of its own."""
+    session = open_session(transport)
+    publisher = session.declare_publisher(topics.key(transport.namespace, topics.CONTROL_ESTOP),
+                                          congestion_control=zenoh.CongestionControl.BLOCK)
+    codec = Codec()
+    print("keyboard e-stop: press Enter to stop the robot, type 'reset' and Enter to release", flush=True)
+
+    def read() -> None:
+        seq = 0
+        for line in sys.stdin:
+            engaged = keyboard_command(line)
+            if engaged is None:
+                continue
+            publisher.put(codec.encode(EStop(header=Header(source="keyboard", seq=seq, capture_time_s=time.time()),
+                                             engaged=engaged, reason="keyboard" if engaged else "")))
+            seq += 1
+            print("E-STOP ENGAGED (type 'reset' to release)" if engaged else "e-stop reset", flush=True)
+
+    threading.Thread(target=read, name="keyboard-estop", daemon=True).start()

@@ -1,0 +1,13 @@
+"""The Franka Panda's constants: joint indices of its URDF model, gripper opening, joint limits."""
+
+from __future__ import annotations
+
+import numpy as np
+
+ARM_JOINTS = tuple(range(7))
+FINGER_JOINTS = (9, 10)
+HAND_LINK = 8
+FINGER_OPEN_M = 0.04  # per finger; 0.08 m total opening
+# Panda joint limits (REFERENCE.md section 3)
+Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])

@@ -1,4 +1,4 @@
-"""Policy names usable on the command line (DESIGN.md): ``expert``, ``servo``, ``gaddpg`` (the
+"""Policy names usable on the command line (README.md, "Policies"): ``expert``, ``servo``, ``gaddpg`` (the
 shipped checkpoint), or the path of any gaddpg checkpoint (``*.pt``);
 ``servo+gate`` and ``gaddpg+gate`` close by the shipped grasp-score gate (policy/grasp_gate.py)."""
 
@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 from perception.pipeline import PerceptionConfig
 from policy.servo import ServoConfig, ServoPolicy
 from sim_handover.expert import ExpertConfig, ExpertPlanner
+from core.errors import PolicyError
 from core.interface import Policy
 
 if TYPE_CHECKING:  # the gate's module loads torch: only where a +gate policy is made
@@ -53,8 +54,8 @@ def make_policy(name: str, expert: ExpertConfig = ExpertConfig(), gate_overrides
         try:  # batch-1 inference: the CPU, also in forked trial workers
             return GADDPGPolicy.from_checkpoint(checkpoint, device=torch.device("cpu"), close_gate=close_gate)
         except (FileNotFoundError, ValueError) as e:
-            raise SystemExit(f"policy {name!r}: {e}") from None
-    raise SystemExit(f"unknown policy {name!r}; available: {', '.join(POLICY_NAMES)} or a checkpoint path (*.pt)")
+            raise PolicyError(f"policy {name!r}: {e}") from None
+    raise PolicyError(f"unknown policy {name!r}; available: {', '.join(POLICY_NAMES)} or a checkpoint path (*.pt)")
 
 
 def perception_of(name: str) -> PerceptionConfig:
@@ -69,14 +70,14 @@ def perception_of(name: str) -> PerceptionConfig:
     try:
         return load_policy(checkpoint)[1].perception
     except (FileNotFoundError, ValueError) as e:
-        raise SystemExit(f"policy {name!r}: {e}") from None
+        raise PolicyError(f"policy {name!r}: {e}") from None
 
 
 def gate_config(name: str) -> GateConfig:
     """The gate a ``+gate`` policy closes by. ``gaddpg+gate``: an operating point chosen on the
-    validation trials (`handover gate-trials --seed 1 --repeats 3`, session 31, README "The
-    grasp-score gate"): at the evaluator's own threshold the score holds on the shipped policy's
-    approach states too far from a grasp, and such closes often drop (8 handovers lost, 2 won)."""
+    validation trials (`handover gate-trials --seed 1 --repeats 3`): at the evaluator's own
+    threshold the score holds on the shipped policy's approach states too far from a grasp, and
+    such closes often drop (8 handovers lost, 2 won)."""
     from policy.grasp_gate import GateConfig
 
     if name == "gaddpg+gate":
@@ -93,4 +94,4 @@ def _shipped_gate(name: str, overrides: dict | None = None):
         return ScoreGate(GraspScorer.from_checkpoint(GRASP_SCORE_CHECKPOINT),
                          dataclasses.replace(gate_config(name), **(overrides or {})))
     except (FileNotFoundError, CheckpointError) as e:
-        raise SystemExit(f"policy {name!r}: grasp-score weights: {e} (train them with `handover train-grasp-score`)") from None
+        raise PolicyError(f"policy {name!r}: grasp-score weights: {e} (train them with `handover train-grasp-score`)") from None

@@ -1,12 +1,14 @@
-"""Software version recorded with every result (package version plus the git commit), and the
-machine that timed results ran on."""
+"""Software version recorded with every result (package version plus the git commit), the
+machine that timed results ran on, and the command line that produced them."""
 
 from __future__ import annotations
 
 import functools
 import os
 import platform
+import shlex
 import subprocess
+import sys
 from importlib import metadata
 from pathlib import Path
 
@@ -30,6 +32,18 @@ def software_version() -> str:
     return version
 
 
+@functools.cache
+def source_commit() -> str | None:
+    """The full hash of the checked-out commit (None outside a git checkout): what a training
+    run's provenance.json names, so that the code that made a checkpoint can be checked out."""
+    try:
+        done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent.parent,
+                              capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() or None
+
+
 def cpu_model(cpuinfo: str) -> str | None:
     """The first ``model name`` of a Linux /proc/cpuinfo text (None if it has none)."""
     for line in cpuinfo.splitlines():
@@ -41,11 +55,18 @@ def cpu_model(cpuinfo: str) -> str | None:
 
 @functools.cache
 def machine_description() -> str:
-    """CPU model and logical core count, e.g. ``Intel(R) Xeon(R) Processor @ 2.00GHz, 2 cores``:
-    timings (benchmarks, a training run's seconds) mean little without it, and a run resumed
-    across sessions may have run on several machines."""
+    """CPU model and logical core count, ``<model name from /proc/cpuinfo>, <n> cores``:
+    timings (benchmarks, a training run's seconds) mean little without it, and a resumed run
+    may span several machines."""
     try:
         model = cpu_model(Path("/proc/cpuinfo").read_text())
     except OSError:
         model = None
     return f"{model or platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+
+
+def command_line(argv: list[str] | None = None) -> str:
+    """The command that is running, as a shell would take it back (``sys.argv`` by default): the
+    program's file name without its folder, then the arguments exactly as given."""
+    argv = sys.argv if argv is None else argv
+    return shlex.join([Path(argv[0]).name, *argv[1:]]) if argv else ""

@@ -7,16 +7,19 @@ wrongly typed values fail with the file, the dotted field and what was expected.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import json
+import math
 import types
 import tomllib
 import typing
 from pathlib import Path
 from typing import Any
 
+from core.errors import ConfigError
 
 
-class SpecError(ValueError):
+class SpecError(ConfigError, ValueError):
     """A spec file is malformed: the message says which file, which field and what was expected."""
 
     def __init__(self, path: Path | str, field: str, expected: str, got: Any = None):
@@ -155,3 +158,42 @@ def _differing(recorded: dict, ours: dict, defaults: dict, prefix: str) -> list[
         elif ours[key] != recorded[key]:
             out.append(name)
     return out
+
+
+def toml_text(table: dict, header: str = "") -> str:
+    """A config's dict form (``as_dict``, or a JSON record of it) as a TOML file that
+    ``load_config`` reads back to the same values: scalars first, then one ``[table]`` per nested
+    dict. TOML has no null, so a field whose value is None is left out (it loads at its default).
+    ``header``: comment lines to put first."""
+    lines = [f"# {line}".rstrip() for line in header.splitlines()]
+    _toml_table(table, (), lines)
+    return "\n".join(lines).strip("\n") + "\n"
+
+
+def _toml_table(table: dict, name: tuple[str, ...], lines: list[str]) -> None:
+    scalars = {k: v for k, v in table.items() if not isinstance(v, dict) and v is not None}
+    if name and (scalars or not any(isinstance(v, dict) for v in table.values())):
+        lines += ["", "[" + ".".join(name) + "]"]
+    lines += [f"{key} = {_toml_value(value)}" for key, value in scalars.items()]
+    for key, value in table.items():
+        if isinstance(value, dict):
+            _toml_table(value, (*name, key), lines)
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, enum.Enum):
+        value = value.value
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(int(value))
+    if isinstance(value, float):
+        return repr(float(value)) if math.isfinite(value) else ("nan" if math.isnan(value) else
+                                                                  "inf" if value > 0 else "-inf")
+    if isinstance(value, str):
+        return json.dumps(value)  # a TOML basic string
+    if isinstance(value, (list, tuple)):
+        if any(v is None for v in value):
+            raise ConfigError(f"toml_text: an array holds None, which TOML cannot write: {value!r}")
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise ConfigError(f"toml_text: no TOML form for {type(value).__name__} {value!r}")

@@ -1,6 +1,6 @@
 """Rigid-transform helpers shared by the simulator, the expert and the policy.
 
-Conventions (DESIGN.md): poses are 4x4 float64 matrices named ``T_<to>_<from>``;
+Conventions (docs/architecture.md): poses are 4x4 float64 matrices named ``T_<to>_<from>``;
 quaternions are (w, x, y, z). PyBullet uses (x, y, z, w): convert only at its edge with
 ``quat_wxyz_from_xyzw`` / ``quat_xyzw_from_wxyz``.
 """
@@ -12,7 +12,8 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-# Gripper keypoints X_g in the Panda hand frame (REFERENCE.md section 1): palm base twice,
+# Gripper keypoints X_g of GA-DDPG's Eq. 2 in the Panda hand frame (values: ``hand_finger_point``
+# of its released code): palm base twice,
 # finger bases, finger tips. z is the approach direction, fingers open along y.
 GRIPPER_KEYPOINTS = np.array(
     [

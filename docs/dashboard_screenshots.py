@@ -10,8 +10,8 @@ Chromium, which saves the page the first time the handover state reads ``approac
 (``dashboard_approach.png``) and, in the trial that succeeded, ``retreating``
 (``dashboard_grasp.png``: the person has let go, the object is in the gripper), the replay paused
 (SIGSTOP) during each shot, which is kept if the state still reads so after it. Slowed and
-paused, because a shot in software WebGL takes longer than the live grasp lasts: shooting the
-live session directly missed every grasp.
+paused, because a shot in software WebGL takes longer than the live grasp lasts, so a shot of
+the live session itself misses the grasp.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The perception step: one camera cloud in, one object track out (DESIGN.md data flow).
+"""The perception step: one camera cloud in, one object track out (docs/architecture.md, "Data flow").
 
 A node wraps ``Perception.step``; lock-step trials and training call it directly.
 """

@@ -1,4 +1,4 @@
-"""The cage test: are enough object points between the fingers to close (REFERENCE.md section 1)?
+"""The cage test: are enough object points between the fingers to close (HandoverSim's GA-DDPG baseline)?
 
 The original system closes on it (or on a grasp score); the servo baseline and the learned
 policy share it until a learned grasp-score gate arrives.
@@ -10,7 +10,8 @@ import numpy as np
 
 from core.transforms import invert, transform_points
 
-# Cage region between the fingers in the hand frame (REFERENCE.md section 1)
+# Cage region between the fingers in the hand frame, as in HandoverSim's GA-DDPG baseline
+# (examples/run_benchmark_gaddpg_hold.py)
 CAGE_MIN = np.array([-0.02, -0.05, 0.06])
 CAGE_MAX = np.array([0.02, 0.05, 0.11])
 

@@ -17,10 +17,12 @@ from typing import Mapping, Optional
 import torch
 from torch import nn
 
+from core.errors import InputError
+
 FORMAT = "handover.policy_checkpoint/1"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError, ValueError):
     """A checkpoint file that cannot be used as asked (wrong format, config or networks)."""
 
 

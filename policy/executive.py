@@ -38,6 +38,21 @@ class ExecutiveConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class PolicyStageConfig:
+    """What the policy and its executive need to know of a trial (the trial configuration's
+    ``policy_stage()``), so that the live policy node runs without the simulator."""
+
+    executive: ExecutiveConfig = ExecutiveConfig()
+    policy_dt_s: float = 0.15  # one policy step
+    timeout_s: float = 13.0  # the trial's length: the policy's step budget is its steps
+    goal_position_m: tuple[float, float, float] = (0.30, 0.0, 0.55)  # where a held object is carried
+
+    @property
+    def horizon_steps(self) -> int:
+        return int(np.ceil(self.timeout_s / self.policy_dt_s))
+
+
+@dataclasses.dataclass(frozen=True)
 class RobotSnapshot:
     time_s: float
     T_world_ee: np.ndarray

@@ -1,4 +1,4 @@
-"""The policy's input, one function for training and inference (REFERENCE.md section 1).
+"""The policy's input, one function for training and inference (the GA-DDPG paper's state, Sec. 3.2).
 
 Object points from the perception track (world frame) are expressed in the current hand
 frame, exactly ``n_object_points`` of them, from the latest frame or aggregated over the last

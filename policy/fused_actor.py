@@ -1,8 +1,8 @@
 """The actor for inference: BatchNorm folded into the Linear layers, one op per step.
 
-At batch 1 on a slow CPU the actor's time is per-op dispatch, not arithmetic (session 25's
-profile of the plain ``Actor``: about half of a 9 ms call outside the operators), so the
-inference form computes the same function with fewer, fused operations:
+At batch 1 on a CPU much of the actor's time is per-op dispatch, not arithmetic, so the
+inference form computes the same function with fewer, fused operations (`handover bench
+policy` times both: ``policy_actor_inference_ms`` and its ``module_median_ms``):
 
 * eval-mode BatchNorm is an affine map per channel, so ``BN(W x + b)`` is one Linear layer
   with weights ``s W`` and bias ``s (b - mean) + beta`` (``s = gamma / sqrt(var + eps)``);

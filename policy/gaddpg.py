@@ -163,8 +163,9 @@ class GADDPGPolicy:
         self.config = config
         self.device = device or default_device()
         self.actor = actor.to(self.device).eval()
-        # the same function with BatchNorm folded and fewer ops (policy/fused_actor.py): 3.9-4.1
-        # against 7.2-7.7 ms a call on session 26's Xeon; LayerNorm has no fold, so it runs as is
+        # the same function with BatchNorm folded and fewer ops (policy/fused_actor.py): about half
+        # the plain module's time a call (`handover bench policy`: policy_actor_inference_ms against
+        # its module_median_ms); LayerNorm has no fold, so it runs as is
         self.network = FusedActor(self.actor) if self.actor.trunk.config.norm != "layer" else self.actor
         self.observer = PolicyObserver(config)
         self.checkpoint = checkpoint

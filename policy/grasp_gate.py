@@ -1,6 +1,6 @@
-"""The grasp-score gate: when to close the gripper (REFERENCE.md section 1, issue 5).
+"""The grasp-score gate: when to close, as in GA-DDPG's real handover system (Wang et al., CoRL 2021, Sec. 4.3).
 
-As in the original system, the gripper closes when the grasp evaluator's score stays above
+As in that system, the gripper closes when the grasp evaluator's score stays above
 its threshold for ``consecutive_steps`` policy steps in a row, or when a fallback holds: the
 policy's own cage test (object points between the fingers), or the step budget running out.
 

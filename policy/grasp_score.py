@@ -1,6 +1,6 @@
 """The grasp evaluator: from the object's points (and the person's hand points) in the hand
 frame, the probability that closing the gripper now ends in a handover (the role of the
-6-DoF GraspNet evaluator in the original system, REFERENCE.md section 1).
+6-DoF GraspNet evaluator in GA-DDPG's handover system, Wang et al., CoRL 2021, Sec. 4.3).
 
 A small PointNet (shared per-point MLP, max pooling, MLP head; 19k parameters, under 0.1 MB): the
 question is local (what lies between and around the fingers), so one global feature of the

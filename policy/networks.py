@@ -1,4 +1,4 @@
-"""GA-DDPG actor and twin critic on PointNet++ trunks (REFERENCE.md section 1).
+"""GA-DDPG actor and twin critic on PointNet++ trunks (Wang et al., CoRL 2021, Sec. 3.5).
 
 Inputs shared by both networks (B = batch, N = points, 1024 in the paper):
 

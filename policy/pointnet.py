@@ -4,7 +4,8 @@ Shapes use channels-last throughout: points ``(B, N, 3)``, per-point features ``
 grouped tensors ``(B, npoint, nsample, C)``. The shared per-point MLPs are ``nn.Linear``
 layers applied on the last axis (measured faster than ``Conv2d`` with 1x1 kernels on CPU).
 
-Structure (GA-DDPG, REFERENCE.md section 1; ``TrunkConfig.paper()`` has these sizes):
+Structure (GA-DDPG's released code, ``base_network`` in ``core/networks.py``;
+``TrunkConfig.paper()`` has these sizes):
 
     SA1  npoint 32, radius 0.02, nsample 64,  MLP [C+3, 64, 64, 128]
     SA2  npoint 32, radius 0.04, nsample 128, MLP [128+3, 128, 128, 256]
@@ -12,7 +13,7 @@ Structure (GA-DDPG, REFERENCE.md section 1; ``TrunkConfig.paper()`` has these si
     FC   512 -> 1024 -> 512 (norm, ReLU after each)
 
 ``TrunkConfig()`` (the default, "cpu") keeps every layer, halves the widths and takes fewer
-neighbours per ball; see its docstring and the README, "Policy network on CPU".
+neighbours per ball; see its docstring.
 
 Conventions copied from the reference PointNet++ CUDA ops (``pointnet2_ops``):
 
@@ -327,10 +328,11 @@ class TrunkConfig:
     """Every size of the trunk. The defaults are the "cpu" sizes, ``paper()`` the paper's.
 
     "cpu" keeps every layer, radius, centre count and the normalisation of the paper, halves
-    every width and takes fewer neighbours per ball, chosen by measurement on 2 CPU cores
-    (README, "Policy network on CPU"; `handover bench policy`): with full widths and 32
-    neighbours per ball one batch-128 TD3 update took 10.8 s, far too slow for a 2.5-hour
-    training budget (the paper's 64/128 neighbours cost more still).
+    every width and takes fewer neighbours per ball, chosen by measurement
+    (``app.bench.policy.bench_policy(trunk)``'s ``policy_train_update_ms``; `handover bench
+    policy` times the default): with full widths and 32 neighbours per ball one batch-128 TD3
+    update takes 10.8 s, far too slow for a 2.5-hour training budget (the paper's
+    64/128 neighbours cost more still).
 
     * nsample 16 in SA1 (paper 64): SA1's 2 cm balls hold about 180 of the 1024 object
       points, so max-pooling sees a random 16 instead of a random 64.

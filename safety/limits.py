@@ -1,6 +1,7 @@
-"""Franka Emika Panda limit tables and joint-limit margins (REFERENCE.md section 3).
+"""Franka Emika Panda limit tables and joint-limit margins.
 
-Every number is copied from REFERENCE.md section 3 (Franka documentation, Panda, not FR3);
+Every number is copied from Franka's "Robot and interface specifications"
+(frankaemika.github.io/docs/control_parameters.html, Panda, not FR3);
 nothing else in ``safety/`` restates them. Arrays are float64, shape (7,), and read-only,
 so a shared :data:`PANDA_LIMITS` cannot be altered by accident.
 """

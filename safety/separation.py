@@ -1,4 +1,4 @@
-"""Speed and separation monitoring after ISO/TS 15066 (REFERENCE.md section 4).
+"""Speed and separation monitoring after ISO/TS 15066 (terms and defaults: docs/safety.md).
 
 Protective separation distance, constant speeds:
 

@@ -105,7 +105,7 @@ class JointDecision:
 
 
 def delta_to_pose(delta: np.ndarray) -> np.ndarray:
-    """(dx, dy, dz, rx, ry, rz), Euler xyz with R = Rx Ry Rz (REFERENCE.md), as a 4x4
+    """(dx, dy, dz, rx, ry, rz), Euler xyz with R = Rx Ry Rz (``core.transforms.pose_from_delta``), as a 4x4
     relative pose applied as ``T_new = T_cur @ delta``."""
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("XYZ", delta[3:]).as_matrix()  # intrinsic XYZ = Rx Ry Rz

@@ -2,7 +2,7 @@
 
 Only single-target planning is used: current state -> target state at rest
 (``Ruckig(dofs)`` offline ``calculate``); ruckig's intermediate waypoints are never set
-(that feature calls a cloud service). Limits are the Panda's (REFERENCE.md section 3)
+(that feature calls a cloud service). Limits are the Panda's (``safety.limits``)
 times the profile's fractions; the speed ``scale`` (separation monitoring, Cartesian cap)
 multiplies the velocity limits only, so the robot keeps its full profile deceleration.
 """

@@ -129,7 +129,7 @@ class RaycastCamera:
         crop = (slice(v0 - cv0, v1 - cv0), slice(u0 - cu0, u1 - cu0))
         rays = o3d.core.Tensor.from_numpy(np.ascontiguousarray(self._rays[cv0:cv1, cu0:cu1]))
 
-        # The bodies move every frame, so the BVH is rebuilt from scratch. On one core that
+        # The bodies move every frame, so the BVH is built anew each frame. On one core that
         # costs ~0.4 us per triangle (~8 ms for 20k, as much as casting a full frame), so the
         # triangle count of the meshes handed in sets a large part of the frame time.
         scene = o3d.t.geometry.RaycastingScene(nthreads=cfg.raycast_threads)

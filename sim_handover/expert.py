@@ -35,7 +35,7 @@ from core.transforms import (
 @dataclasses.dataclass(frozen=True)
 class ExpertConfig:
     standoff_m: float = 0.08
-    max_translation_m: float = 0.06  # per step and axis (REFERENCE.md)
+    max_translation_m: float = 0.06  # per step and axis: GA-DDPG's action bound
     max_rotation_rad: float = np.deg2rad(30.0)
     final_approach_m: float = 0.03  # per-step cap inside the standoff, gentle near the hand
     align_tolerance_m: float = 0.012  # off the approach line by this (or this angle): one tolerance

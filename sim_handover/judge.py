@@ -18,10 +18,6 @@ class JudgeConfig:
     success_hold_s: float = 0.1
     timeout_s: float = 13.0
     table_top_z_m: float = 0.0
-    # HandoverSim ends an episode at its first failure. False keeps a trial going after the robot
-    # touched the person (the world before session 33), whose scripted hand then pressed on into
-    # the stopped arm with hundreds of newtons
-    end_at_hand_contact: bool = True
 
 
 class OutcomeJudge:
@@ -49,7 +45,7 @@ class OutcomeJudge:
             self._flag("drop", c.time)
             self.done = True
             return
-        if c.robot_hand_contact and cfg.end_at_hand_contact:
+        if c.robot_hand_contact:  # HandoverSim ends an episode at its first failure
             self.done = True
             return
         at_goal = np.linalg.norm(c.ee_position - np.asarray(cfg.goal_position_m)) < cfg.goal_radius_m

@@ -1,9 +1,9 @@
 """The Panda's kinematic model (pybullet_data's URDF): forward kinematics and IK.
 
-One model for the simulated arm and for a real one: the simulator's world uses it for its
-own IK, and the live safety node, which has no simulator, turns policy targets into joint
-targets with it. It runs in a PyBullet client of its own (DIRECT, no physics), so solving
-never disturbs a simulation.
+The simulator's world uses it for its own IK, and lock-step trials' safety stage for IK and
+the arm's geometry (safety/robot_model.py). The live safety node, which has no simulator,
+uses core/panda_kinematics.py, the same chain in numpy. This one runs in a PyBullet client of its
+own (DIRECT, no physics), so solving never disturbs a simulation.
 """
 
 from __future__ import annotations
@@ -77,6 +77,22 @@ class PandaKinematics:
         """T_world_ee of the hand at joint positions q."""
         self._set(q)
         return self._hand_pose()
+
+    def link_origins(self, q, links) -> np.ndarray:
+        """(len(links), 3) world origins of those links' frames at joints q (PyBullet reports
+        them in single precision)."""
+        self._set(q)
+        states = pb.getLinkStates(self.robot, list(links), computeForwardKinematics=True,
+                                  physicsClientId=self._client_id)
+        return np.array([s[4] for s in states])
+
+    def point_jacobian(self, q, point_in_hand=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """6x7 geometric Jacobian (linear rows, then angular) of a point fixed in the hand link's
+        frame, in world coordinates."""
+        q9 = [float(v) for v in q] + [FINGER_OPEN_M, FINGER_OPEN_M]  # the fingers do not move the hand
+        linear, angular = pb.calculateJacobian(self.robot, HAND_LINK, [float(v) for v in point_in_hand], q9,
+                                               [0.0] * 9, [0.0] * 9, physicsClientId=self._client_id)
+        return np.vstack([np.asarray(linear)[:, :len(ARM_JOINTS)], np.asarray(angular)[:, :len(ARM_JOINTS)]])
 
     def solve_ik(self, T_world_ee: np.ndarray, q_now, iterations: int = 8,
                  other_seeds: bool = True) -> tuple[np.ndarray, float, float]:

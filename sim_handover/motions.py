@@ -14,9 +14,8 @@ import numpy as np
 
 from sim_handover.specs import Fields
 from core.config import SpecError, load_toml
+from core.suite import SETTINGS
 
-SETTINGS: tuple[str, ...] = ("left", "middle", "right", "left_to_right", "right_to_left")
-MOVING_SETTINGS: tuple[str, ...] = ("left_to_right", "right_to_left")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -19,6 +19,7 @@ import pybullet_data
 from sim_handover.shapes import Part, TriMesh, body_mesh
 from sim_handover.specs import Fields
 from core.config import SpecError, load_toml
+from core.suite import HOUSEHOLD_OBJECTS
 from core.transforms import make_pose, rotation_from_euler_xyz
 
 
@@ -102,7 +103,7 @@ _HOUSEHOLD = {
     "pen": (lambda: [_cyl(0.0055, 0.140, rpy=(0, np.pi / 2, 0))], 0.015, 0.8),
     "spoon": (_spoon, 0.035, 0.7),
 }
-HOUSEHOLD_OBJECTS: tuple[str, ...] = tuple(_HOUSEHOLD)
+assert tuple(_HOUSEHOLD) == HOUSEHOLD_OBJECTS, "the library defines exactly the suite's objects, in its order"
 
 
 def household_object(name: str) -> ObjectModel:

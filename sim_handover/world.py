@@ -2,10 +2,9 @@
 
 World frame = robot base (x toward the person, y to the robot's left, z up); the table top
 is the z = 0 plane in front of the robot. Until release, the object follows the person's
-hand through the person's hold: a compliant wrench of limited strength (sim_handover/hold.py),
-or in the worlds before session 34 a force-limited fixed constraint; the hand itself is a
-static body moved kinematically. After release the hold loosens to nothing, the object is a
-free dynamic body and the hand pulls back toward the person.
+hand through the person's hold: a compliant wrench of limited strength (sim_handover/hold.py);
+the hand itself is a static body moved kinematically. After release the hold loosens to
+nothing, the object is a free dynamic body and the hand pulls back toward the person.
 """
 
 from __future__ import annotations
@@ -21,7 +20,7 @@ from pybullet_utils.bullet_client import BulletClient
 from sim_handover.camera import LabelledMesh
 from core.camera import Label
 from sim_handover.follower import JointFollower
-from core.panda import ARM_JOINTS, FINGER_JOINTS, FINGER_OPEN_M, HAND_LINK
+from core.panda import ARM_JOINTS, FINGER_JOINTS, FINGER_OPEN_M, HAND_LINK, HOME_JOINTS
 from sim_handover.kinematics import PANDA_URDF, PandaKinematics, pb_from_pose, pose_from_pb, quiet_stdout
 from sim_handover.hold import BodyState, HoldGains, HoldTarget, hold_wrench
 from sim_handover.hand import Grip, HoldPose, R_world_hand, hand_parts_for
@@ -46,8 +45,7 @@ RELEASE_REGION_MAX = np.array([0.011, 0.009, 0.055])
 class WorldConfig:
     physics_hz: int = 240
     gui: bool = False
-    # hand 0.5 m above the table pointing forward-down at the person, fingers opening sideways
-    home_joints: tuple[float, ...] = (0.0, -0.4, 0.0, -2.6, 0.0, 3.1, 0.785)
+    home_joints: tuple[float, ...] = HOME_JOINTS  # core/panda.py
     # position-error gain of the joint controller, which also gets the reference velocity: at
     # 0.6 a wrist joint lagging a few mrad was pulled back so hard that its measured
     # acceleration overshot the Panda's limit for a step (1.2-2.5x; planned 0.45x)
@@ -64,8 +62,8 @@ class WorldConfig:
     # gripper_contact_force_n, and the grip builds to gripper_force_n over gripper_force_ramp_s
     # once both fingers touch the object or the fingers stall (one finger on an off-centre
     # object, the other closed past it). A finger meeting the held object alone at full force
-    # pushed the wrist to twice its rated acceleration. Set equal to gripper_force_n, the
-    # fingers close at full force from the start, as the world did before session 33.
+    # pushes the wrist to about twice its rated acceleration. Equal to gripper_force_n: the
+    # fingers close at full force from the start.
     gripper_contact_force_n: float = 10.0
     gripper_force_ramp_s: float = 0.1
     finger_stall_mps: float = 0.005  # the two fingers' speeds together
@@ -73,9 +71,7 @@ class WorldConfig:
     grip_force_n: float = 40.0  # the person's hold on the object: the most force it puts up
     # The hold is a spring and a damper about the person's path (sim_handover/hold.py; the gains
     # are a modelling choice, not fitted to people); it gives way to the fingers instead of
-    # answering their first touch with the whole grip_force_n. False: the rigid, force-capped
-    # constraint of the worlds before session 34.
-    compliant_hold: bool = True
+    # answering their first touch with the whole grip_force_n.
     hold_stiffness_n_per_m: float = 500.0
     hold_damping_ns_per_m: float = 10.0
     hold_rotational_stiffness_nm_per_rad: float = 2.0
@@ -179,23 +175,15 @@ class HandoverWorld:
         T_obj = self.T_world_obj_held(0.0)
         pos, orn = pb_from_pose(T_obj)
         p.resetBasePositionAndOrientation(self.object, pos, orn)
-        self.hold_constraint: int | None = None  # the rigid hold's constraint
-        if config.compliant_hold:
-            dynamics = p.getDynamicsInfo(self.object, -1)
-            R_com_inertia = pose_from_pb((0.0, 0.0, 0.0), dynamics[4])[:3, :3]
-            self._inertia_com = R_com_inertia @ np.diag(dynamics[2]) @ R_com_inertia.T  # in the object's frame
-            self._hold_gains = hold_gains(config)
-        else:
-            self.hold_constraint = p.createConstraint(
-                self.object, -1, -1, -1, pb.JOINT_FIXED, jointAxis=[0, 0, 0], parentFramePosition=[0, 0, 0],
-                childFramePosition=pos, childFrameOrientation=orn)
-            p.changeConstraint(self.hold_constraint, maxForce=config.grip_force_n)
+        dynamics = p.getDynamicsInfo(self.object, -1)
+        R_com_inertia = pose_from_pb((0.0, 0.0, 0.0), dynamics[4])[:3, :3]
+        self._inertia_com = R_com_inertia @ np.diag(dynamics[2]) @ R_com_inertia.T  # in the object's frame
+        self._hold_gains = hold_gains(config)
         # the person's path at the last two steps (the compliant hold's feedforward)
         self._path = (self.motion.position(-self.dt), self.motion.position(0.0))
         self.hold_strength_n: float | None = config.grip_force_n  # the most force the hold puts up; None: let go
         self._place_hand(T_obj @ self.T_obj_hand)
         T_world_hand = T_obj @ self.T_obj_hand
-        self._held_orn_xyzw = orn
         self._hand_orn_xyzw = pb_from_pose(T_world_hand)[1]
         self._hand_offset_world = T_world_hand[:3, 3] - T_obj[:3, 3]
         self.released = False
@@ -376,36 +364,25 @@ class HandoverWorld:
         hold (0: the hand has let go); ``moving``: the person's path goes on to there."""
         cid = self._client_id
         if not strength > 0:
-            if self.hold_constraint is not None:
-                self.p.removeConstraint(self.hold_constraint)
-                self.hold_constraint = None
             self.hold_strength_n = None
             return
         self.hold_strength_n = self.config.grip_force_n * strength
-        if self.hold_constraint is not None:
-            if moving:
-                pb.changeConstraint(self.hold_constraint, jointChildPivot=position,
-                                    jointChildFrameOrientation=self._held_orn_xyzw, maxForce=self.hold_strength_n,
-                                    physicsClientId=cid)
-            else:
-                pb.changeConstraint(self.hold_constraint, maxForce=self.hold_strength_n, physicsClientId=cid)
+        before, now = self._path
+        if moving:
+            velocity = (position - now) / self.dt
+            acceleration = (position - 2 * now + before) / self.dt**2
         else:
-            before, now = self._path
-            if moving:
-                velocity = (position - now) / self.dt
-                acceleration = (position - 2 * now + before) / self.dt**2
-            else:
-                velocity = acceleration = np.zeros(3)
-            com, orn = pb.getBasePositionAndOrientation(self.object, physicsClientId=cid)
-            linear, angular = pb.getBaseVelocity(self.object, physicsClientId=cid)
-            R = pose_from_pb(com, orn)[:3, :3]
-            gains = self._hold_gains if strength == 1.0 else self._hold_gains.scaled(strength)
-            force, torque = hold_wrench(
-                BodyState(np.asarray(com), np.asarray(linear), R, np.asarray(angular)),
-                HoldTarget(position, velocity, acceleration, self.R_world_obj),
-                gains, self.obj.mass_kg, R @ self._inertia_com @ R.T, GRAVITY, self.dt)
-            pb.applyExternalForce(self.object, -1, force.tolist(), com, pb.WORLD_FRAME, physicsClientId=cid)
-            pb.applyExternalTorque(self.object, -1, torque.tolist(), pb.WORLD_FRAME, physicsClientId=cid)
+            velocity = acceleration = np.zeros(3)
+        com, orn = pb.getBasePositionAndOrientation(self.object, physicsClientId=cid)
+        linear, angular = pb.getBaseVelocity(self.object, physicsClientId=cid)
+        R = pose_from_pb(com, orn)[:3, :3]
+        gains = self._hold_gains if strength == 1.0 else self._hold_gains.scaled(strength)
+        force, torque = hold_wrench(
+            BodyState(np.asarray(com), np.asarray(linear), R, np.asarray(angular)),
+            HoldTarget(position, velocity, acceleration, self.R_world_obj),
+            gains, self.obj.mass_kg, R @ self._inertia_com @ R.T, GRAVITY, self.dt)
+        pb.applyExternalForce(self.object, -1, force.tolist(), com, pb.WORLD_FRAME, physicsClientId=cid)
+        pb.applyExternalTorque(self.object, -1, torque.tolist(), pb.WORLD_FRAME, physicsClientId=cid)
         if moving:
             self._path = (self._path[1], position)
 

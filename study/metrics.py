@@ -61,7 +61,7 @@ def success_rate(trials: Iterable[Mapping], by: Key | None = None) -> dict:
 
 
 def time_to_handover(trials: Iterable[Mapping], by: Key | None = None) -> dict:
-    """Time to handover (start of robot motion to success, DESIGN.md) over successful trials
+    """Time to handover (start of robot motion to success, docs/architecture.md) over successful trials
     that have a time: ``{"n", "mean", "std", "median", "min", "max"}`` in seconds. ``std`` is
     the sample standard deviation (n - 1 denominator), None for n < 2."""
     def one(ts):

@@ -23,11 +23,13 @@ import dataclasses
 import tomllib
 from pathlib import Path
 
+from core.errors import ConfigError
+
 CONSTRUCTS = ("fluency", "safety", "awareness", "trust")
 DEFAULT_QUESTIONNAIRE = Path(__file__).with_name("default_questionnaire.toml")
 
 
-class QuestionnaireError(ValueError):
+class QuestionnaireError(ConfigError, ValueError):
     """A questionnaire file that cannot be used; the message names the file and field."""
 
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import sqlite3
 
+from core.errors import InputError
 # the simulator's outcome vocabulary: a pure module, no simulator comes with it
 from core.outcomes import FAILURES, OUTCOMES  # noqa: F401  (study.store imports them from here)
 
@@ -221,7 +222,7 @@ def _migrate_1_to_2(conn: sqlite3.Connection) -> None:
 MIGRATIONS = {0: _migrate_0_to_1, 1: _migrate_1_to_2}
 
 
-class MigrationError(RuntimeError):
+class MigrationError(InputError, RuntimeError):
     """The database cannot be brought to the current schema version."""
 
 

@@ -29,7 +29,7 @@ from pathlib import Path
 
 from study.schema import EVENT_KINDS, FAILURES, OUTCOMES, TRIAL_STATUSES, migrate
 
-# Trials JSON fields (DESIGN.md "Trials JSON") -> (kind, nullable, required)
+# Trials JSON fields (docs/architecture.md, "Trials JSON") -> (kind, nullable, required)
 TRIAL_FIELDS: dict[str, tuple[str, bool, bool]] = {
     "object": ("str", False, True),
     "setting": ("str", False, True),

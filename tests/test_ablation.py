@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from app.eval.ablation import DEFAULT_ROWS, ablation_markdown, parse_rows, row_summary
+from app.eval.ablation import DEFAULT_ROWS, ablation_table, parse_rows, row_summary
 from app.policies import POLICY_NAMES
 from core.outcomes import summarize
 
@@ -34,30 +34,30 @@ def test_row_summary_splits_static_and_each_moving_setting():
     assert s["time_to_handover_s"] == pytest.approx(5.0) and s["grasp_attempts"] == pytest.approx(1.0)
 
 
-def test_markdown_has_the_command_and_one_line_per_row():
+def test_table_has_one_line_per_row():
     trials = [_trial("left", "success", 4.0)]
     s = row_summary({"trials": trials, "summary": summarize(trials)})
-    md = ablation_markdown([("servo", "servo", s), ("BC", "x/policy_bc.pt", s)], "handover ablation --repeats 3", "1 trial")
-    assert "handover ablation --repeats 3" in md
-    table = [line for line in md.splitlines() if line.startswith("| ")]
-    assert len(table) == 3 and "`x/policy_bc.pt`" in table[2] and "100.0%" in table[1]
+    table = ablation_table([("servo", "servo", s), ("BC", "x/policy_bc.pt", s)])
+    assert len(table) == 4 and "`x/policy_bc.pt`" in table[3] and "100.0%" in table[2]
 
 
 def test_ablation_command_runs_every_row_on_the_same_trials(tmp_path, monkeypatch, capsys):
-    from app.cli.main import ablation
+    from app.cli.trials import ablation
 
     monkeypatch.setattr("sys.argv", ["handover", "ablation", "--objects", "mug"])
-    out = tmp_path / "ablation.md"
+    out = tmp_path / "ablation.json"
     ablation(rows=("servo", "privileged=expert"), objects="mug", settings="middle", repeats=1, workers=1, out=out,
              json_dir=tmp_path / "rows", progress=False)
-    md = out.read_text()
-    assert "handover ablation --objects mug" in md
-    assert [line.split(" | ")[0] for line in md.splitlines() if line.startswith("| ") and "`" in line] == \
+    import json
+
+    document = json.loads(out.read_text())
+    assert document["command"] == "handover ablation --objects mug" and document["seed"] == 0
+    assert [(r["label"], r["policy"]) for r in document["rows"]] == [("servo", "servo"), ("privileged", "expert")]
+    printed = capsys.readouterr().out
+    assert [line.split(" | ")[0] for line in printed.splitlines() if line.startswith("| ") and "`" in line] == \
         ["| servo", "| privileged"]
     docs = sorted((tmp_path / "rows").glob("*.json"))
     assert [d.name for d in docs] == ["00_servo.json", "01_expert.json"]
-    import json
-
     keys = [[(t["object"], t["setting"], t["repeat"], t["seed"]) for t in json.loads(d.read_text())["trials"]]
             for d in docs]
     assert keys[0] == keys[1] and len(keys[0]) == 1

@@ -13,7 +13,7 @@ from policy.features import FeatureConfig
 from policy.gaddpg import build_actor, save_policy
 from policy.training.config import TrainConfig
 
-TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.toml"
+TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "smoke.toml"
 
 
 def test_the_checkpoint_is_timed_at_its_own_input_size_with_the_hand(tmp_path):

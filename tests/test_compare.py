@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from core.errors import InputError
 from app.eval.compare import (
     compare_trials,
     format_comparison,
@@ -53,18 +54,18 @@ def test_exact_mcnemar_p_values():
 def test_a_file_that_is_not_a_trials_document_is_refused(tmp_path):
     bad = tmp_path / "bench.json"
     bad.write_text(json.dumps({"schema": "handover.bench/1", "results": {}}))
-    with pytest.raises(SystemExit, match="bench.json: field 'schema'"):
+    with pytest.raises(InputError, match="bench.json: field 'schema'"):
         load_trials_document(bad)
     (tmp_path / "broken.json").write_text("{")
-    with pytest.raises(SystemExit, match="broken.json: cannot read"):
+    with pytest.raises(InputError, match="broken.json: cannot read"):
         load_trials_document(tmp_path / "broken.json")
 
 
 def test_documents_from_different_machines_get_a_note():
-    xeon, zen = {**doc(), "machine": "Xeon, 2 cores"}, {**doc(), "machine": "EPYC, 2 cores"}
-    assert "a.json ran on Xeon, 2 cores, b.json on EPYC, 2 cores" in machine_note(xeon, zen, "a.json", "b.json")
-    assert machine_note(xeon, dict(xeon), "a", "b") is None
-    assert machine_note(xeon, doc(), "a", "b") is None  # a document from before machines were recorded
+    one, other = {**doc(), "machine": "CPU A, 2 cores"}, {**doc(), "machine": "CPU B, 2 cores"}
+    assert "a.json ran on CPU A, 2 cores, b.json on CPU B, 2 cores" in machine_note(one, other, "a.json", "b.json")
+    assert machine_note(one, dict(one), "a", "b") is None
+    assert machine_note(one, doc(), "a", "b") is None  # a document without a machine field
 
 
 def _with_joint_peaks(document: dict, *peaks) -> dict:
@@ -91,5 +92,5 @@ def test_trials_without_joint_figures_are_left_out_and_cannot_be_plotted(tmp_pat
     keys = (("mug", "left", 1, "success"),)
     c = compare_trials(_with_joint_peaks(doc(*keys), ("jerk", 3.0)), doc(*keys))  # b: no safety layer
     assert c.joint_peaks == [] and "joint figures" not in format_comparison(c, "a", "b")
-    with pytest.raises(SystemExit, match="no trial in both documents has its joint figures"):
+    with pytest.raises(InputError, match="no trial in both documents has its joint figures"):
         plot_joint_peaks(c, "a", "b", tmp_path / "peaks.png")

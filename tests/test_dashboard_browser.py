@@ -37,7 +37,7 @@ pytestmark = pytest.mark.skipif(
 
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 NAMESPACE = "dashboard_browser_test"
-TIMEOUT_S = 90.0  # generous: software WebGL on a shared 2-core machine
+TIMEOUT_S = 90.0  # generous: software WebGL on a slow shared machine
 
 
 def free_port() -> int:

@@ -74,3 +74,11 @@ def test_closing_gives_up_waiting_after_max_close():
     assert ex.phase == "closing"
     ex.step(snapshot(ExecutiveConfig().max_close_s, width=0.03, speed=0.2), lambda: Action(np.zeros(6)))
     assert ex.phase == "retreat"
+
+
+def test_policy_stage_config_defaults_are_the_trial_defaults():
+    from policy.executive import PolicyStageConfig
+    from sim_handover.trial.runner import TrialConfig
+
+    assert TrialConfig().policy_stage() == PolicyStageConfig()
+    assert PolicyStageConfig().horizon_steps == 87  # 13 s of 0.15 s steps, the last one partial

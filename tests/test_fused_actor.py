@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
 import pytest
 import torch
 
 from policy.fused_actor import FusedActor, fold_linear_norm
 from policy.networks import Actor
 from policy.pointnet import ChannelNorm, TrunkConfig
-from tests.test_policy_checkpoint import GOLDEN, HIDDEN, TINY, _inputs
 
 
 def _clouds(batch: int, n: int = 1024, seed: int = 0):
@@ -49,17 +47,6 @@ def test_the_fused_actor_gives_the_plain_actors_actions_and_goals(batch):
     assert action.abs().max() > 1e-3  # the comparison is not of zeros
     torch.testing.assert_close(fused_action, action, rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(fused_goal, goal, rtol=1e-4, atol=1e-6)
-
-
-def test_the_fused_actor_reproduces_the_golden_outputs():
-    data = np.load(GOLDEN)
-    torch.manual_seed(123)
-    actor = Actor(trunk=TINY, hidden=HIDDEN)
-    actor.load_state_dict({k[len("actor."):]: torch.from_numpy(data[k]) for k in data.files if k.startswith("actor.")})
-    pts, feats, _, remaining = _inputs()
-    action, goal = FusedActor(actor.eval())(pts, feats, remaining)
-    np.testing.assert_allclose(action.numpy(), data["out.action"], rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(goal.numpy(), data["out.goal"], rtol=1e-4, atol=1e-5)
 
 
 def test_without_normalisation_the_biases_are_kept_and_layer_norm_is_refused():

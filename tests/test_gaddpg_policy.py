@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from core.config import load_config
+from core.errors import PolicyError
 from app.runtime.graph import pipeline_specs
 from app.policies import make_policy, perception_of
 from perception.pipeline import PerceptionConfig, Track
@@ -24,7 +25,7 @@ from core.outcomes import OUTCOMES
 from core.transforms import make_pose, transform_points
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
-TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.toml"
+TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "smoke.toml"
 
 
 @pytest.fixture(scope="module")
@@ -229,7 +230,7 @@ def test_a_checkpoint_reloads_to_identical_actions(checkpoint):
     (delta_a, goal_a), (delta_b, goal_b) = a.predict(x), b.predict(x)
     np.testing.assert_array_equal(delta_a, delta_b)
     np.testing.assert_array_equal(goal_a, goal_b)
-    with pytest.raises(SystemExit, match="no such gaddpg checkpoint"):
+    with pytest.raises(PolicyError, match="no such gaddpg checkpoint"):
         make_policy(str(checkpoint.with_name("missing.pt")))
 
 

@@ -132,7 +132,7 @@ def test_operating_points_count_the_closes_each_threshold_would_make():
 def test_grasp_score_eval_reports_the_shipped_evaluator_at_its_own_and_the_gates_thresholds(tmp_path, capsys):
     import json
 
-    from app.cli.main import grasp_score_eval
+    from app.cli.train import grasp_score_eval
     from app.policies import gate_config
 
     rng = np.random.default_rng(1)
@@ -156,13 +156,14 @@ def test_grasp_score_eval_reports_the_shipped_evaluator_at_its_own_and_the_gates
 
 
 def test_grasp_score_eval_names_what_is_wrong_with_its_input(tmp_path):
-    from app.cli.main import grasp_score_eval
+    from app.cli.train import grasp_score_eval
+    from core.errors import InputError, UsageError
 
-    with pytest.raises(SystemExit, match="--thresholds: each must be in"):
+    with pytest.raises(UsageError, match="--thresholds: each must be in"):
         grasp_score_eval(data=tmp_path, thresholds="0.5,1.2")
-    with pytest.raises(SystemExit, match="--splits: expected some of"):
+    with pytest.raises(UsageError, match="--splits: expected some of"):
         grasp_score_eval(data=tmp_path, splits="holdout")
-    with pytest.raises(SystemExit, match="data_test.npz: no such grasp-score dataset"):
+    with pytest.raises(InputError, match="data_test.npz: no such grasp-score dataset"):
         grasp_score_eval(data=tmp_path, splits="test")
 
 
@@ -310,7 +311,8 @@ def test_a_gate_policy_closes_by_its_own_gate_unless_its_fields_are_overridden()
 
 
 def test_gate_trials_refuses_a_threshold_outside_zero_to_one_before_running_a_trial():
-    from app.cli.main import gate_trials
+    from app.cli.trials import gate_trials
+    from core.errors import UsageError
 
-    with pytest.raises(SystemExit, match="threshold must be in"):
+    with pytest.raises(UsageError, match="threshold must be in"):
         gate_trials(policies="servo+gate", gate_threshold=1.5, progress=False)

@@ -14,9 +14,9 @@ from sim_handover.world import FINGER_JOINTS, WorldConfig
 
 KEY = TrialKey("medicine_box", "middle", 0, 0)  # a still hand: the grasp below stays put
 OFF_CENTRE_M = 0.012  # the hand this far to one side: one finger meets the box first
-# the person's rigid hold keeps the box where the first finger meets it, so the forces measured
-# are the gripper's alone (a compliant hold lets the box give way to the finger)
-GRIPPER_WORLD = WorldConfig(compliant_hold=False)
+# a stiff hold keeps the box where the first finger meets it, so the finger meets resistance at
+# once and the forces measured are the gripper's own (the default hold gives way to a push)
+GRIPPER_WORLD = WorldConfig(hold_stiffness_n_per_m=50_000.0, hold_rotational_stiffness_nm_per_rad=200.0)
 
 
 def _close(world_config: WorldConfig, off_centre_m: float, approach: bool = True, seconds: float = 0.6):
@@ -50,7 +50,7 @@ def test_one_finger_pushes_lightly_then_the_grip_builds_over_the_ramp():
     steps, dt = _close(c, OFF_CENTRE_M)
     one_finger = [s for s in steps if sum(s[1]) == 1 and s[2] is None]
     assert len(one_finger) >= 10, "the off-centre hand should meet the box with one finger first"
-    assert max(max(f) for *_, f in one_finger) <= c.gripper_contact_force_n + 1e-6
+    assert 0.9 * c.gripper_contact_force_n <= max(max(f) for *_, f in one_finger) <= c.gripper_contact_force_n + 1e-6
     both = [s for s in steps if all(s[1])]
     assert both, "the second finger never reached the box"
     started = both[0][2]
@@ -60,16 +60,17 @@ def test_one_finger_pushes_lightly_then_the_grip_builds_over_the_ramp():
             assert max(forces) <= c.gripper_contact_force_n + (c.gripper_force_n - c.gripper_contact_force_n) * min(
                 (t - since) / c.gripper_force_ramp_s + 1e-9, 1.0) + 1e-6
     full = [t for t, _, since, forces in steps if since is not None and max(forces) >= 0.99 * c.gripper_force_n]
-    assert full and full[0] - started <= c.gripper_force_ramp_s + 2 * dt
+    assert full and full[0] - started <= c.gripper_force_ramp_s + 3 * dt
 
 
 def test_at_full_force_from_the_start_the_first_finger_pushes_hard():
-    """The world before session 33 (gripper_contact_force_n = gripper_force_n): the first finger
-    to meet the box pushes it, and so the wrist, with far more than the light push."""
+    """Why the grip starts light: with no contact phase (gripper_contact_force_n =
+    gripper_force_n) the first finger to meet the box pushes it, and so the wrist, with far more
+    than the light push."""
     c = GRIPPER_WORLD
     steps, _ = _close(dataclasses.replace(c, gripper_contact_force_n=c.gripper_force_n), OFF_CENTRE_M)
     one_finger = [max(f) for _, touching, _, f in steps if sum(touching) == 1]
-    assert one_finger and max(one_finger) > 3 * c.gripper_contact_force_n
+    assert one_finger and max(one_finger) > 1.2 * c.gripper_contact_force_n
 
 
 def test_fingers_closing_on_nothing_build_the_grip_once_they_stall():

@@ -107,11 +107,10 @@ def test_negative_hold_settings_are_refused(field):
         WorldConfig(**{field: -1.0})
 
 
-def _held_object_off_the_path(compliant_hold: bool, push_n: float, seconds: float = 3.0) -> list[float]:
+def _held_object_off_the_path(push_n: float, seconds: float = 3.0) -> list[float]:
     """A moving person's hold on the mug, the arm at home and out of reach: each step's distance
     (m) of the object from where the person means it, with a steady sideways push on it."""
-    config = TrialConfig(world=WorldConfig(compliant_hold=compliant_hold))
-    world, _ = build_world(TrialKey("mug", "left_to_right", 0, 0), config)
+    world, _ = build_world(TrialKey("mug", "left_to_right", 0, 0), TrialConfig())
     try:
         off = []
         for _ in range(int(seconds / world.dt)):
@@ -124,10 +123,7 @@ def _held_object_off_the_path(compliant_hold: bool, push_n: float, seconds: floa
         world.close()
 
 
-def test_the_compliant_hold_keeps_the_object_on_the_persons_path_and_gives_way_to_a_push():
-    assert max(_held_object_off_the_path(True, 0.0)) < 0.001
-    pushed = _held_object_off_the_path(True, 3.0)
+def test_the_hold_keeps_the_object_on_the_persons_path_and_gives_way_to_a_push():
+    assert max(_held_object_off_the_path(0.0)) < 0.001
+    pushed = _held_object_off_the_path(3.0)
     assert 0.5 * 3.0 / DEFAULTS.hold_stiffness_n_per_m < pushed[-1] < 2 * 3.0 / DEFAULTS.hold_stiffness_n_per_m
-    # the rigid hold does not give (it lags a moving path by a few mm, push or not)
-    rigid, rigid_pushed = _held_object_off_the_path(False, 0.0), _held_object_off_the_path(False, 3.0)
-    assert max(abs(a - b) for a, b in zip(rigid, rigid_pushed)) < 1e-4

@@ -22,7 +22,6 @@ from sim_handover.world import FINGER_LINKS, ContactState
 
 DT = 1.0 / 240
 CFG = JudgeConfig()
-GOES_ON = dataclasses.replace(CFG, end_at_hand_contact=False)  # the trial goes on after a touch
 GOAL = np.asarray(CFG.goal_position_m)
 FAR = np.array([0.45, 0.0, 0.5])  # the home hand position: well outside the goal sphere
 HOLD_STEPS = int(round(CFG.success_hold_s / DT))  # 24 steps of 1/240 s
@@ -166,36 +165,12 @@ def test_hand_contact_and_drop_in_one_step_are_both_flagged():
     assert j.done and j.failures == ["hand_contact", "drop"] and j.outcome == "hand_contact"
 
 
-def test_hand_contact_then_success_is_hand_contact():
-    """The outcome is the first thing that happened: a failure before success wins."""
-    j, clock = OutcomeJudge(GOES_ON, DT), Clock()
-    feed(j, clock, 5)
-    feed(j, clock, 3, hand=True)
-    assert not j.done  # with end_at_hand_contact off, touching the person does not end the trial
-    assert j.failures == ["hand_contact"]
-    assert np.isclose(j.failure_times["hand_contact"], 6 * DT)
-    feed(j, clock, HOLD_STEPS, **HANDED_OVER)
-    assert j.done
-    assert j.success_time is not None  # the handover itself did complete ...
-    assert j.outcome == "hand_contact"  # ... but the hand contact came first
-    assert j.failures == ["hand_contact"]
-
-
 def test_success_then_hand_contact_is_success():
     j, clock = OutcomeJudge(CFG, DT), Clock()
     feed(j, clock, HOLD_STEPS, **HANDED_OVER)
     assert j.done and j.outcome == "success"
     feed(j, clock, 5, **HANDED_OVER, hand=True)
     assert j.outcome == "success" and j.failures == []
-
-
-def test_hand_contact_then_timeout_keeps_both_in_order():
-    j, clock = OutcomeJudge(dataclasses.replace(GOES_ON, timeout_s=0.5), DT), Clock()
-    feed(j, clock, 10, hand=True)
-    feed(j, clock, 200)
-    assert j.done
-    assert j.failures == ["hand_contact", "timeout"]
-    assert j.outcome == "hand_contact"
 
 
 def test_drop_when_released_not_held_and_on_table():
@@ -228,13 +203,6 @@ def test_no_drop(kw):
     j, clock = OutcomeJudge(dataclasses.replace(CFG, timeout_s=0.2), DT), Clock()
     feed(j, clock, 48, **kw)
     assert "drop" not in j.failures and j.outcome == "timeout"
-
-
-def test_hand_contact_then_drop():
-    j, clock = OutcomeJudge(GOES_ON, DT), Clock()
-    feed(j, clock, 2, hand=True)
-    feed(j, clock, 1, released=True, table=True)
-    assert j.done and j.failures == ["hand_contact", "drop"] and j.outcome == "hand_contact"
 
 
 # --- (b) scenes scripted in the simulator, without the expert --------------------------------

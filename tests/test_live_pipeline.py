@@ -57,7 +57,7 @@ def test_the_learned_policy_acts_on_the_perception_node_track(tmp_path):
     from policy.gaddpg import build_actor, save_policy
     from policy.training.config import TrainConfig
 
-    config = load_config(TrainConfig, Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.toml").policy
+    config = load_config(TrainConfig, Path(__file__).resolve().parents[1] / "configs" / "train" / "smoke.toml").policy
     torch.manual_seed(0)
     save_policy(tmp_path / "policy.pt", build_actor(config).eval(), config)
     stage = PolicyStage(functools.partial(make_policy, str(tmp_path / "policy.pt")))
@@ -78,16 +78,15 @@ def test_realtime_trials_agree_with_lockstep_in_outcome_on_static_settings():
     for live, stepped in zip(realtime, lockstep):
         # each trial starts with the gripper open, whatever the last ended with: its first close
         # comes at the grasp, not with the first command. In wall-clock time a late frame can make
-        # a close miss and retry (a CI run saw a second attempt on remote/right), so the count may
-        # be higher than in lock-step, but every attempt is a close in the record
+        # a close miss and retry, so the count may be higher than in lock-step, but every attempt is a close in the record
         closes = [e["t_s"] for e in live.events if e["kind"] == "grasp_close"]
         first_stepped = next(e["t_s"] for e in stepped.events if e["kind"] == "grasp_close")
         assert len(closes) == live.grasp_attempts >= 1 and closes[0] > 0.5 * first_stepped
     # everything the robot did came through the safety node
     assert len(stats["latency_s"]["command"]) >= sum(r.sim_time_s for r in realtime) / 0.15 * 0.8
     for r in realtime:
-        # in wall-clock time a scheduling hiccup on a loaded 2-core machine can trip a stale-input
-        # watchdog (a fresh clone of session 12 saw one, outcome unchanged): a stop is allowed,
+        # in wall-clock time a scheduling hiccup on a loaded machine can trip a stale-input
+        # watchdog without changing the outcome: a stop is allowed,
         # but every one is in the trial's record, and none is the arm's collision reflex
         stops = [e for e in r.events if e["kind"] == "protective_stop"]
         assert r.grasp_attempts >= 1 and r.protective_stops == len(stops)
@@ -114,11 +113,11 @@ def test_estop_mid_approach_stops_the_robot_until_the_trial_ends():
 
         def press_once_moving(runner):
             # press once the hand has travelled 2 cm (by time, a loaded machine may not have moved
-            # yet), or 4 s in: on a slow 2-core machine the stale-perception watchdog may still hold it
-            positions.append((runner.world.time, runner.world.T_world_ee()[:3, 3].copy()))
+            # yet), or 4 s in: on a slow machine the stale-perception watchdog may still hold it
+            positions.append((runner.time_s, runner.robot_reading().T_world_ee[:3, 3].copy()))
             moved = np.linalg.norm(positions[-1][1] - positions[0][1]) > 0.02
-            if not pressed and (moved or runner.world.time > 4.0):
-                pressed.append((runner.world.time, moved))
+            if not pressed and (moved or runner.time_s > 4.0):
+                pressed.append((runner.time_s, moved))
                 estop.put(Codec().encode(EStop(header=Header(source="test", seq=0, capture_time_s=0.0),
                                                engaged=True, reason="test")))
 

@@ -370,14 +370,15 @@ def test_sigkilled_recorder_keeps_the_messages_of_its_completed_chunks(tmp_path)
 
 
 def test_node_cli_records_to_out_and_needs_it(tmp_path, capsys):
-    from app.cli.main import node
+    from app.cli.live import McapOptions, node
+    from app.cli.main import main
 
-    with pytest.raises(SystemExit, match="--out FILE.mcap goes with `node mcap`"):
-        node("mcap")
-    with pytest.raises(SystemExit, match="--out FILE.mcap goes with `node mcap`"):
-        node("perception", out=tmp_path / "s.mcap")
-    node("mcap", out=tmp_path / "s.mcap", duration_s=0.2)
-    node("mcap", out=tmp_path / "s.mcap", duration_s=0.2)   # a second start: a new file beside the first
+    for argv in (["node", "mcap"], ["node", "perception", "--out", str(tmp_path / "s.mcap")]):
+        with pytest.raises(SystemExit) as refused:  # --out belongs to the mcap node, which needs it
+            main(argv)
+        assert refused.value.code == 2 and "--out" in capsys.readouterr().err
+    node(McapOptions(out=tmp_path / "s.mcap", duration_s=0.2))
+    node(McapOptions(out=tmp_path / "s.mcap", duration_s=0.2))   # a second start: a new file beside the first
     assert "path " + str(tmp_path / "s.1.mcap") in capsys.readouterr().out
     for path in (tmp_path / "s.mcap", tmp_path / "s.1.mcap"):
         reader = RecordingReader(path)
@@ -385,12 +386,13 @@ def test_node_cli_records_to_out_and_needs_it(tmp_path, capsys):
 
 
 def test_replay_refuses_unknown_topics_and_missing_files(tmp_path):
-    from app.cli.main import replay
+    from app.cli.live import replay
+    from core.errors import InputError, UsageError
 
-    with pytest.raises(SystemExit, match="no such MCAP file"):
+    with pytest.raises(InputError, match="no such MCAP file"):
         replay(tmp_path / "missing.mcap")
     SessionMcapWriter(tmp_path / "s.mcap", namespace="ns1").close()
-    with pytest.raises(SystemExit, match="unknown topic 'camera/clouds'; recorded topics are: camera/cloud, "):
+    with pytest.raises(UsageError, match="unknown topic 'camera/clouds'; recorded topics are: camera/cloud, "):
         replay(tmp_path / "s.mcap", topics=("camera/clouds",))
 
 

@@ -10,15 +10,8 @@ import numpy as np
 import pytest
 
 from core.config import as_dict, load_config
-from sim_handover.motions import (
-    MOVING_SETTINGS,
-    SETTINGS,
-    WORKSPACE_MAX,
-    WORKSPACE_MIN,
-    MotionConfig,
-    load_trial_spec,
-    setting_motion,
-)
+from core.suite import MOVING_SETTINGS, SETTINGS
+from sim_handover.motions import WORKSPACE_MAX, WORKSPACE_MIN, MotionConfig, load_trial_spec, setting_motion
 from core.config import SpecError
 from sim_handover.trial.runner import TrialConfig
 

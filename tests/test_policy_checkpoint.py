@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from policy.fused_actor import FusedActor
 from policy.networks import Actor, Critic
 from policy.pointnet import SAConfig, TrunkConfig
 
@@ -109,3 +110,14 @@ def test_checkpoint_refuses_other_config_names_networks_and_garbage(tmp_path):
         load_checkpoint(tmp_path / "junk.pt")
     with pytest.raises(CheckpointError, match="JSON-like"):
         save_checkpoint(tmp_path / "bad.pt", {"actor": actor}, {"trunk": TINY}, {})
+
+
+def test_the_fused_actor_reproduces_the_golden_outputs():
+    data = np.load(GOLDEN)
+    torch.manual_seed(123)
+    actor = Actor(trunk=TINY, hidden=HIDDEN)
+    actor.load_state_dict({k[len("actor."):]: torch.from_numpy(data[k]) for k in data.files if k.startswith("actor.")})
+    pts, feats, _, remaining = _inputs()
+    action, goal = FusedActor(actor.eval())(pts, feats, remaining)
+    np.testing.assert_allclose(action.numpy(), data["out.action"], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(goal.numpy(), data["out.goal"], rtol=1e-4, atol=1e-5)

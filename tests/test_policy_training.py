@@ -23,7 +23,7 @@ from policy.training.config import SceneConfig, TrainConfig
 from policy.training.loop import iteration_jobs, scene_objects, train
 from core.transforms import make_pose, rotation_from_euler_xyz, transform_points
 
-TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.toml"
+TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "smoke.toml"
 
 angles = st.floats(-np.pi, np.pi, allow_nan=False)
 offsets = st.floats(-1.0, 1.0, allow_nan=False)
@@ -138,8 +138,12 @@ def _bc_loss(actor, batch, config) -> float:
 def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_path, monkeypatch):
     full = _tiny()
     bc_only = _tiny(dagger_iterations=0, td3_iterations=0)
-    rows = train(bc_only, tmp_path, progress=False)
+    rows = train(bc_only, tmp_path, progress=False, provenance={"recipe": str(TINY), "commit": "a" * 40})
     assert [r["phase"] for r in rows] == ["bc", "bc"] and rows[0]["expert_buffer"] > 0
+    # the run's record: its config spelled out, which loads back as itself, and where it came from
+    assert load_config(TrainConfig, tmp_path / "recipe.toml") == bc_only
+    assert json.loads((tmp_path / "provenance.json").read_text()) == {"recipe": str(TINY), "commit": "a" * 40,
+                                                                     "seed": bc_only.seed}
     searched = json.loads((tmp_path / "objects.json").read_text())
     assert searched["search_s"] > 0 and searched["library"]  # what the search cost is part of the run
     # BC loss on the collected demonstrations: the trained actor against its initial weights
@@ -171,8 +175,13 @@ def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_pa
     sync_targets = Agent.sync_targets
     monkeypatch.setattr(Agent, "sync_targets", lambda agent: synced.append(agent.updates) or sync_targets(agent))
     full = _tiny(updates_per_iteration=10)
-    rows = train(full, tmp_path, resume=True, progress=False, version="9.9+gresumed", machine="another CPU, 2 cores")
+    rows = train(full, tmp_path, resume=True, progress=False, version="9.9+gresumed", machine="another CPU, 2 cores",
+                 provenance={"commit": "b" * 40})
     assert [r.get("version") for r in _rows(tmp_path)] == [None, None, "9.9+gresumed", "9.9+gresumed"]
+    assert load_config(TrainConfig, tmp_path / "recipe.toml") == full  # the config that runs on
+    record = json.loads((tmp_path / "provenance.json").read_text())
+    assert record["commit"] == "a" * 40 and record["resumed"] == [{"from_iteration": 2, "commit": "b" * 40,
+                                                                  "seed": full.seed}]
     assert [r.get("machine") for r in _rows(tmp_path)] == [None, None] + 2 * ["another CPU, 2 cores"]
     assert synced == [rows[0]["updates"]]  # once, as td3 starts from the actor dagger left
     assert (tmp_path / "policy_dagger.pt").exists() and (tmp_path / "policy_td3.pt").exists()
@@ -385,6 +394,8 @@ def test_a_run_with_parallel_workers_finishes_and_exits(tmp_path):
                           timeout=240)
     assert done.returncode == 0, done.stderr[-2000:]
     assert [r["rollouts"] for r in _rows(tmp_path / "run")] == [2]
+    record = json.loads((tmp_path / "run" / "provenance.json").read_text())  # the command says where it came from
+    assert record["recipe"] == str(config) and f"train --config {config}" in record["command"]
 
 
 def _weights(path: Path) -> dict[str, torch.Tensor]:
@@ -443,7 +454,7 @@ def test_validation_is_due_every_so_many_iterations_after_bc_and_at_the_end():
     config = dataclasses.replace(_tiny(bc_iterations=4, dagger_iterations=5, td3_iterations=2),
                                  validation=ValidationConfig(every=4))
     assert [i for i in range(11) if due(config, i)] == [7, 10]  # 3 is bc; 10 is the last
-    assert not any(due(dataclasses.replace(config, validation=ValidationConfig()), i) for i in range(11))
+    assert not any(due(dataclasses.replace(config, validation=ValidationConfig(every=0)), i) for i in range(11))
     bc_only = dataclasses.replace(_tiny(bc_iterations=4, dagger_iterations=0, td3_iterations=0),
                                   validation=ValidationConfig(every=4))
     assert [i for i in range(4) if due(bc_only, i)] == [3]  # the last, though bc: policy.pt is written
@@ -466,11 +477,6 @@ def test_validation_config_refuses_the_test_trials_and_unknown_scenes(field, val
         value = (pool_split("test")[0],)
     with pytest.raises(ValueError, match=message):
         ValidationConfig(**{field: value})
-
-
-@pytest.mark.parametrize("path", sorted(TINY.parent.glob("*.toml")), ids=lambda p: p.name)
-def test_every_training_config_in_the_repository_loads(path):
-    assert load_config(TrainConfig, path).schedule.iterations > 0
 
 
 def test_the_acting_actor_gets_batchnorm_statistics_of_its_own_weights():
@@ -532,26 +538,31 @@ def test_training_figure_leaves_out_panels_without_data(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-SHIPPED_CONFIG = TINY.parent / "gaddpg_cpu_lead_dagger.toml"
+def _uniform(**scenes) -> TrainConfig:
+    """The shipped recipe with uniform object draws, half of them from the library, its scenes
+    numbered from repeat 0; ``scenes``: other scene fields."""
+    base = TrainConfig()
+    fields = {"library_fraction": 0.5, "first_repeat": 0, "object_weights": (), **scenes}
+    return dataclasses.replace(base, scenes=dataclasses.replace(base.scenes, **fields))
 
 
-def test_uniform_object_draws_are_the_ones_the_shipped_run_made():
-    config = load_config(TrainConfig, SHIPPED_CONFIG)
+def test_uniform_object_draws_stay_the_same():
+    config = _uniform()
     objects = scene_objects(config.scenes, config.seed)
     drawn = {it: [(j.key.object, j.key.setting) for j in iteration_jobs(config, it, None, objects)[:4]]
              for it in (0, 16)}
-    assert drawn == {  # golden: printed before object weights existed
+    assert drawn == {  # golden: a recipe without weights draws what it always drew, so its runs reproduce
         0: [("pool_559", "middle"), ("medicine_box", "left"), ("pool_653", "right_to_left"),
             ("pool_967", "left_to_right")],
         16: [("pool_256", "right"), ("pool_728", "right_to_left"), ("towel", "left"), ("spoon", "left_to_right")],
     }
 
 
-def test_first_repeat_moves_training_off_the_evaluation_scenes(tmp_path):
-    """``handover trials --seed S --repeats R`` runs repeats 0..R-1 of batch seed S: with the
-    default numbering the first iteration of a seed-S run draws some of those scenes (the
-    medicine box, left, repeat 1 of the test trials for the shipped seed 0); offset, none."""
-    config = load_config(TrainConfig, SHIPPED_CONFIG)
+def test_first_repeat_moves_training_off_the_evaluation_scenes():
+    """``handover trials --seed S --repeats R`` runs repeats 0..R-1 of batch seed S: numbered
+    from 0, the first iteration of a seed-S run draws some of those scenes (the medicine box,
+    left, repeat 1 of the test trials for seed 0); offset as the shipped recipe is, none."""
+    config = _uniform()
     objects = scene_objects(config.scenes, config.seed)
     evaluation = {(o, s, r, config.seed) for o in objects[0] for s in config.scenes.settings for r in range(9)}
 
@@ -560,12 +571,11 @@ def test_first_repeat_moves_training_off_the_evaluation_scenes(tmp_path):
                 for it in range(3) for j in iteration_jobs(c, it, None, objects)}
 
     assert keys(config) & evaluation == {("medicine_box", "left", 1, 0)}
-    spec = tmp_path / "clear.toml"
-    spec.write_text(f'extends = "{SHIPPED_CONFIG}"\n[scenes]\nfirst_repeat = 1000000\n')
-    clear = load_config(TrainConfig, spec)
+    clear = _uniform(first_repeat=TrainConfig().scenes.first_repeat)
     assert not keys(clear) & evaluation
     # the same draws otherwise: only the scenes' numbers move
-    assert [(j.key.object, j.key.setting, j.key.repeat - 1000000) for j in iteration_jobs(clear, 0, None, objects)] \
+    offset = clear.scenes.first_repeat
+    assert [(j.key.object, j.key.setting, j.key.repeat - offset) for j in iteration_jobs(clear, 0, None, objects)] \
         == [(j.key.object, j.key.setting, j.key.repeat) for j in iteration_jobs(config, 0, None, objects)]
 
 
@@ -574,11 +584,8 @@ def test_first_repeat_refuses_a_negative_number():
         SceneConfig(first_repeat=-1)
 
 
-def test_object_weights_set_an_objects_share_of_its_groups_draws(tmp_path):
-    spec = tmp_path / "weighted.toml"
-    spec.write_text(f'extends = "{SHIPPED_CONFIG}"\n[scenes]\nobject_weights = [["mug", 4.0]]\n')
-    config = load_config(TrainConfig, spec)
-    assert config.scenes.object_weights == (("mug", 4.0),)
+def test_object_weights_set_an_objects_share_of_its_groups_draws():
+    config = _uniform(object_weights=(("mug", 4.0),))
     library, pool = objects = scene_objects(config.scenes, config.seed)
     drawn = [j.key.object for it in range(16, 56) for j in iteration_jobs(config, it, None, objects)]
     from_library = [n for n in drawn if n in library]
@@ -600,17 +607,3 @@ def test_object_weights_refuse_repeats_and_weights_that_are_not_positive(weights
 def test_object_weights_refuse_an_object_the_scenes_do_not_train_on():
     with pytest.raises(ValueError, match="pool_559 not among the training objects"):
         scene_objects(SceneConfig(objects=("library",), object_weights=(("pool_559", 2.0),)), 0)
-
-
-def test_the_shipped_checkpoint_is_what_the_readmes_training_command_makes():
-    import re
-
-    from core.config import differing_fields
-
-    root = TINY.parents[2]
-    commands = set(re.findall(r"handover train --config (\S+) --out checkpoints/gaddpg\b", (root / "README.md").read_text()))
-    assert len(commands) == 1, f"README: one shipped training command expected, got {commands}"
-    recipe = load_config(TrainConfig, root / commands.pop())
-    recorded = json.loads((root / "checkpoints" / "gaddpg" / "config.json").read_text())
-    assert differing_fields(recorded, recipe) == []  # fields added since: at their defaults
-    assert differing_fields(recorded, load_config(TrainConfig, TINY))  # and it can tell a recipe apart

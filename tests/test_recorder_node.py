@@ -333,10 +333,10 @@ def test_recorder_killed_mid_trial_loses_no_finished_trial(tmp_path):
         assert [to_trial_json(t) for t in s.trials()] == [p["result"] for p in plan[:3]]
 
 
-def test_node_cli_needs_db_for_the_recorder_only():
-    from app.cli.main import node
+def test_node_cli_needs_db_for_the_recorder_only(capsys):
+    from app.cli.main import main
 
-    with pytest.raises(SystemExit, match="--db PATH goes with `node recorder`"):
-        node("recorder")
-    with pytest.raises(SystemExit, match="--db PATH goes with `node recorder`"):
-        node("perception", db=Path("study.db"))
+    for argv in (["node", "recorder"], ["node", "perception", "--db", "study.db"]):
+        with pytest.raises(SystemExit) as refused:
+            main(argv)
+        assert refused.value.code == 2 and "--db" in capsys.readouterr().err

@@ -83,8 +83,8 @@ def test_joint_motion_measured_in_a_trial_stays_within_the_rated_limits():
 
 
 def test_the_jolts_of_a_grasp_are_told_apart_from_free_motion():
-    """The towel taken from a moving hand: a finger meeting the towel jolts the wrist (2.2x the
-    rated acceleration in session 31's run, at a contact step), the arm's own motion stays within."""
+    """The towel taken from a moving hand: a finger meeting the towel jolts the wrist (the peak
+    acceleration is at a contact step), the arm's own motion stays within its rated limits."""
     result = TrialRunner(TrialKey("towel", "right_to_left", 0, 0), make_policy("expert"),
                          to_joints=LockstepSafety()).run()
     free = (result.max_free_joint_velocity_ratio, result.max_free_joint_acceleration_ratio,
@@ -155,12 +155,13 @@ def test_stale_perception_stops_and_fresh_perception_resumes():
 
 def test_collision_reflex_bounds_the_tracking_error_when_a_contact_holds_the_arm():
     # the expert's fingers strike the held newspaper on this trial: without the reflex the wrist
-    # fell far behind its reference and kept pushing against the person's grip; a reflex that
-    # jumped the reference to the measured state commanded 25 times the rated acceleration. The
-    # person's grip here is the rigid hold of the worlds before session 34: the compliant hold
-    # gives way to the fingers, and the arm is never held back
+    # falls far behind its reference and keeps pushing against the person's grip, and a reflex
+    # that jumps the reference to the measured state would command far beyond the rated
+    # acceleration. The person's grip here is a stiff hold (100 times the default stiffness): the
+    # default hold gives way to the fingers, and the arm is never held back
+    stiff = WorldConfig(hold_stiffness_n_per_m=50_000.0, hold_rotational_stiffness_nm_per_rad=200.0)
     runner = TrialRunner(TrialKey("newspaper", "middle", 2, 0), make_policy("expert"),
-                         TrialConfig(world=WorldConfig(compliant_hold=False)), to_joints=LockstepSafety())
+                         TrialConfig(world=stiff), to_joints=LockstepSafety())
     threshold = runner.world.config.reflex_tracking_error_rad
     worst = 0.0
     step = runner.physics_step

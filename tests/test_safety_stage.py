@@ -98,7 +98,9 @@ def test_a_new_trial_starts_with_the_gripper_open(kinematics):
 
 
 def test_world_ik_is_the_kinematic_model(kinematics):
-    """The simulator's IK and the safety node's are one model: same answer from the same posture."""
+    """The simulator's IK is the PyBullet kinematic model's (the lock-step safety layer's): same
+    answer from the same posture; the live safety node's numpy model reaches the same pose."""
+    from core.panda_kinematics import PandaModel
     from sim_handover.trial.runner import TrialKey, build_world, TrialConfig
 
     world, _ = build_world(TrialKey("mug", "middle", 0, 0), TrialConfig())
@@ -108,5 +110,7 @@ def test_world_ik_is_the_kinematic_model(kinematics):
         q_kin, e_kin, _ = kinematics.solve_ik(target, world.joint_positions())
         np.testing.assert_allclose(q_world, q_kin, atol=1e-9)
         assert e_world == pytest.approx(e_kin)
+        _, e_live, r_live = PandaModel(HOME).solve_ik(target, world.joint_positions())
+        assert e_live < 1e-3 and r_live < 1e-2
     finally:
         world.close()

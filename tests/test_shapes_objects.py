@@ -7,15 +7,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from sim_handover.objects import (
-    HOUSEHOLD_OBJECTS,
-    POOL_SIZE,
-    household_object,
-    load_object_spec,
-    pool_object,
-    pool_split,
-    resolve_object,
-)
+from core.suite import HOUSEHOLD_OBJECTS
+from sim_handover.objects import POOL_SIZE, household_object, load_object_spec, pool_object, pool_split, resolve_object
 from sim_handover.shapes import Part, TriMesh, body_mesh
 from core.config import SpecError
 from core.transforms import make_pose
@@ -332,7 +325,7 @@ def test_urdf_with_unsupported_geometry(tmp_path):
     assert "cap.urdf" in msg and "geometry" in msg and "expected" in msg
 
 
-# --- regressions: malformed inputs found while testing ------------------------------------
+# --- malformed inputs -------------------------------------------------------------------
 
 
 def test_non_utf8_spec_is_a_spec_error(tmp_path, box_obj):

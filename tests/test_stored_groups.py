@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -14,7 +15,13 @@ from policy.pointnet import TrunkConfig, sample_groups
 from policy.training.replay import ReplayBuffer
 from policy.training.stored_groups import group_fields
 from policy.training.agent import Agent
-from tests.test_policy_training import _tiny
+from policy.training.config import TrainConfig
+from core.config import load_config
+
+
+def _smoke() -> TrainConfig:
+    """The smoke recipe's configuration (its small network and point counts)."""
+    return load_config(TrainConfig, Path(__file__).resolve().parents[1] / "configs" / "train" / "smoke.toml")
 
 
 def _filled(trunk: TrunkConfig | None, n_points: int, capacity: int = 300) -> ReplayBuffer:
@@ -33,7 +40,7 @@ def _assert_groups_of_points(batch: dict[str, np.ndarray], trunk: TrunkConfig) -
 
 
 def test_a_buffer_keeps_the_indices_the_networks_compute_from_its_points(tmp_path):
-    for trunk, n_points in ((_tiny().policy.network.trunk, 128), (TrunkConfig(), 200)):  # SA2 by FPS, and not
+    for trunk, n_points in ((_smoke().policy.network.trunk, 128), (TrunkConfig(), 200)):  # SA2 by FPS, and not
         buffer = _filled(trunk, n_points)
         batch = buffer.sample(256, np.random.default_rng(1))
         assert set(group_fields(trunk, n_points)) <= set(batch)
@@ -45,7 +52,7 @@ def test_a_buffer_keeps_the_indices_the_networks_compute_from_its_points(tmp_pat
 
 
 def test_a_buffer_saved_without_indices_gets_them_on_loading(tmp_path):
-    trunk, n_points = _tiny().policy.network.trunk, 128
+    trunk, n_points = _smoke().policy.network.trunk, 128
     plain = _filled(None, n_points)
     assert not any(k.startswith("sa") for k in plain.sample(4, np.random.default_rng(0)))
     plain.save(tmp_path / "plain.npz")
@@ -57,7 +64,7 @@ def test_a_buffer_saved_without_indices_gets_them_on_loading(tmp_path):
 
 
 def test_updates_on_stored_indices_are_the_updates_without_them():
-    config = _tiny()
+    config = _smoke()
     config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, policy_delay=1))
     trunk, n_points = config.policy.network.trunk, config.policy.features.n_points
     buffer = _filled(trunk, n_points)

@@ -11,6 +11,7 @@ import pytest
 from sim_handover.trial.lockstep import LockstepSafety
 from app.policies import make_policy
 from app.eval.trace import TracingPolicy, plot_trace, trace_document, trace_row
+from core.errors import InputError, UsageError
 from core.interface import Action, Observation, PrivilegedState
 from sim_handover.judge import JudgeConfig
 from core.transforms import make_pose
@@ -65,15 +66,15 @@ def test_a_traced_trial_ends_as_the_same_trial_untraced(tmp_path):
 
 
 def test_trace_follows_the_trials_of_a_trials_file_under_their_configuration(tmp_path, capsys):
-    from app.cli.main import trace, trials
+    from app.cli.trials import trace, trials
 
     config = tmp_path / "short.toml"
     config.write_text("[judge]\ntimeout_s = 3.0\n")
     trials_json = tmp_path / "trials.json"
     trials("servo", objects="medicine_box,plate", settings="middle", config=config, out=trials_json, progress=False)
-    with pytest.raises(SystemExit, match=r"another trial configuration \(judge.timeout_s differ\)"):
+    with pytest.raises(UsageError, match=r"another trial configuration \(judge.timeout_s differ\)"):
         trace("servo", trials=trials_json, outcome="all", out=tmp_path / "refused")
-    with pytest.raises(SystemExit, match="no --object or --setting"):
+    with pytest.raises(UsageError, match="no --object or --setting"):
         trace("servo", trials=trials_json, object="mug", config=config, out=tmp_path / "refused")
     trace("servo", trials=trials_json, outcome="all", config=config, out=tmp_path / "traces", progress=False)
     summary = json.loads((tmp_path / "traces" / "summary.json").read_text())
@@ -88,13 +89,13 @@ def test_trace_follows_the_trials_of_a_trials_file_under_their_configuration(tmp
 
 
 def test_trace_refuses_what_is_not_one_trial(tmp_path):
-    from app.cli.main import trace
+    from app.cli.trials import trace
 
-    for kwargs, message in (({"object": "all", "setting": "left"}, "one object per trial"),
-                            ({"object": "mug", "setting": "sideways"}, "unknown setting"),
-                            ({"object": "mug"}, "give --object and --setting"),
-                            ({"trials": tmp_path / "missing.json"}, "no such file")):
-        with pytest.raises(SystemExit, match=message):
+    for kwargs, error, message in (({"object": "all", "setting": "left"}, UsageError, "one object per trial"),
+                                   ({"object": "mug", "setting": "sideways"}, UsageError, "unknown setting"),
+                                   ({"object": "mug"}, UsageError, "give --object and --setting"),
+                                   ({"trials": tmp_path / "missing.json"}, InputError, "no such file")):
+        with pytest.raises(error, match=message):
             trace("servo", out=tmp_path / "t", **kwargs)
 
 

@@ -26,11 +26,12 @@ from sim_handover.trial.batch import (
     trials_document,
 )
 from sim_handover.expert import ExpertPlanner
+from core.errors import PolicyError
 from core.outcomes import FAILURES, OUTCOMES, summarize
 from sim_handover.hand import candidate_grips
-from sim_handover.objects import HOUSEHOLD_OBJECTS, household_object
+from core.suite import HOUSEHOLD_OBJECTS
+from sim_handover.objects import household_object
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult, TrialRunner, build_world, grasp_set
-from sim_handover.world import WorldConfig
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_TRIES = 3
@@ -175,11 +176,10 @@ def test_contact_and_release_are_events_as_they_happen():
     assert result.to_json()["final_close_grasp_error_m"] == result.final_close_grasp_error_m
 
 
-@pytest.mark.parametrize("compliant_hold", [True, False])
-def test_the_person_opens_the_hand_over_the_opening_time_then_withdraws(compliant_hold):
+def test_the_person_opens_the_hand_over_the_opening_time_then_withdraws():
     """Released, the hold's force ramps to zero over hand_opening_s while the hand stays where
     it let go; only then is the hold gone and the hand withdrawing."""
-    config = TrialConfig(world=WorldConfig(compliant_hold=compliant_hold))
+    config = TrialConfig()
     runner = TrialRunner(TrialKey("mug", "middle", 0, 0), ExpertPlanner(), config)
     w = runner.world
     forces, hand_moves, at_release = [], [], []
@@ -191,8 +191,6 @@ def test_the_person_opens_the_hand_over_the_opening_time_then_withdraws(complian
             if not at_release:
                 at_release.append(w.T_world_hand()[:3, 3])
             opening = w.time - w.release_time
-            if w.hold_constraint is not None:  # the rigid hold's force cap is its constraint's
-                assert w.p.getConstraintInfo(w.hold_constraint)[10] == pytest.approx(w.hold_strength_n)
             forces.append((opening, w.hold_strength_n))
             hand_moves.append((opening, float(np.linalg.norm(w.T_world_hand()[:3, 3] - at_release[0]))))
         return going_on
@@ -317,7 +315,7 @@ def test_failing_job_becomes_an_error_trial():
 
 def test_make_policy():
     assert isinstance(make_policy("expert"), ExpertPlanner)
-    with pytest.raises(SystemExit):
+    with pytest.raises(PolicyError, match="unknown policy 'nope'"):
         make_policy("nope")
 
 

@@ -1,4 +1,4 @@
-"""``handover bench``: measured figures as Bench JSON (DESIGN.md), one entry per figure."""
+"""``handover bench``: measured figures as Bench JSON (docs/architecture.md), one entry per figure."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ import time
 
 import numpy as np
 
-from app.version import machine_description, software_version
+from app.version import command_line, machine_description, software_version
 from sim_handover.camera import RaycastCamera
 from core.camera import frame_to_points
 from sim_handover.expert import ExpertPlanner
-from sim_handover.motions import MOVING_SETTINGS, SETTINGS
-from sim_handover.objects import HOUSEHOLD_OBJECTS
+from core.suite import MOVING_SETTINGS, SETTINGS
+from core.suite import HOUSEHOLD_OBJECTS
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner, build_world
 
 BENCH_SCHEMA = "handover.bench/1"
@@ -154,7 +154,7 @@ def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int
     if which == "faults":  # node processes and wall-clock trials: on its own
         from app.bench.faults import bench_faults
 
-        return _bench_document(bench_faults())
+        return _bench_document(bench_faults(), seed)
     if which in ("pipeline", "all"):  # two processes: before pinning this one to a core
         from app.bench.pipeline import bench_transport_perception
         from app.bench.stages import bench_pipeline_stages
@@ -183,9 +183,11 @@ def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int
             continue
         rmse = f"  rmse {r['rmse']:.4f}" if "rmse" in r else ""
         print(f"{name:32s} median {r['median']:9.4f} {r['unit']:6s} p95 {r['p95']:9.4f}  p99 {r['p99']:9.4f}{rmse}  (n={r['n']})")
-    return _bench_document(results)
+    return _bench_document(results, seed)
 
 
-def _bench_document(results: dict) -> dict:
-    """The Bench JSON: the figures with the software and the machine that measured them."""
-    return {"schema": BENCH_SCHEMA, "version": software_version(), "machine": machine_description(), "results": results}
+def _bench_document(results: dict, seed: int) -> dict:
+    """The Bench JSON: the figures with the command line, seed, software and machine that
+    measured them."""
+    return {"schema": BENCH_SCHEMA, "command": command_line(), "seed": seed, "version": software_version(),
+            "machine": machine_description(), "results": results}

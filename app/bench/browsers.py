@@ -1,5 +1,5 @@
-"""Does watching slow the loop? ``handover bench pipeline --browsers N`` (issue 6: with two
-browsers connected, the end-to-end latency p99 may rise by at most 10%).
+"""Does watching slow the loop? ``handover bench pipeline --browsers N`` (the goal: with
+two browsers connected, the end-to-end latency p99 rises by at most 10%).
 
 Each round runs :func:`app.bench.stages.bench_pipeline_stages` four times on fresh
 pipelines: as it is; with a dashboard node process (started as ``handover run`` starts it)
@@ -10,8 +10,8 @@ and chromium-driver, driven by selenium) showing its page; and with no dashboard
 processes that only spin, started as the browsers are (the lowest priority there is): CPU
 taken by something that neither draws nor talks to the pipeline. Rounds cycle the conditions
 (A/B/C/D/A/B/C/D), so the drift of a shared machine falls on all, and the figures are medians
-over rounds. The browsers render WebGL in software (no GPU here): what the watchers cost this
-machine's cores is reported beside the latencies (``watch_cpu_cores``), since it is not the
+over rounds. The browsers render WebGL in software (SwiftShader, no GPU needed): what the watchers
+cost the machine's cores is reported beside the latencies (``watch_cpu_cores``), since it is not the
 dashboard's throttle but the CPU they take from the pipeline, as the busy loops tell.
 """
 
@@ -41,13 +41,13 @@ P99_RATIO_LIMIT = 1.10
 #: The browsers stand for researchers' screens, which in a study run on their own machines:
 #: on this one they get the lowest CPU priority, so the bench measures what the dashboard
 #: node (itself at nice 10, app/nodes/dashboard_node.py) costs the loop, not what two
-#: software-WebGL renderers cost two shared cores. "idle": chromedriver and all it starts in a
+#: software-WebGL renderers cost the shared cores. "idle": chromedriver and all it starts in a
 #: session of their own at nice 19 in Linux's SCHED_IDLE class (app/runtime/priority.py): a nice value
 #: on the processes does not hold, since Chromium run as root sets its own threads' nice
 #: (compositor and IO threads -8, the rest 0), and under autogroups it only counts within a session.
 #: ``--browser-priority normal`` measures the browsers as they start themselves.
 BROWSER_PRIORITIES = ("idle", "normal")
-PAGE_TIMEOUT_S = 90.0  # software WebGL on a loaded 2-core machine takes a while to show a page
+PAGE_TIMEOUT_S = 90.0  # software WebGL on a loaded machine with few cores takes a while to show a page
 LATENCY = "pipeline_capture_to_command_ms"
 
 
@@ -55,7 +55,7 @@ LATENCY = "pipeline_capture_to_command_ms"
 def headless_chromium(window_size: str = "1400,900", page_timeout_s: float = PAGE_TIMEOUT_S,
                       priority: str = "normal") -> Iterator:
     """A selenium driver of Debian's headless Chromium with the system chromedriver (nothing
-    downloaded); WebGL through SwiftShader, as there is no GPU. ``priority`` "idle": the
+    downloaded); WebGL through SwiftShader, so no GPU is needed. ``priority`` "idle": the
     driver and the browser run in a session of their own at nice 19 in the SCHED_IDLE class
     (see :data:`BROWSER_PRIORITIES`)."""
     from selenium import webdriver

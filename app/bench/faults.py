@@ -181,7 +181,7 @@ def live_case(case: str, session, namespace: str, monitor: HeartbeatMonitor) -> 
         if runner.step_index == 1:
             probe.attach(runner)
         if runner.step_index == LIVE_FAULT_STEP:
-            fault["t"], fault["wall"] = runner.world.time, time.monotonic()
+            fault["t"], fault["wall"] = runner.time_s, time.monotonic()
             if pressed:
                 estop.put(codec.encode(EStop(header=Header(source="bench", seq=0, capture_time_s=time.time()),
                                              engaged=True, reason="bench")))

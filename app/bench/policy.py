@@ -29,7 +29,7 @@ from policy.pointnet import TrunkConfig, sample_groups
 from policy.training.replay import GOAL_CANDIDATES, ReplayBuffer
 
 POINTS = 1024
-TRAIN_BATCH = 128  # REFERENCE.md section 1: batch 128-250
+TRAIN_BATCH = 128  # the shipped recipe's batch_size (GA-DDPG's paper: 250)
 
 
 def synthetic_batch(batch: int, points: int = POINTS, seed: int = 0) -> dict:

@@ -30,17 +30,13 @@ import numpy as np
 from app.bench.pipeline import _stats, synthetic_cloud
 from app.runtime.messages import Array, Codec, Decoder, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand, topics
 from app.runtime.realtime import live_pipeline
-from sim_handover.kinematics import PandaKinematics
-from sim_handover.world import WorldConfig
+from core.panda import HOME_JOINTS
+from core.panda_kinematics import PandaModel
 
 
 def home_pose() -> np.ndarray:
     """The hand pose of the home posture: a robot state must agree with its own joints."""
-    kinematics = PandaKinematics(WorldConfig().home_joints)
-    try:
-        return kinematics.forward(np.array(WorldConfig().home_joints))
-    finally:
-        kinematics.close()
+    return PandaModel(HOME_JOINTS).forward(np.array(HOME_JOINTS))
 
 TRIAL_UID = "bench-0"
 
@@ -75,7 +71,7 @@ def bench_pipeline_stages(frames: int = 1000, fps: float = 30.0, points: int = 1
                     arrivals[stage].setdefault(msg.header.capture_time_s, t)
                 if stage == "track":  # the robot's tick for this frame
                     state = RobotState(header=Header(source="bench", seq=state_seq[0], capture_time_s=time.time()),
-                                       joint_positions_rad=tuple(WorldConfig().home_joints), finger_width_m=0.08,
+                                       joint_positions_rad=HOME_JOINTS, finger_width_m=0.08,
                                        T_world_ee=Array.from_numpy(T_world_ee), trial_uid=TRIAL_UID,
                                        trial_time_s=msg.header.capture_time_s - t0)
                     state_seq[0] += 1

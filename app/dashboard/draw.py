@@ -1,6 +1,6 @@
 """Pure geometry and colour helpers for the dashboard node: what to draw, as numpy arrays; no viser calls here.
 
-Frames follow DESIGN.md: world = robot base; the hand frame has z along the approach and
+Frames follow docs/architecture.md: world = robot base; the hand frame has z along the approach and
 the fingers opening along y, as the gripper keypoints assume.
 """
 
@@ -12,6 +12,7 @@ import socket
 import numpy as np
 
 from core.camera import CameraConfig, Label
+from core.errors import ConfigError
 from core.transforms import GRIPPER_KEYPOINTS, quat_from_rotation
 
 # Point colours by label: saturated, so the camera's points stand out on the meshes.
@@ -56,7 +57,7 @@ def pose_to_viser(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def gripper_outline_segments(keypoints: np.ndarray = GRIPPER_KEYPOINTS) -> np.ndarray:
     """(4, 2, 3) line segments of the gripper outline in the hand frame, from the six
-    keypoints of REFERENCE.md: the stem from the palm to the finger base, the finger base
+    keypoints (``core.transforms.GRIPPER_KEYPOINTS``): the stem from the palm to the finger base, the finger base
     and the two fingers (the usual GA-DDPG drawing)."""
     k = np.asarray(keypoints, dtype=np.float64)
     finger_base_centre = (k[2] + k[3]) / 2
@@ -106,7 +107,7 @@ def check_bindable(host: str) -> None:
         with socket.socket(family, socket.SOCK_STREAM) as s:
             s.bind((host, 0))
     except OSError as e:
-        raise SystemExit(f"cannot serve on host {host!r}: {e}") from None
+        raise ConfigError(f"cannot serve on host {host!r}: {e}") from None
 
 
 def server_url(host: str, port: int) -> str:

@@ -32,8 +32,8 @@ from app.dashboard.text import grasp_markdown, handover_markdown, latency_markdo
 from app.runtime.messages import topics
 from safety.workspace import DEFAULT_WORKSPACE, WorkspaceBox
 from core.camera import CameraConfig, Label
-from sim_handover.motions import SETTINGS
-from sim_handover.objects import HOUSEHOLD_OBJECTS
+from core.suite import SETTINGS
+from core.suite import HOUSEHOLD_OBJECTS
 from study.questionnaire import Questionnaire, load_questionnaire
 
 TRACK_COLOR = (250, 40, 160)

@@ -2,27 +2,24 @@
 Tables 1-2 style), written as Markdown with the command that produced it.
 
 A row is ``label=policy`` (any name ``handover trials --policy`` takes). The default rows are
-the baselines and the snapshots the shipped training runs leave (``policy_<phase>.pt``, see
-policy/training/loop.py): the session-6 recipe without the goal auxiliary losses after BC and
-after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``); the shipped recipe after BC and its
-best validated DAgger snapshot (``checkpoints/gaddpg``, which has no TD3 phase); its recipe
-with 48 DAgger iterations instead of 40, run on an AMD Zen 5 (``checkpoints/gaddpg_session22``,
-shipped in session 22); that recipe with the object points of one camera frame instead of
-the last eight (``checkpoints/gaddpg_session21``, shipped in session 21), further without the library and
-weak-object weighting of the draws (``checkpoints/gaddpg_session17``, shipped in session 17)
-and without the final approach (``checkpoints/gaddpg_session15``); its run 8 DAgger
-iterations earlier (``checkpoints/gaddpg_session13``, shipped in session 13); the recipe with
-twice the rollouts per iteration (``checkpoints/gaddpg_session14``, shipped in
-session 14); TD3 from the session-15 run's iteration-43 state (``checkpoints/gaddpg_lead_td3``,
-the lead recipe's run, whose iterations 0-43 are that run's); the policies of the
-session-11 and session-6 recipes (``checkpoints/gaddpg_session11``,
-``checkpoints/gaddpg_session6``) and the session-6 recipe without the hand points
-(``checkpoints/gaddpg_no_hand``).
+the baselines and the committed checkpoints, with the snapshots a training run leaves
+(``policy_<phase>.pt``, see policy/training/loop.py): without the goal auxiliary losses after
+BC and after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``), the shipped policy after BC and
+its best validated DAgger snapshot (``checkpoints/gaddpg``), TD3 with the goal auxiliary losses
+on actor and critic in place of the last DAgger iterations (``checkpoints/gaddpg_td3``), and
+without the hand points (``checkpoints/gaddpg_no_hand``). Each checkpoint's recipe.toml and
+provenance.json say what made it: the three ablation checkpoints come from earlier recipes
+than the shipped one, without some of its later parts (the aggregated points, the final
+approach, the weighted object draws); configs/train/ablations/ holds the shipped recipe with
+just each row's difference.
 """
 
 from __future__ import annotations
 
-from sim_handover.motions import MOVING_SETTINGS, SETTINGS
+from core.errors import InputError
+from core.suite import MOVING_SETTINGS, SETTINGS
+
+ABLATION_SCHEMA = "handover.ablation/1"
 
 DEFAULT_ROWS = (
     "servo=servo",
@@ -31,15 +28,7 @@ DEFAULT_ROWS = (
     "BC + DAgger=checkpoints/gaddpg_no_goal_aux/policy.pt",
     "BC + goal aux=checkpoints/gaddpg/policy_bc.pt",
     "BC + DAgger + goal aux=checkpoints/gaddpg/policy.pt",
-    "BC + DAgger + goal aux, 48 DAgger iterations, trained on Zen 5 (session 22)=checkpoints/gaddpg_session22/policy.pt",
-    "BC + DAgger + goal aux, single-frame points (session 21)=checkpoints/gaddpg_session21/policy.pt",
-    "BC + DAgger + goal aux, uniform object draws (session 17)=checkpoints/gaddpg_session17/policy.pt",
-    "BC + DAgger + goal aux, no final approach (session 15)=checkpoints/gaddpg_session15/policy.pt",
-    "BC + DAgger + goal aux, 8 fewer DAgger iterations (session 13)=checkpoints/gaddpg_session13/policy.pt",
-    "BC + DAgger + goal aux, twice the rollouts (session 14)=checkpoints/gaddpg_session14/policy.pt",
-    "GA-DDPG (TD3 + goal aux on actor and critic)=checkpoints/gaddpg_lead_td3/policy.pt",
-    "GA-DDPG, session 11 recipe (no lead)=checkpoints/gaddpg_session11/policy.pt",
-    "GA-DDPG, session 6 recipe=checkpoints/gaddpg_session6/policy.pt",
+    "GA-DDPG (TD3 + goal aux on actor and critic)=checkpoints/gaddpg_td3/policy.pt",
     "GA-DDPG without hand points=checkpoints/gaddpg_no_hand/policy.pt",
 )
 
@@ -85,18 +74,39 @@ def _pct(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.1%}"
 
 
-def ablation_markdown(rows: list[tuple[str, str, dict]], command: str, trials_note: str) -> str:
-    """Markdown: the command, what the trials were, one line per (label, policy, row_summary)."""
+def ablation_table(rows: list[tuple[str, str, dict]]) -> list[str]:
+    """The Markdown table's lines, one per (label, policy, row_summary)."""
     moving = [s.replace("_", " ") for s in MOVING_SETTINGS]
     header = ["row", "policy", "n", "success", "static", *moving, "hand contact", "drop", "timeout",
               "time to handover (s)", "grasp attempts"]
-    lines = ["# Ablation", "", "Produced by:", "", "```", command, "```", "", trials_note, "",
-             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for label, policy, s in rows:
         tth = "n/a" if s["time_to_handover_s"] is None else f"{s['time_to_handover_s']:.2f}"
         cells = [label, f"`{policy}`", str(s["n"]), _pct(s["success"]), _pct(s["static"]),
                  *[_pct(s[m]) for m in MOVING_SETTINGS], _pct(s["hand_contact"]), _pct(s["drop"]),
                  _pct(s["timeout"]), tth, f"{s['grasp_attempts']:.2f}"]
-        lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", f"Static: the {', '.join(s for s in SETTINGS if s not in MOVING_SETTINGS)} settings together."]
-    return "\n".join(lines) + "\n"
+        lines.append("| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |")
+    return lines
+
+
+STATIC_NOTE = f"Static: the {', '.join(s for s in SETTINGS if s not in MOVING_SETTINGS)} settings together."
+
+
+def ablation_document(rows: list[tuple[str, str, str | None, dict]], *, command: str, seed: int, version: str,
+                      machine: str, objects: list[str], settings: list[str], repeats: int, mode: str,
+                      config: dict) -> dict:
+    """The Ablation JSON: one entry per (label, policy, checkpoint, row_summary) with what the
+    trials were (the same for every row) and the command line, seed, software and machine that
+    ran them; `handover results` renders its table from this document."""
+    return {"schema": ABLATION_SCHEMA, "command": command, "seed": seed, "version": version, "machine": machine,
+            "mode": mode, "objects": list(objects), "settings": list(settings), "repeats": repeats,
+            "config": config,
+            "rows": [{"label": label, "policy": policy, "checkpoint": checkpoint, "summary": summary}
+                     for label, policy, checkpoint, summary in rows]}
+
+
+def document_rows(doc: dict) -> list[tuple[str, str, dict]]:
+    """The (label, policy, row_summary) rows of an Ablation JSON document, for ``ablation_table``."""
+    if doc.get("schema") != ABLATION_SCHEMA:
+        raise InputError(f"not an Ablation JSON document (schema {doc.get('schema')!r}, expected {ABLATION_SCHEMA!r})")
+    return [(row["label"], row["policy"], row["summary"]) for row in doc["rows"]]

@@ -16,6 +16,7 @@ import json
 import math
 from pathlib import Path
 
+from core.errors import InputError
 from core.outcomes import joint_peak, over_limit
 
 KEY_FIELDS = ("object", "setting", "repeat", "seed")
@@ -92,9 +93,9 @@ def load_trials_document(path: Path) -> dict:
     try:
         doc = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise SystemExit(f"error: {path}: cannot read a Trials JSON document ({e})") from None
+        raise InputError(f"{path}: cannot read a Trials JSON document ({e})") from None
     if not isinstance(doc, dict) or not str(doc.get("schema", "")).startswith("handover.trials/"):
-        raise SystemExit(f"error: {path}: field 'schema' must be 'handover.trials/1', got {doc.get('schema')!r}")
+        raise InputError(f"{path}: field 'schema' must be 'handover.trials/1', got {doc.get('schema')!r}")
     return doc
 
 
@@ -126,7 +127,7 @@ def plot_joint_peaks(c: Comparison, name_a: str, name_b: str, out: Path) -> Path
     from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullFormatter
 
     if not c.joint_peaks:
-        raise SystemExit("error: no trial in both documents has its joint figures (run with the safety layer on)")
+        raise InputError("no trial in both documents has its joint figures (run with the safety layer on)")
     a = [r[-2] for r in c.joint_peaks]
     b = [r[-1] for r in c.joint_peaks]
     low, high = PLOT_FLOOR, max(max(a + b) * 1.25, 1.5)

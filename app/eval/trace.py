@@ -28,7 +28,7 @@ NEAR_M = 0.1  # the approach splits here: about the expert's standoff plus a ste
 
 
 def trace_row(obs: Observation, action: Action, expert: Action, grasps_world: np.ndarray) -> dict:
-    """One step's distances (metres, point-matching distance of REFERENCE.md) and step sizes."""
+    """One step's distances (metres, the point-matching distance of GA-DDPG's Eq. 2) and step sizes."""
     T = obs.T_world_ee
     row = {"step": obs.step, "t_s": float(obs.time_s), "gripper_closed": bool(obs.gripper_closed),
            "close": bool(action.close), "close_reason": action.close_reason,

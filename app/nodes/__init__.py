@@ -1,1 +1,2 @@
-"""Zenoh nodes: thin shells around the pure step functions (DESIGN.md data flow)."""
+"""The live nodes: each a step on the node runtime (app/runtime/node.py), within its row of the
+graph (app/runtime/graph.py)."""

@@ -3,17 +3,16 @@
 It subscribes to ``camera/cloud``, ``perception/track``, ``robot/state``, ``policy/action``,
 ``safety/status`` and ``trial/event``, and publishes only control messages
 (``control/session``, ``control/estop``; app/dashboard/controls.py). Zenoh callbacks only
-decode (bad payloads are counted by each topic's :class:`Decoder`) and update the pure
-:class:`DashboardState` under a lock; a render thread takes a snapshot at ``render_hz``
-and pushes it to viser (app/dashboard/view.py), so a slow or absent browser never holds up
-a callback, and a burst of messages costs one redraw.
+decode (bad payloads are counted by each topic's decoder) and update the pure
+:class:`DashboardState` under a lock; the node's step, on a tick at ``render_hz``, takes a
+snapshot and pushes it to viser (app/dashboard/view.py), so a slow or absent browser never
+holds up a callback, and a burst of messages costs one redraw.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
-import functools
 import logging
 import os
 import threading
@@ -25,17 +24,15 @@ from app.dashboard.controls import estop_message, session_message
 from app.dashboard.draw import check_bindable, server_url
 from app.dashboard.state import DashboardConfig, DashboardState
 from app.dashboard.view import DashboardView, ViewConfig
-from app.runtime.messages import Codec, Decoder, topics
+from app.runtime.messages import topics
 from app.recording.trial_events import TrialEventError
-from app.runtime.node import run_node, undeclare_all
+from app.runtime.node import Event, Node, Output, run_node, undeclare_all
 from app.runtime.transport import TransportConfig
 
 _log = logging.getLogger(__name__)
 
 NODE_NAME = "dashboard"
-WATCHED_TOPICS = (topics.CAMERA_CLOUD, topics.PERCEPTION_TRACK, topics.ROBOT_STATE, topics.POLICY_ACTION,
-                  topics.SAFETY_STATUS, topics.TRIAL_EVENT)
-MIN_RENDER_HZ = 10.0  # the issue's floor: slower looks broken to a person watching a handover
+MIN_RENDER_HZ = 10.0  # slower looks broken to a person watching a handover
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +44,7 @@ class DashboardNodeConfig:
     render_hz: float = 15.0
     # the dashboard process runs at this lower CPU priority (os.nice): serving browsers yields
     # to what shares its session (under autogroups not to the other nodes, each in a session of
-    # its own: lowering the session too starved the pipeline's deliveries, README "Dashboard")
+    # its own: lowering the session too starved the pipeline's deliveries, docs/dashboard.md)
     nice: int = 10
     model: DashboardConfig = DashboardConfig()
     view: ViewConfig = ViewConfig()
@@ -62,75 +59,63 @@ class DashboardNodeConfig:
 
 
 class ControlPublisher:
-    """Publishes the dashboard's control messages; called from viser's callback threads,
-    so one lock orders the sequence numbers and guards the shared encoder."""
+    """Publishes the dashboard's control messages on its two outputs; called from viser's
+    callback threads, so one lock orders the sequence numbers and guards the outputs' encoders."""
 
-    def __init__(self, session, namespace: str, source: str = NODE_NAME):
+    def __init__(self, session_output: Output, estop_output: Output, source: str = NODE_NAME):
         self.source = source
         self.sent: collections.Counter = collections.Counter()  # "estop" / session command -> count
-        self._codec = Codec()
         self._lock = threading.Lock()
         self._seq = 0
-        self._session = session.declare_publisher(topics.key(namespace, topics.CONTROL_SESSION))
-        self._estop = session.declare_publisher(topics.key(namespace, topics.CONTROL_ESTOP))
+        self._session, self._estop = session_output, estop_output
 
     def session(self, command: str, params: dict) -> None:
         with self._lock:
-            msg = session_message(command, params, source=self.source, seq=self._seq, now_s=time.time())
-            self._session.put(self._codec.encode(msg))
+            self._session.put(session_message(command, params, source=self.source, seq=self._seq, now_s=time.time()))
             self._seq += 1
             self.sent[command] += 1
         _log.info("sent session command %s %s", command, params)
 
     def estop(self, engaged: bool, reason: str) -> None:
         with self._lock:
-            msg = estop_message(engaged, reason, source=self.source, seq=self._seq, now_s=time.time())
-            self._estop.put(self._codec.encode(msg))
+            self._estop.put(estop_message(engaged, reason, source=self.source, seq=self._seq, now_s=time.time()))
             self._seq += 1
             self.sent["estop" if engaged else "estop_reset"] += 1
         _log.warning("sent e-stop engaged=%s (%s)", engaged, reason)
 
-    def close(self) -> None:
-        for publisher in (self._session, self._estop):
-            try:
-                publisher.undeclare()
-            except Exception:  # the session may already be closed
-                pass
 
-
-class DashboardNode:
+class DashboardNode(Node):
     """Serves the dashboard on ``config.host:config.port`` and keeps it live from Zenoh.
 
-    ``render_times_s`` holds the duration of the most recent renders (snapshot and push),
-    the loop's own cost; :meth:`render_once` is the same step, for tests and the bench.
+    Its step is a render on every tick (``render_hz``). ``render_times_s`` holds the duration of
+    the most recent renders (snapshot and push), the loop's own cost; :meth:`render_once` is
+    the same step, for tests and the bench.
     """
+
+    name = NODE_NAME
 
     def __init__(self, session, namespace: str, config: DashboardNodeConfig = DashboardNodeConfig(), *,
                  keep_render_times: int = 10_000):
         import viser
 
+        super().__init__(session, namespace, tick_s=1.0 / config.render_hz)
         self.config = config
         self.state = DashboardState(config.model)
-        self.decoders = {topic: Decoder(topics.TYPES[topic]) for topic in WATCHED_TOPICS}
         self.render_times_s: collections.deque[float] = collections.deque(maxlen=keep_render_times)
-        self.render_errors = 0
         self._lock = threading.Lock()  # guards the state
         self._render_lock = threading.Lock()
-        self._stop = threading.Event()
-        self._closed = False
         check_bindable(config.host)
         self.server = viser.ViserServer(host=config.host, port=config.port, label="handover dashboard", verbose=False)
         try:
-            self.controls = ControlPublisher(session, namespace)
+            self.controls = ControlPublisher(self.publisher(topics.CONTROL_SESSION), self.publisher(topics.CONTROL_ESTOP))
             self.view = DashboardView(self.server, self.controls, config.view)
-            self._subscribers = [
-                session.declare_subscriber(topics.key(namespace, topic), functools.partial(self._on_sample, topic))
-                for topic in WATCHED_TOPICS]
+            for topic in self.decl.subscribes:  # callbacks only update the state: nothing queues
+                self.subscribe(topic, into=None, on_message=self._on_message)
         except BaseException:
             self.server.stop()
+            undeclare_all(*self.outputs.values())
             raise
-        self._renderer = threading.Thread(target=self._render_loop, name="dashboard-render", daemon=True)
-        self._renderer.start()
+        self.start()
 
     @property
     def port(self) -> int:
@@ -140,11 +125,12 @@ class DashboardNode:
     def url(self) -> str:
         return server_url(self.config.host, self.port)
 
-    def _on_sample(self, topic: str, sample) -> None:  # Zenoh callback thread: decode, update, return
-        msg = self.decoders[topic].decode(sample.payload)
-        if msg is None:
-            return
-        self.receive(topic, msg, time.time())
+    @property
+    def render_errors(self) -> int:
+        return self.errors
+
+    def _on_message(self, event: Event) -> None:  # Zenoh callback thread: update the state, return
+        self.receive(event.topic, event.message, time.time())
 
     def receive(self, topic: str, msg, received_s: float) -> None:
         """Take one decoded message into the state (what each subscriber does)."""
@@ -167,21 +153,8 @@ class DashboardNode:
             self.render_times_s.append(dt)
         return dt
 
-    def _render_loop(self) -> None:
-        period = 1.0 / self.config.render_hz
-        deadline = time.monotonic()
-        while not self._stop.is_set():
-            try:
-                self.render_once()
-            except Exception:  # a bad frame must not freeze the page for the rest of the session
-                self.render_errors += 1
-                if self.render_errors == 1 or self.render_errors % 100 == 0:
-                    _log.exception("dashboard render failed (%d so far)", self.render_errors)
-            deadline += period
-            now = time.monotonic()
-            if deadline < now - period:  # fell behind (slow machine): skip, don't burst
-                deadline = now
-            self._stop.wait(max(deadline - now, 0.0))
+    def step(self, event: Event) -> None:  # a tick; a frame that fails is counted, the next one renders
+        self.render_once()
 
     def stats(self) -> dict:
         """Counters and render timing so far (plain types, picklable)."""
@@ -191,20 +164,13 @@ class DashboardNode:
             bad_events = self.state.bad_events
         return {
             "received": received, "bad_events": bad_events,
-            "decoder": {topic: dict(d.counters) for topic, d in self.decoders.items()},
-            "controls_sent": dict(self.controls.sent), "renders": len(times), "render_errors": self.render_errors,
+            "decoder": {topic: dict(entry.decoder.counters) for topic, entry in self.inputs.items()},
+            "controls_sent": dict(self.controls.sent), "renders": len(times), "render_errors": self.errors,
             "render_median_s": float(np.median(times)) if len(times) else None,
             "render_p99_s": float(np.percentile(times, 99)) if len(times) else None,
         }
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        undeclare_all(*self._subscribers)
-        self._stop.set()
-        self._renderer.join(timeout=5.0)
-        self.controls.close()
+    def release(self) -> None:
         self.server.stop()
 
 

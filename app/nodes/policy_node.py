@@ -12,20 +12,18 @@ policy runs at the rate it was trained at, whatever the camera's rate.
 from __future__ import annotations
 
 import logging
-import threading
 import zlib
 from typing import Callable
 
 import numpy as np
 
-from app.runtime.messages import Array, Codec, Header, PerceptionTrack, PolicyAction, RobotState, topics
-from app.runtime.node import Inbox, run_node, undeclare_all
+from app.runtime.messages import Array, Header, PerceptionTrack, PolicyAction, RobotState, topics
+from app.runtime.node import Event, Node, run_node
 from app.runtime.transport import TransportConfig
 from perception.pipeline import Track
-from policy.executive import ArmCommand, GraspExecutive, RobotSnapshot
+from policy.executive import ArmCommand, GraspExecutive, PolicyStageConfig, RobotSnapshot
 from core.interface import Observation, Policy
 from core.transforms import delta_from_pose, invert
-from sim_handover.trial.runner import TrialConfig
 
 _log = logging.getLogger(__name__)
 
@@ -54,10 +52,10 @@ class PolicyStage:
     that steps on every camera frame does not pay it per frame); the policy never sees that
     score, so it acts as it does in trials."""
 
-    def __init__(self, make_policy: Callable[[], Policy], config: TrialConfig = TrialConfig(), display_scorer=None):
+    def __init__(self, make_policy: Callable[[], Policy], config: PolicyStageConfig = PolicyStageConfig(), display_scorer=None):
         self.make_policy, self.config = make_policy, config
         self.display_scorer = display_scorer
-        self.horizon = int(np.ceil(config.judge.timeout_s / config.policy_dt_s))
+        self.horizon = config.horizon_steps
         self.trial_uid: str | None = None
         self.policy: Policy | None = None
         self.executive: GraspExecutive | None = None
@@ -73,7 +71,7 @@ class PolicyStage:
         self.displayed_at_s = None
         if self.display_scorer is not None:
             self.display_scorer.reset(seed)
-        self.executive = GraspExecutive(self.config.executive, self.config.policy_dt_s, self.config.judge.goal_position_m)
+        self.executive = GraspExecutive(self.config.executive, self.config.policy_dt_s, self.config.goal_position_m)
 
     def displayed_score(self, command: ArmCommand, track: Track | None, T_world_ee: np.ndarray,
                         trial_time_s: float) -> float | None:
@@ -152,58 +150,39 @@ def policy_step(stage: PolicyStage, state: RobotState, track: PerceptionTrack | 
                           grasp_threshold=stage.gate_threshold)
 
 
-class PolicyNode:
-    """Answers every robot state with :func:`policy_step`; keeps the latest track."""
+class PolicyNode(Node):
+    """Answers every robot state with :func:`policy_step`, with the newest track. Only the
+    newest state waits (an event queue of one): a late answer to an old state is worth less
+    than a timely one to the current state."""
 
-    def __init__(self, session, namespace: str, make_policy: Callable[[], Policy], config: TrialConfig = TrialConfig(),
-                 display_scorer=None):
+    name = NODE_NAME
+
+    def __init__(self, session, namespace: str, make_policy: Callable[[], Policy],
+                 config: PolicyStageConfig = PolicyStageConfig(), display_scorer=None):
+        super().__init__(session, namespace, queue_size=1)
         self.stage = PolicyStage(make_policy, config, display_scorer)
-        self.states = Inbox(RobotState, size=1)  # only the newest state matters
-        self.tracks = Inbox(PerceptionTrack, size=1)
-        self.latest_track: PerceptionTrack | None = None
-        self.codec = Codec()
         self.seq = 0
-        self.errors = 0
-        self._stop = threading.Event()
-        self._publisher = session.declare_publisher(topics.key(namespace, topics.POLICY_ACTION))
-        self._subscribers = [
-            session.declare_subscriber(topics.key(namespace, topics.PERCEPTION_TRACK), self._on_track),
-            session.declare_subscriber(topics.key(namespace, topics.ROBOT_STATE), self.states.on_sample),
-        ]
-        self._worker = threading.Thread(target=self._run, name="policy-step", daemon=True)
-        self._worker.start()
+        self.actions = self.publisher(topics.POLICY_ACTION)
+        self.tracks = self.subscribe(topics.PERCEPTION_TRACK, into=None)  # the newest: tracks.latest
+        self.states = self.subscribe(topics.ROBOT_STATE)
+        self.start()
 
-    def _on_track(self, sample) -> None:  # Zenoh callback thread: keep the newest only
-        msg = self.tracks.decoder.decode(sample.payload)
-        if msg is not None:
-            self.latest_track = msg
+    @property
+    def latest_track(self) -> PerceptionTrack | None:
+        return self.tracks.latest
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            state = self.states.get(0.05)
-            if state is None:
-                continue
-            try:
-                action = policy_step(self.stage, state, self.latest_track, self.seq)
-            except Exception:  # a policy failure must not kill the node: no action, the safety stage holds
-                self.errors += 1
-                _log.exception("policy step failed on robot state seq %d", state.header.seq)
-                continue
-            self._publisher.put(self.codec.encode(action))
-            self.seq += 1
+    def step(self, event: Event) -> None:
+        # a policy that raises answers nothing (counted in errors): the safety stage holds the arm
+        action = policy_step(self.stage, event.message, self.tracks.latest, self.seq)
+        self.actions.put(action)
+        self.seq += 1
 
     def stats(self) -> dict:
         return {"published": self.seq, "errors": self.errors, "states": self.states.counters(),
                 "tracks": self.tracks.counters()}
 
-    def close(self) -> None:
-        undeclare_all(*self._subscribers)
-        self._stop.set()
-        self._worker.join(timeout=5.0)
-        undeclare_all(self._publisher)
-
 
 def run_policy_node(make_policy: Callable[[], Policy], transport: TransportConfig = TransportConfig(),
-                    config: TrialConfig = TrialConfig(), display_scorer=None, **run) -> dict:
+                    config: PolicyStageConfig = PolicyStageConfig(), display_scorer=None, **run) -> dict:
     return run_node(NODE_NAME, lambda session, namespace: PolicyNode(session, namespace, make_policy, config,
                                                                      display_scorer), transport, **run)

@@ -1,9 +1,9 @@
-"""Study recorder node: ``trial/event`` in, study store rows out (DESIGN.md, "Trial events");
+"""Study recorder node: ``trial/event`` in, study store rows out (app/recording/trial_events.py);
 also the questionnaire answers the dashboard sends on ``control/session``.
 
 The work is the pure :func:`recorder_step` (one event into the store, no transport) and
 :func:`questionnaire_step` (one questionnaire into the store), which tests and lock-step code
-call directly; :class:`RecorderNode` wires them to a session. Every
+call directly; :class:`RecorderNode` runs them on the node runtime (app/runtime/node.py). Every
 event is committed as it arrives (WAL, ``synchronous = FULL``), so a killed recorder loses at
 most the trial in flight, which the next recorder's start marks ``incomplete``. A bad event
 (malformed payload, unknown kind, a trial it never saw start, a field the contract refuses)
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import queue
 import threading
 import time
 from collections import Counter
@@ -22,7 +21,7 @@ from pathlib import Path
 
 from app.dashboard.controls import answers_from_params
 from app.runtime.messages import Decoder, SessionControl, TrialEvent, topics
-from app.runtime.node import run_node, undeclare_all
+from app.runtime.node import Event, Node, run_node
 from app.runtime.transport import TransportConfig
 from app.recording.trial_events import (TIMELINE_KINDS, TrialEventError, parse_trial_start, result_from_end_detail, stamp,
                               stored_event)
@@ -121,75 +120,69 @@ def questionnaire_step(store: StudyStore, control: SessionControl, *, session_id
     return Recorded("answered", session_id=session_id)
 
 
-_STOP = object()
-
-
-class RecorderNode:
+class RecorderNode(Node):
     """Records every event of ``handover/<namespace>/trial/event`` into the study store at ``db``,
     and every ``questionnaire`` command on ``control/session`` with the session of the last
     trial this recorder saw begin (None before the first: the participant's answers are kept
     all the same).
 
-    A worker thread owns the store (SQLite connections stay in their thread) and calls
-    :meth:`StudyStore.recover` before the subscriptions open; Zenoh's callback threads only
-    decode and queue, onto one queue, so answers and trials are stored in arrival order. The
-    queue is unbounded: messages are few, and none may be dropped.
+    The worker thread owns the store (SQLite connections stay in their thread): it opens the
+    store and calls :meth:`StudyStore.recover` before the subscriptions open, and closes it
+    after the last event. Both topics go onto one event queue, so answers and trials are
+    stored in arrival order. The queue is unbounded and drained on close: messages are few,
+    and none may be dropped.
     """
 
+    name = NODE_NAME
+    drain_on_close = True
+    join_timeout_s = None
+
     def __init__(self, session, namespace: str, db: str | Path, *, log_interval_s: float = 5.0):
-        self.decoder = Decoder(TrialEvent, log_interval_s)
-        self.control_decoder = Decoder(SessionControl, log_interval_s)
+        super().__init__(session, namespace, queue_size=None)
         self.actions: Counter = Counter()
         self.dropped: Counter = Counter()
-        self.errors = 0  # events whose write failed in the store itself (logged, dropped)
         self.recovered: list[int] = []
+        self._db = str(db)
+        self._store: StudyStore | None = None
+        self._version: str | None = None  # read once, on the worker, off the constructor's path
+        self._session_id: int | None = None  # of the last trial begun: where questionnaire answers go
         self._log_interval_s = log_interval_s
         self._last_log: dict[str, float] = {}
         self._lock = threading.Lock()
-        self._queue: queue.Queue = queue.Queue()
-        self._opened = threading.Event()
-        self._open_error: BaseException | None = None
-        self._worker = threading.Thread(target=self._run, args=(str(db),), name="recorder-store", daemon=True)
-        self._worker.start()
-        self._opened.wait()
-        if self._open_error is not None:
-            self._worker.join()
-            raise self._open_error
-        self._subscribers = (
-            session.declare_subscriber(topics.key(namespace, topics.TRIAL_EVENT), self._on_event),
-            session.declare_subscriber(topics.key(namespace, topics.CONTROL_SESSION), self._on_control))
-        self._closed = False
+        self.trial_events = self.subscribe(topics.TRIAL_EVENT, log_interval_s=log_interval_s)
+        # start/next/abort are not the study's record
+        self.controls = self.subscribe(topics.CONTROL_SESSION, accept=lambda msg: msg.command == "questionnaire",
+                                       log_interval_s=log_interval_s)
+        self.start()
 
-    def _on_event(self, sample) -> None:  # Zenoh callback thread
-        msg = self.decoder.decode(sample.payload)
-        if msg is not None:
-            self._queue.put(msg)
+    @property
+    def decoder(self) -> Decoder:
+        return self.trial_events.decoder
 
-    def _on_control(self, sample) -> None:  # Zenoh callback thread; start/next/abort are not the study's record
-        msg = self.control_decoder.decode(sample.payload)
-        if msg is not None and msg.command == "questionnaire":
-            self._queue.put(msg)
+    @property
+    def control_decoder(self) -> Decoder:
+        return self.controls.decoder
 
-    def _run(self, db: str) -> None:
+    def setup(self) -> None:
+        self._store = StudyStore(self._db)
         try:
-            store = StudyStore(db)
-            self.recovered = store.recover()
-        except BaseException as e:  # handed to the constructor, which raises it
-            self._open_error = e
-            self._opened.set()
-            return
+            self.recovered = self._store.recover()
+        except BaseException:
+            self._store.close()
+            raise
         if self.recovered:
             _log.warning("trials %s were left in flight by a previous recorder: marked incomplete", self.recovered)
-        self._opened.set()
-        version = software_version()
-        session_id = None  # of the last trial begun: where questionnaire answers go
-        try:
-            while (msg := self._queue.get()) is not _STOP:
-                done = self._record(store, msg, version, session_id)
-                if done is not None and done.action == "began":
-                    session_id = done.session_id
-        finally:
-            store.close()
+
+    def teardown(self) -> None:
+        if self._store is not None:
+            self._store.close()
+
+    def step(self, event: Event) -> None:
+        if self._version is None:
+            self._version = software_version()
+        done = self._record(self._store, event.message, self._version, self._session_id)
+        if done is not None and done.action == "began":
+            self._session_id = done.session_id
 
     def _record(self, store: StudyStore, msg: TrialEvent | SessionControl, version: str,
                 session_id: int | None) -> Recorded | None:
@@ -224,15 +217,6 @@ class RecorderNode:
             return {"recorded": dict(self.actions), "dropped": dict(self.dropped),
                     "decoder": dict(self.decoder.counters), "control_decoder": dict(self.control_decoder.counters),
                     "errors": self.errors, "recovered": list(self.recovered)}
-
-    def close(self) -> None:
-        """Stop listening, write what is queued, close the store."""
-        if self._closed:
-            return
-        self._closed = True
-        undeclare_all(*self._subscribers)
-        self._queue.put(_STOP)
-        self._worker.join()
 
 
 def run_recorder_node(db: str | Path, transport: TransportConfig = TransportConfig(), **run) -> dict:

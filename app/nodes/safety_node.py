@@ -3,9 +3,9 @@
 
 The robot side accepts commands only from here. Each action goes through the e-stop and the
 watchdogs (:func:`override`), then the pure :class:`safety.stage.SafetyStage`, with the robot
-state it answers (found by
-``state_seq`` among the recent states; the newest if it is gone), with the Panda's
-kinematic model for IK. While the e-stop latch is engaged every command holds the arm where
+state it answers (found by ``state_seq`` among the recent states; the newest if it is gone),
+with the Panda's kinematic model in numpy (core/panda_kinematics.py: no simulator here) for
+IK and the arm's geometry. While the e-stop latch is engaged every command holds the arm where
 it is, flagged as a protective stop; an ``EStop(engaged=False)`` (the dashboard's Reset)
 releases it, nothing else does.
 
@@ -25,7 +25,6 @@ the stop its watchdog asks for, until the input is fresh again. Watched per tria
 from __future__ import annotations
 
 import collections
-import logging
 import threading
 import time
 from pathlib import Path
@@ -34,17 +33,15 @@ import msgspec
 import numpy as np
 
 from app.runtime.heartbeat import HeartbeatMonitor
-from app.runtime.messages import Codec, EStop, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand, SafetyStatus, topics
-from app.runtime.node import Inbox, run_node, undeclare_all
+from app.runtime.messages import EStop, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand, SafetyStatus, topics
+from app.runtime.node import Event, Node, run_node
 from safety.robot_model import PandaRobotModel
 from app.runtime.transport import TransportConfig
 from safety.estop import RESET_COMMAND, EStopLatch
 from safety.stage import JointDecision, PersonView, SafetyStage, SafetyStageConfig, centroid_velocity
 from safety.watchdog import HALT, PROTECTIVE_STOP, InputSpec, Watchdog, WatchdogConfig, WatchdogStatus
-from sim_handover.kinematics import PandaKinematics
-from sim_handover.world import WorldConfig
-
-_log = logging.getLogger(__name__)
+from core.panda import HOME_JOINTS
+from core.panda_kinematics import PandaModel
 
 NODE_NAME = "safety"
 TICK_S = 0.02  # 50 Hz: five commands within the robot's 100 ms command watchdog
@@ -126,25 +123,24 @@ def feed_watchdog(watchdog: Watchdog, trial_uid: str, track: PerceptionTrack | N
     return watchdog.check(now_s)
 
 
-class SafetyNode:
+class SafetyNode(Node):
+    """The safety stage on the node runtime: a step on every action, an engaged e-stop and a
+    tick every ``tick_s``; robot states and tracks are kept as they arrive."""
+
+    name = NODE_NAME
+
     def __init__(self, session, namespace: str, config: SafetyStageConfig = SafetyStageConfig(),
-                 home_joints=WorldConfig().home_joints, keep_states: int = 16, tick_s: float = TICK_S,
+                 home_joints=HOME_JOINTS, keep_states: int = 16, tick_s: float = TICK_S,
                  latch_file: Path | None = None):
-        self.kinematics = PandaKinematics(home_joints)
+        super().__init__(session, namespace, queue_size=4, tick_s=tick_s)
+        self.kinematics = PandaModel(home_joints)
         self.stage = SafetyStage(self.kinematics.solve_ik, config, PandaRobotModel(self.kinematics))
-        self.tick_s = tick_s
-        self.track: PerceptionTrack | None = None  # the newest, for the watchdog
         self.hand = HandView()
-        self._tracks = Inbox(PerceptionTrack)
         self.last_decision: JointDecision | None = None
         self.estop = EStopLatch(state_file=latch_file)  # with a file, a restarted node stays latched
-        self._estops = Inbox(EStop)
-        self.actions = Inbox(PolicyAction, size=4)
-        self.states = Inbox(RobotState)
         self.recent_states: collections.OrderedDict[int, RobotState] = collections.OrderedDict()
         self._keep = keep_states
         self._lock = threading.Lock()
-        self.codec = Codec()
         self.seq = 0
         self.unanswerable = 0  # actions that arrived before any robot state
         self.stop_ticks: collections.Counter[str] = collections.Counter()  # ticks that stopped the arm, by reason
@@ -155,57 +151,52 @@ class SafetyNode:
         self.last_command: SafetyCommand | None = None
         self.action_source: str | None = None
         self.monitor = HeartbeatMonitor(session, namespace)
-        self._stop = threading.Event()
-        self._publisher = session.declare_publisher(topics.key(namespace, topics.SAFETY_COMMAND))
-        self._status = session.declare_publisher(topics.key(namespace, topics.SAFETY_STATUS))
+        self.commands = self.publisher(topics.SAFETY_COMMAND)
+        self.statuses = self.publisher(topics.SAFETY_STATUS)
         self.status_seq = 0
-        self._subscribers = [
-            session.declare_subscriber(topics.key(namespace, topics.CONTROL_ESTOP), self._on_estop),
-            session.declare_subscriber(topics.key(namespace, topics.ROBOT_STATE), self._on_state),
-            session.declare_subscriber(topics.key(namespace, topics.POLICY_ACTION), self.actions.on_sample),
-            session.declare_subscriber(topics.key(namespace, topics.PERCEPTION_TRACK), self._on_track),
-        ]
-        self._worker = threading.Thread(target=self._run, name="safety-step", daemon=True)
-        self._worker.start()
+        # an e-stop latches at once, on the callback thread; an engaged one is also an event, so
+        # that the worker stops the arm without waiting for an action
+        self.estops = self.subscribe(topics.CONTROL_ESTOP, on_message=self._on_estop, accept=lambda msg: msg.engaged)
+        self.states = self.subscribe(topics.ROBOT_STATE, into=None, on_message=self._on_state)
+        self.actions = self.subscribe(topics.POLICY_ACTION)
+        self.tracks = self.subscribe(topics.PERCEPTION_TRACK, into=None, on_message=self._on_track)
+        self.start()
 
-    def _on_state(self, sample) -> None:  # Zenoh callback thread
-        msg = self.states.decoder.decode(sample.payload)
-        if msg is None:
-            return
+    @property
+    def track(self) -> PerceptionTrack | None:
+        """The newest track, for the watchdog."""
+        return self.tracks.latest
+
+    def _on_state(self, event: Event) -> None:  # Zenoh callback thread
+        msg = event.message
         with self._lock:
             self.recent_states[msg.header.seq] = msg
             while len(self.recent_states) > self._keep:
                 self.recent_states.popitem(last=False)
 
-    def _on_track(self, sample) -> None:  # Zenoh callback thread
-        msg = self._tracks.decoder.decode(sample.payload)
-        if msg is not None:
-            with self._lock:
-                self.hand.see(msg)
-            self.track = msg
+    def _on_track(self, event: Event) -> None:  # Zenoh callback thread
+        with self._lock:
+            self.hand.see(event.message)
 
-    def _on_estop(self, sample) -> None:  # Zenoh callback thread: latch at once, act in the worker
-        msg = self._estops.decoder.decode(sample.payload)
-        if msg is None:
-            return
+    def _on_estop(self, event: Event) -> None:  # Zenoh callback thread
+        msg = event.message
         if msg.engaged:
             self.estop.engage(msg.reason or "estop", time.time())
-            self.actions.put(msg)  # wakes the worker to stop the arm without waiting for an action
         else:
             self.estop.reset(RESET_COMMAND)
 
     def _publish(self, command: SafetyCommand) -> None:
-        self._publisher.put(self.codec.encode(command))
+        self.commands.put(command)
         self.seq += 1
         d = self.last_decision
         reasons = (f"estop:{self.estop.reason}",) if self.estop.is_engaged else ()
         if d is not None:
             reasons += tuple(r for r in (d.reason, *d.reasons) if r is not None and r not in reasons)
-        self._status.put(self.codec.encode(SafetyStatus(
+        self.statuses.put(SafetyStatus(
             header=Header(source=NODE_NAME, seq=self.status_seq, capture_time_s=command.header.capture_time_s),
             protective_stop=command.protective_stop, estop_latched=self.estop.is_engaged, reasons=reasons,
             hand_distance_m=None if d is None else d.hand_distance_m, speed_scale=command.speed_scale,
-            separation_scale=1.0 if d is None else d.separation_scale, halted=command.halt)))
+            separation_scale=1.0 if d is None else d.separation_scale, halted=command.halt))
         self.status_seq += 1
 
     def _newest_state(self) -> RobotState | None:
@@ -249,14 +240,11 @@ class SafetyNode:
         if action.trial_uid == self.trial_uid:
             self.action_source = action.header.source
         q_now = np.array(state.joint_positions_rad)
-        try:
-            stop = override(self.stage, q_now, self.estop, self._watch(time.time()))
-            with self._lock:
-                person = self.hand.of(action.trial_uid)
-            decision = stop or self.stage.step(action, state.T_world_ee.to_numpy(), q_now, person)
-        except Exception:
-            _log.exception("safety step failed on action seq %d", action.header.seq)
-            return
+        # an action the stage fails on gets no command (counted in errors): the ticks go on
+        stop = override(self.stage, q_now, self.estop, self._watch(time.time()))
+        with self._lock:
+            person = self.hand.of(action.trial_uid)
+        decision = stop or self.stage.step(action, state.T_world_ee.to_numpy(), q_now, person)
         command = self._decide(decision, state, action.header.capture_time_s, action.trial_uid)
         if stop is None and action.trial_uid == self.trial_uid:
             self.last_command = command  # an e-stop's or a watchdog's stop is not repeated once it is over
@@ -275,39 +263,26 @@ class SafetyNode:
         elif self.last_command is not None:  # of this trial (_follow_trial drops the others)
             self._publish(keepalive(self.last_command, self.seq))
 
-    def _run(self) -> None:
-        next_tick = time.monotonic()
-        while not self._stop.is_set():
-            item = self.actions.get(max(0.0, next_tick - time.monotonic()))
-            if isinstance(item, EStop):
-                state = self._newest_state()
-                if state is not None:
-                    self.last_decision = None
-                    self._publish(stop_command(self.stage, state, self.seq, time.time()))
-            elif item is not None:
-                self._on_action(item)
-            now = time.monotonic()
-            if now >= next_tick:
-                try:
-                    self._tick()
-                except Exception:
-                    _log.exception("safety tick failed")
-                next_tick = max(next_tick + self.tick_s, now)
+    def step(self, event: Event) -> None:
+        if event.is_tick:
+            self._tick()
+        elif isinstance(event.message, EStop):  # engaged: hold the arm now
+            state = self._newest_state()
+            if state is not None:
+                self.last_decision = None
+                self._publish(stop_command(self.stage, state, self.seq, time.time()))
+        else:
+            self._on_action(event.message)
 
     def stats(self) -> dict:
         return {"published": self.seq, "rejected": dict(self.stage.counters.rejected),
                 "accepted": self.stage.counters.accepted, "ik_rejected": self.stage.ik_rejected,
                 "unanswerable": self.unanswerable, "estops": self.estop.engage_count,
                 "stop_ticks": dict(self.stop_ticks), "actions": self.actions.counters(),
-                "states": self.states.counters()}
+                "states": self.states.counters(), "errors": self.errors}
 
-    def close(self) -> None:
-        undeclare_all(*self._subscribers)
-        self._stop.set()
-        self._worker.join(timeout=5.0)
+    def release(self) -> None:
         self.monitor.close()
-        undeclare_all(self._publisher, self._status)
-        self.kinematics.close()
 
 
 def run_safety_node(transport: TransportConfig = TransportConfig(), config: SafetyStageConfig = SafetyStageConfig(),

@@ -4,7 +4,7 @@ It plays the parts a real camera and a real arm would: it publishes each camera 
 ``camera/cloud`` and the robot's state once per policy step on ``robot/state``, and moves
 the arm only by the joint commands arriving on ``safety/command``. Being the simulator, it
 also judges each trial (sim_handover's outcome judge, from contacts and poses) and
-publishes the trial's events on ``trial/event`` (DESIGN.md, "Trial events").
+publishes the trial's events on ``trial/event`` (app/recording/trial_events.py).
 
 A privileged policy (the expert reads the simulator's truth, which no wire carries) runs
 here through the same :class:`app.nodes.policy_node.PolicyStage`, and its actions go out
@@ -38,22 +38,9 @@ import zenoh
 
 from app.recording import trial_events
 from app.runtime.heartbeat import HeartbeatMonitor
-from app.runtime.messages import (
-    Array,
-    CameraCloud,
-    Codec,
-    Decoder,
-    Header,
-    PerceptionTrack,
-    PolicyAction,
-    RobotState,
-    SafetyCommand,
-    SessionControl,
-    TrialEvent,
-    topics,
-)
+from app.runtime.messages import Array, CameraCloud, Header, RobotState, SafetyCommand, SessionControl, TrialEvent, topics
 from app.nodes.policy_node import PolicyStage, action_message
-from app.runtime.node import Inbox, run_node, undeclare_all
+from app.runtime.node import Event, Inbox, Node, run_node
 from app.policies import PRIVILEGED_POLICIES
 from safety.robot_model import PANDA_JOINT_LIMITS
 from app.runtime.transport import TransportConfig
@@ -75,59 +62,57 @@ class SimNodeConfig:
     command_timeout_s: float = 0.10  # the robot's command watchdog (wall clock)
 
 
-class SimNode:
-    """``privileged_policy``: makes the policy to run in-process (expert), else ``None``."""
+class SimNode(Node):
+    """The simulated camera and robot and the judge, on the node runtime without a worker of
+    its own: its owner runs the trials (:meth:`run_trial`, in the owner's thread), each by
+    stepping a :class:`TrialRunner` in wall-clock time. Joint commands wait in ``commands``
+    (the newest 8) for the next physics step.
+
+    ``privileged_policy``: makes the policy to run in-process (expert), else ``None``."""
+
+    name = NODE_NAME
 
     def __init__(self, session, namespace: str, trial_config: TrialConfig = TrialConfig(), *, policy_name: str,
                  session_uid: str, privileged_policy: Callable[[], Policy] | None = None,
                  config: SimNodeConfig = SimNodeConfig(), checkpoint: str = "", participant: str | None = None):
+        super().__init__(session, namespace)
         self.trial_config, self.config = trial_config, config
         self.policy_name, self.session_uid, self.checkpoint, self.participant = policy_name, session_uid, checkpoint, participant
-        self.stage = PolicyStage(privileged_policy, trial_config) if privileged_policy else None
-        self.codec = Codec()
-        self.commands = Inbox(SafetyCommand, size=8)
+        self.stage = PolicyStage(privileged_policy, trial_config.policy_stage()) if privileged_policy else None
+        self.commands = Inbox(size=8)
         self.seq = {name: 0 for name in ("cloud", "state", "event", "action")}
         self.trials_run = 0
         self.overruns = 0
         self.stale_commands = 0  # for another trial: dropped
         self.watchdog_halts = 0  # the command stream broke off mid-trial: halted at the robot
         self.latency_s = {name: collections.deque(maxlen=100_000) for name in ("track", "action", "command")}
-        self._track_decoder, self._action_decoder = Decoder(PerceptionTrack), Decoder(PolicyAction)
-        key = lambda name: topics.key(namespace, name)  # noqa: E731
-        self._pub = {name: session.declare_publisher(key(name)) for name in
-                     (topics.CAMERA_CLOUD, topics.ROBOT_STATE, topics.POLICY_ACTION)}
-        # the study record: never dropped under congestion (DESIGN.md, trial events)
-        self._pub[topics.TRIAL_EVENT] = session.declare_publisher(key(topics.TRIAL_EVENT),
-                                                                  congestion_control=zenoh.CongestionControl.BLOCK)
-        self._subscribers = [
-            session.declare_subscriber(key(topics.SAFETY_COMMAND), self._on_command),
-            session.declare_subscriber(key(topics.PERCEPTION_TRACK), self._on_track),
-            session.declare_subscriber(key(topics.POLICY_ACTION), self._on_action),
-        ]
+        for topic in (topics.CAMERA_CLOUD, topics.ROBOT_STATE, topics.POLICY_ACTION):
+            self.publisher(topic)
+        # the study record: never dropped under congestion
+        self.publisher(topics.TRIAL_EVENT, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.command_input = self.subscribe(topics.SAFETY_COMMAND, into=self.commands, on_message=self._on_command)
+        # tracks and other nodes' actions are only timed here
+        self.subscribe(topics.PERCEPTION_TRACK, into=None, on_message=self._on_track)
+        self.subscribe(topics.POLICY_ACTION, into=None, on_message=self._on_action)
+        self.start()
 
     # --- arrivals (Zenoh callback threads) -------------------------------------------------
 
-    def _on_command(self, sample) -> None:
-        msg = self.commands.decoder.decode(sample.payload)
-        if msg is not None:
-            if not msg.keepalive:
-                self.latency_s["command"].append(time.time() - msg.header.capture_time_s)
-            self.commands.put(msg)
+    def _on_command(self, event: Event) -> None:
+        if not event.message.keepalive:
+            self.latency_s["command"].append(time.time() - event.message.header.capture_time_s)
 
-    def _on_track(self, sample) -> None:
-        msg = self._track_decoder.decode(sample.payload)
-        if msg is not None:
-            self.latency_s["track"].append(time.time() - msg.header.capture_time_s)
+    def _on_track(self, event: Event) -> None:
+        self.latency_s["track"].append(time.time() - event.message.header.capture_time_s)
 
-    def _on_action(self, sample) -> None:
-        msg = self._action_decoder.decode(sample.payload)
-        if msg is not None and msg.header.source != NODE_NAME:
-            self.latency_s["action"].append(time.time() - msg.header.capture_time_s)
+    def _on_action(self, event: Event) -> None:
+        if event.message.header.source != NODE_NAME:
+            self.latency_s["action"].append(time.time() - event.message.header.capture_time_s)
 
     # --- publishing --------------------------------------------------------------------------
 
     def _put(self, topic: str, counter: str, msg) -> None:
-        self._pub[topic].put(self.codec.encode(msg))
+        self.outputs[topic].put(msg)
         self.seq[counter] += 1
 
     def _header(self, counter: str, capture_time_s: float) -> Header:
@@ -138,29 +123,35 @@ class SimNode:
                                                           detail=detail))
 
     def _publish_state(self, runner: TrialRunner, uid: str) -> RobotState:
-        w = runner.world
+        header = self._header("state", time.time())
+        robot = runner.robot_reading()
         state = RobotState(
-            header=self._header("state", time.time()), joint_positions_rad=tuple(float(q) for q in w.joint_positions()),
-            finger_width_m=w.finger_width(), T_world_ee=Array.from_numpy(w.T_world_ee()),
-            finger_speed_mps=w.finger_speed(), gripper_closed=runner.gripper_closed, trial_uid=uid,
-            trial_time_s=w.time)
+            header=header, joint_positions_rad=tuple(float(q) for q in robot.joint_positions),
+            finger_width_m=robot.finger_width_m, T_world_ee=Array.from_numpy(robot.T_world_ee),
+            finger_speed_mps=robot.finger_speed_mps, gripper_closed=robot.gripper_closed, trial_uid=uid,
+            trial_time_s=robot.time_s)
         self._put(topics.ROBOT_STATE, "state", state)
         return state
 
     def _publish_frames(self, runner: TrialRunner, uid: str) -> None:
-        for frame in runner.frames:
+        for frame in runner.take_frames():
             points, labels = frame_to_points(frame)
             # the exposure happened this physics step: stamp it with the wall clock now
             self._put(topics.CAMERA_CLOUD, "cloud", CameraCloud(
                 header=self._header("cloud", time.time()), points_m=Array.from_numpy(points.astype(np.float32)),
                 labels=Array.from_numpy(labels.astype(np.uint8)), T_world_camera=Array.from_numpy(frame.T_world_camera),
                 trial_uid=uid))
-        runner.frames.clear()
+
+    def _publish_timeline(self, uid: str, events: list[dict]) -> None:
+        for event in events:
+            if event["kind"] not in _OWN_KINDS:
+                self._publish_event(event["kind"], {"trial_uid": uid, "t_s": event["t_s"], **event.get("detail", {})})
 
     # --- one trial ---------------------------------------------------------------------------
 
     def _apply_commands(self, runner: TrialRunner, uid: str, watch: "CommandWatch") -> None:
-        while (cmd := self.commands.get_nowait()) is not None:
+        while (event := self.commands.get_nowait()) is not None:
+            cmd: SafetyCommand = event.message
             if cmd.trial_uid != uid:
                 self.stale_commands += 1
                 continue
@@ -198,31 +189,27 @@ class SimNode:
                 self.stage.start_trial(uid, key.trial_seed)
             while self.commands.get_nowait() is not None:  # leftovers of the previous trial
                 self.stale_commands += 1
-            published = 1  # trial_start went out above, with the trial's key
             watch = CommandWatch(self.config.command_timeout_s)
             wall0 = time.perf_counter()
-            physics_steps, aborted = 0, False
+            aborted = False
             while True:
-                ahead = runner.world.time / self.config.speed - (time.perf_counter() - wall0)
+                ahead = runner.time_s / self.config.speed - (time.perf_counter() - wall0)
                 if ahead > 0:
                     time.sleep(ahead)
                 elif -ahead > self.config.max_lag_s:
                     self.overruns += 1
-                    wall0 = time.perf_counter() - runner.world.time / self.config.speed  # catch up, don't burst
+                    wall0 = time.perf_counter() - runner.time_s / self.config.speed  # catch up, don't burst
                 self._apply_commands(runner, uid, watch)
-                if physics_steps % runner.substeps == 0:
+                if runner.policy_step_due:
                     state = self._publish_state(runner, uid)
                     if self.stage is not None:
                         self._privileged_step(runner, state, uid)
-                    runner.step_index += 1
+                    runner.finish_policy_step()
                     if on_step is not None:
                         on_step(runner)
                 going = runner.physics_step()
-                physics_steps += 1
                 self._publish_frames(runner, uid)
-                for event in runner.events[published:]:
-                    self._publish_event(event["kind"], {"trial_uid": uid, "t_s": event["t_s"], **event.get("detail", {})})
-                published = len(runner.events)
+                self._publish_timeline(uid, runner.take_events())  # trial_start went out above, with the key
                 if abort is not None and abort():
                     aborted = True
                 if not going or aborted:
@@ -230,16 +217,12 @@ class SimNode:
             result = runner.result()
             if aborted:
                 result = dataclasses.replace(result, outcome="aborted", time_to_handover_s=None)
-            live = {(e["kind"], e["t_s"]) for e in runner.events}
-            for event in result.events:
-                if event["kind"] in _OWN_KINDS or (event["kind"], event["t_s"]) in live:
-                    continue
-                self._publish_event(event["kind"], {"trial_uid": uid, "t_s": event["t_s"], **event.get("detail", {})})
+            self._publish_timeline(uid, runner.remaining_events(result))
             self._publish_event("trial_end", trial_events.trial_end_detail(result.to_json(), trial_uid=uid,
-                                                                           t_s=runner.world.time))
+                                                                           t_s=runner.time_s))
             return result
         finally:
-            runner.world.close()
+            runner.close()
 
     def run_trials(self, keys: Iterable[TrialKey], stop: threading.Event | None = None,
                    on_result: Callable[[TrialResult], None] | None = None) -> list[TrialResult]:
@@ -256,11 +239,8 @@ class SimNode:
     def stats(self) -> dict:
         return {"trials": self.trials_run, "published": dict(self.seq), "overruns": self.overruns,
                 "stale_commands": self.stale_commands, "watchdog_halts": self.watchdog_halts,
-                "commands": self.commands.counters(),
+                "commands": self.command_input.counters(),
                 "latency_s": {k: list(v) for k, v in self.latency_s.items()}}
-
-    def close(self) -> None:
-        undeclare_all(*self._subscribers, *self._pub.values())
 
 
 class CommandWatch:
@@ -295,31 +275,35 @@ def endless_keys(objects: list[str], settings: list[str], seed: int) -> Iterator
                 yield TrialKey(obj, setting, repeat, seed)
 
 
-class SimSession:
+class SimSession(Node):
     """The simulator node as a process of ``handover run``: trials one after another until
     closed, steered by ``control/session`` (app/dashboard/controls.py): ``abort`` ends the
     trial in progress (outcome ``aborted``) and pauses; ``next`` ends it too, if one runs, and
     goes on with the next; ``start`` begins a new study session (a new session id, the
-    participant code of its params, only the object and setting named, if any) and goes on."""
+    participant code of its params, only the object and setting named, if any) and goes on.
+
+    Its step runs the next trial on a tick (every 50 ms while paused or waiting for the nodes
+    of ``wait_for``), and takes a ``start`` between trials."""
+
+    name = NODE_NAME
+    join_timeout_s = 10.0
 
     def __init__(self, session, namespace: str, trial_config: TrialConfig, *, objects: list[str],
                  settings: list[str], seed: int, wait_for: tuple[str, ...] = (), **sim):
+        super().__init__(session, namespace, queue_size=16, tick_s=0.05)
         self.sim = SimNode(session, namespace, trial_config, **sim)
         self.wait_for = wait_for
         self.monitor = HeartbeatMonitor(session, namespace)
         self.objects, self.settings, self.seed = objects, settings, seed
         self._keys = endless_keys(objects, settings, seed)
         self.outcomes: collections.Counter[str] = collections.Counter()
-        self.controls = Inbox(SessionControl, size=16)
-        self._stop, self._abort, self._paused = threading.Event(), threading.Event(), threading.Event()
-        self._subscriber = session.declare_subscriber(topics.key(namespace, topics.CONTROL_SESSION), self._on_control)
-        self._thread = threading.Thread(target=self._run, name="sim-trials", daemon=True)
-        self._thread.start()
+        self._abort, self._paused = threading.Event(), threading.Event()
+        self._failed = False
+        self.controls = self.subscribe(topics.CONTROL_SESSION, into=None, on_message=self._on_control)
+        self.start()
 
-    def _on_control(self, sample) -> None:  # Zenoh callback thread
-        msg = self.controls.decoder.decode(sample.payload)
-        if msg is None:
-            return
+    def _on_control(self, event: Event) -> None:  # Zenoh callback thread: a trial may be in progress
+        msg: SessionControl = event.message
         if msg.command == "abort":
             self._paused.set()
             self._abort.set()
@@ -327,7 +311,7 @@ class SimSession:
             self._abort.set()
             self._paused.clear()
         elif msg.command == "start":
-            self.controls.put(msg)  # the trial loop applies it between trials
+            self.events.put(event)  # queued before the trial ends, so it applies before the next one
             self._abort.set()
             self._paused.clear()
 
@@ -341,20 +325,21 @@ class SimSession:
         self.sim.participant = participant or None
         self._keys = endless_keys(chosen("object", self.objects), chosen("setting", self.settings), self.seed)
 
-    def _run(self) -> None:
+    def step(self, event: Event) -> None:
+        if not event.is_tick:
+            self._start_session(event.message)
+            return
+        if self._failed or self._paused.is_set() or not self._others_alive():
+            return
+        self._abort.clear()
         try:
-            while not self._stop.is_set():
-                while (msg := self.controls.get_nowait()) is not None:
-                    self._start_session(msg)
-                if self._paused.is_set() or not self._others_alive():
-                    self._stop.wait(0.05)
-                    continue
-                self._abort.clear()
-                result = self.sim.run_trial(next(self._keys), lambda: self._abort.is_set() or self._stop.is_set())
-                self.outcomes.update([result.outcome])
+            result = self.sim.run_trial(next(self._keys), lambda: self._abort.is_set() or self.stopping.is_set())
         except Exception:  # the supervisor sees the heartbeat go on: end the process so it restarts it
+            self._failed = True
             _log.exception("simulator failed")
             os.kill(os.getpid(), signal.SIGTERM)
+            return
+        self.outcomes.update([result.outcome])
 
     def _others_alive(self) -> bool:
         """A trial starts only once every node it needs is up (they start in any order)."""
@@ -364,11 +349,8 @@ class SimSession:
     def stats(self) -> dict:
         return {**self.sim.stats(), "outcomes": dict(self.outcomes)}
 
-    def close(self) -> None:
-        undeclare_all(self._subscriber)
+    def release(self) -> None:
         self.monitor.close()
-        self._stop.set()
-        self._thread.join(timeout=10.0)
         self.sim.close()
 
 

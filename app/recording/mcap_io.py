@@ -39,6 +39,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from app.recording import mcap_viewer
+from core.errors import InputError
 from app.runtime.messages import SCHEMA_VERSION, ArrayError, Decoder, Header, topics
 from app.version import software_version
 
@@ -217,7 +218,7 @@ class RecordedMessage:
     message_encoding: str
 
 
-class McapFileError(ValueError):
+class McapFileError(InputError, ValueError):
     """A file that is not a session MCAP file, or is damaged before its end."""
 
 

@@ -1,4 +1,4 @@
-"""The trial-event stream on ``handover/<ns>/trial/event`` (DESIGN.md, Zenoh, "Trial events").
+"""The trial-event stream on ``handover/<ns>/trial/event`` (docs/architecture.md, "Message key space").
 
 A :class:`app.runtime.messages.TrialEvent` carries a ``kind`` and a flat ``detail`` dict of scalars.
 This module turns a trial (its key, its Trials JSON record, its timeline) into those flat

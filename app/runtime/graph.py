@@ -1,13 +1,19 @@
-"""``handover run``: the live session, every node a supervised process on loopback Zenoh.
+"""The live graph: which node publishes and subscribes to which topic, and how each starts.
 
-The simulator (camera and robot), perception, policy, safety, study recorder and dashboard
-nodes start under app/runtime/supervisor.py, each connected to the supervisor's session on a
-loopback port of its own choosing; Ctrl-C stops them all. A privileged policy (the expert)
-runs inside the simulator node, so no policy node starts for it.
+:data:`GRAPH` declares every node's topics; a node (app/runtime/node.py) can subscribe and
+publish only within its entry. :func:`session_specs` (``handover run``) and
+:func:`pipeline_specs` (``handover trials --mode realtime``) say how each node of the graph is
+started: ``handover node NAME`` as a process under app/runtime/supervisor.py, connected to the
+supervisor's session on a loopback port of its own choosing; Ctrl-C stops them all. A
+privileged policy (the expert) runs inside the simulator node, so no policy node starts for it.
+
+Every node also has its heartbeat (``heartbeat/<node>``) and liveliness token (``node/<node>``),
+which the runtime owns; the safety and simulator nodes watch those of the others.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import shutil
 import sys
@@ -19,22 +25,71 @@ from pathlib import Path
 
 import zenoh
 
-from app.bench.pipeline import free_loopback_port
-from app.policies import PRIVILEGED_POLICIES
 from app.runtime.supervisor import NodeSpec, SupervisorConfig, run_supervised
 from app.runtime.messages import Codec, EStop, Header, topics
 from app.runtime.transport import TransportConfig, open_session
 
 
+class GraphError(ValueError):
+    """A node, topic or spec that the graph does not declare."""
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeDecl:
+    """One node of the graph: the topics it subscribes to and those it publishes."""
+
+    name: str
+    subscribes: tuple[str, ...]
+    publishes: tuple[str, ...]
+
+    def __post_init__(self):
+        unknown = sorted(set(self.subscribes + self.publishes) - set(topics.TYPES))
+        if unknown:
+            raise GraphError(f"node {self.name!r}: no message type travels on {unknown}")
+
+
+GRAPH: dict[str, NodeDecl] = {d.name: d for d in (
+    # the simulated camera and robot; it also judges each trial and runs a privileged policy
+    NodeDecl("sim",
+             subscribes=(topics.SAFETY_COMMAND, topics.PERCEPTION_TRACK, topics.POLICY_ACTION, topics.CONTROL_SESSION),
+             publishes=(topics.CAMERA_CLOUD, topics.ROBOT_STATE, topics.POLICY_ACTION, topics.TRIAL_EVENT)),
+    NodeDecl("perception", subscribes=(topics.CAMERA_CLOUD,), publishes=(topics.PERCEPTION_TRACK,)),
+    NodeDecl("policy", subscribes=(topics.ROBOT_STATE, topics.PERCEPTION_TRACK), publishes=(topics.POLICY_ACTION,)),
+    NodeDecl("safety",
+             subscribes=(topics.POLICY_ACTION, topics.ROBOT_STATE, topics.PERCEPTION_TRACK, topics.CONTROL_ESTOP),
+             publishes=(topics.SAFETY_COMMAND, topics.SAFETY_STATUS)),
+    NodeDecl("recorder", subscribes=(topics.TRIAL_EVENT, topics.CONTROL_SESSION), publishes=()),
+    NodeDecl("dashboard",
+             subscribes=(topics.CAMERA_CLOUD, topics.PERCEPTION_TRACK, topics.ROBOT_STATE, topics.POLICY_ACTION,
+                         topics.SAFETY_STATUS, topics.TRIAL_EVENT),
+             publishes=(topics.CONTROL_SESSION, topics.CONTROL_ESTOP)),
+    NodeDecl("mcap", subscribes=tuple(topics.TYPES), publishes=()),  # every pipeline topic, into one file
+)}
+
+
+def publishers_of(topic: str) -> tuple[str, ...]:
+    """The nodes of the graph that publish ``topic``."""
+    return tuple(d.name for d in GRAPH.values() if topic in d.publishes)
+
+
+def subscribers_of(topic: str) -> tuple[str, ...]:
+    """The nodes of the graph that subscribe to ``topic``."""
+    return tuple(d.name for d in GRAPH.values() if topic in d.subscribes)
+
+
 def node_argv(name: str, connect: str, namespace: str, *extra: str) -> tuple[str, ...]:
     """How the supervisor starts a node: ``handover node NAME`` in this interpreter."""
-    return (sys.executable, "-m", "app.cli.main", "node", name, "--connect", connect, "--namespace", namespace, *extra)
+    if name not in GRAPH:
+        raise GraphError(f"no node {name!r} in the graph; nodes: {', '.join(GRAPH)}")
+    return (sys.executable, "-m", "app.cli", "node", name, "--connect", connect, "--namespace", namespace, *extra)
 
 
 def pipeline_specs(policy: str, connect: str, namespace: str, config_file: Path | None = None,
                    latch_file: Path | None = None) -> list[NodeSpec]:
     """The nodes between camera and robot; no policy node for a privileged policy. With a
     ``latch_file`` the safety node keeps its e-stop latch there (every restart reads it)."""
+    from app.policies import PRIVILEGED_POLICIES  # the policy registry imports the policies
+
     config = ("--config", str(config_file)) if config_file else ()
     latch = ("--latch-file", str(latch_file)) if latch_file else ()
     specs = [NodeSpec("perception", node_argv("perception", connect, namespace, "--policy", policy)),
@@ -64,6 +119,8 @@ def run_live_session(*, host: str, port: int, policy: str, seed: int, db: Path |
                      gui: bool = False, mcap: Path | None = None,
                      supervisor: SupervisorConfig = SupervisorConfig()) -> int:
     """Blocks until Ctrl-C (0) or a node keeps failing (1)."""
+    from app.bench.pipeline import free_loopback_port
+
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     zenoh_port = free_loopback_port()
     namespace = f"live{uuid.uuid4().hex[:6]}"

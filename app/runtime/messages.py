@@ -163,7 +163,7 @@ class RobotState(Message):
 
 class PolicyAction(Message):
     """``delta_pose``: (dx, dy, dz) in metres then Euler angles (rx, ry, rz) in radians (xyz,
-    R = Rx Ry Rz, REFERENCE.md), applied as ``T_new = T_ee @ delta`` in the end-effector frame of the robot state it answers (``state_seq``), to be reached in
+    R = Rx Ry Rz, core.transforms.pose_from_delta), applied as ``T_new = T_ee @ delta`` in the end-effector frame of the robot state it answers (``state_seq``), to be reached in
     ``duration_s``; all zeros with ``move=False``: no new target. ``close``: the gripper
     closed (True) or open. ``T_ee_goal``: the predicted grasp pose, if any; ``phase``: the
     grasp executive's phase (approach, closing, retreat, reopening). ``grasp_score``: the

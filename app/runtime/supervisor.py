@@ -52,7 +52,7 @@ SUPERVISED_ENV = "HANDOVER_SUPERVISED"
 @dataclasses.dataclass(frozen=True)
 class NodeSpec:
     """One supervised node: its name (as in its heartbeat and liveliness token) and the argv
-    that starts it, e.g. ``(sys.executable, "-m", "app.cli.main", "node", "perception", ...)``."""
+    that starts it, e.g. ``(sys.executable, "-m", "app.cli", "node", "perception", ...)``."""
 
     name: str
     argv: tuple[str, ...]

@@ -182,7 +182,7 @@ class Agent:
         """The actor (and the critic unless not ``critic``) in training mode; with
         ``freeze_trunks`` their point trunks keep their weights and normalisation statistics
         (hindsight fine-tuning tunes the heads). BC leaves the critic out: it never runs it, and
-        setting modes cost about 7% of a BC update's CPU (scratch profile, session 28)."""
+        setting a network's modes costs time on every update."""
         for net, trunks in self._trunks[: 2 if critic else 1]:
             net.train()
             for trunk in trunks:

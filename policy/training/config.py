@@ -7,7 +7,10 @@ cloning), ``dagger`` (learner rollouts relabelled by the expert), ``td3`` (GA-DD
 goal auxiliary losses on a mixed expert / on-policy batch), then optionally ``hindsight``
 (paper section 3.4 and Algorithm 1: learner rollouts on objects without an expert, the grasp
 each successful episode closed at as every earlier state's goal label; trunks frozen, heads
-tuned on expert and hindsight data). The ablation rows are configs.
+tuned on expert and hindsight data).
+
+The defaults are the shipped recipe, configs/train/gaddpg.toml; each ablation recipe
+(configs/train/ablations/) changes what its row leaves out.
 """
 
 from __future__ import annotations
@@ -17,9 +20,11 @@ import math
 
 import numpy as np
 
+from policy.features import FeatureConfig
 from policy.gaddpg import GADDPGConfig
-from sim_handover.motions import SETTINGS
-from sim_handover.objects import HOUSEHOLD_OBJECTS, pool_split
+from core.suite import SETTINGS
+from core.suite import HOUSEHOLD_OBJECTS
+from sim_handover.objects import pool_split
 from sim_handover.trial.runner import TrialConfig
 
 PHASES = ("bc", "dagger", "td3", "hindsight")
@@ -27,23 +32,24 @@ PHASES = ("bc", "dagger", "td3", "hindsight")
 
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
-    # library object names, pool_NNN names, or the groups "library" and "pool_train"
+    """The training rollouts' scenes: which objects, which of the person's motions, which repeats."""
+
+    # library object names, pool_NNN names, or the groups "library" (the ten household objects
+    # `handover trials --objects all` judges) and "pool_train" (the procedural pool's training half)
     objects: tuple[str, ...] = ("library", "pool_train")
-    settings: tuple[str, ...] = SETTINGS
-    library_fraction: float = 0.5  # of the rollouts, when both library and pool objects are in
-    pool_objects: int = 0  # use only this many pool_train objects (seeded pick); 0: all
+    settings: tuple[str, ...] = SETTINGS  # the person's motions, drawn uniformly
+    # share of the rollouts drawn from the library when both groups are in: the evaluation judges
+    # the library objects, the pool adds variety of shape
+    library_fraction: float = 0.75
+    pool_objects: int = 200  # this many pool_train objects (a seeded pick); 0: all of them
     # training rollout j of iteration i is trial repeat first_repeat + i * 1000 + j of batch seed
-    # `seed`. 0, every run before the field: iteration 0 draws repeats 0-47, so the scenes of
-    # `handover trials --seed <seed>` it happens to draw (for seed 0 the test trials) are trained
-    # on. 1000000, above any evaluation's --repeats, keeps training clear of evaluation scenes.
-    first_repeat: int = 0
+    # `seed`: 1000000 lies above any evaluation's --repeats, so no training rollout is a scene of
+    # `handover trials --seed S` (with 0 the first iterations draw some of them)
+    first_repeat: int = 1_000_000
     # [name, weight] pairs: an object's share of the draws within its group (library or pool) is
-    # its weight over the group's sum, unnamed objects weighing 1 (more rollouts of the objects
-    # the learner fails); none: uniform draws, the same draws as every run made before weights.
-    # Measured once (session 14, configs/train/gaddpg_cpu_lead_dagger_48_weighted.toml): mug 3
-    # and medicine box 2 for 8 more DAgger iterations of the session-13 run, 76.7% of the
-    # validation scenes against 80.7% without
-    object_weights: tuple[tuple[str, float], ...] = ()
+    # its weight over the group's sum, unnamed objects weighing 1, so the objects the learner
+    # fails most get more rollouts; empty: uniform draws
+    object_weights: tuple[tuple[str, float], ...] = (("mug", 2.0), ("spoon", 2.0), ("pen", 1.5), ("medicine_box", 1.5))
     # the hindsight phase's objects, which no expert sees: library names, pool_NNN (test ones
     # too: fine-tuning on the objects the robot meets) or object spec files (*.toml)
     hindsight_objects: tuple[str, ...] = ()
@@ -66,16 +72,22 @@ class SceneConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ScheduleConfig:
-    bc_iterations: int = 10
-    dagger_iterations: int = 20
-    td3_iterations: int = 40
+    """How many iterations each phase runs, and what one iteration does."""
+
+    bc_iterations: int = 16  # behaviour cloning on expert demonstrations
+    dagger_iterations: int = 40  # learner rollouts, every state labelled with the expert's action
+    # TD3 with the goal auxiliary losses; 0: the learner is BC + DAgger, whose best validated
+    # snapshot TD3 has not bettered (the ablation's TD3 row, configs/train/ablations/td3.toml)
+    td3_iterations: int = 0
     hindsight_iterations: int = 0  # after td3; needs scenes.hindsight_objects
-    demos_per_iteration: int = 24  # expert trials per bc iteration
-    rollouts_per_iteration: int = 12  # learner trials per dagger / td3 iteration
-    updates_per_iteration: int = 20  # bc and dagger iterations (actor updates)
-    td3_updates_per_iteration: int = 20  # td3 iterations (critic + delayed actor updates, several times dearer)
-    critic_warmup_iterations: int = 5  # td3: the actor ignores Q for this many first td3 iterations
-    checkpoint_every: int = 5
+    demos_per_iteration: int = 48  # expert trials per bc iteration
+    rollouts_per_iteration: int = 32  # learner trials per dagger / td3 iteration
+    updates_per_iteration: int = 100  # actor updates per bc and dagger iteration
+    td3_updates_per_iteration: int = 50  # per td3 iteration (critic + delayed actor updates, several times dearer)
+    # td3: the actor ignores Q for this many first td3 iterations, while the critic learns the
+    # returns of the DAgger policy
+    critic_warmup_iterations: int = 9
+    checkpoint_every: int = 4  # iterations between resumable checkpoints (state.pt and the buffers)
 
     def __post_init__(self):
         counts = dataclasses.asdict(self)
@@ -99,12 +111,16 @@ class ScheduleConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ExplorationConfig:
+    """Noise in the demonstrations (DART) and in the learner's rollouts."""
+
     dart_probability: float = 0.3  # of the expert's steps perturbed in a demonstration
     dart_translation_m: float = 0.04  # uniform in +-this per axis (REFERENCE.md)
-    dart_rotation_rad: float = 0.2
+    dart_rotation_rad: float = 0.2  # ... and in +-this about each axis
     expert_init_max_steps: int = 15  # learner rollouts start with 0..this many expert steps
     dagger_labels: bool = True  # learner states get the expert's action as a BC label (DAgger)
-    noise_start_m: float = 0.03  # td3 exploration, uniform, decaying linearly over the td3 phase
+    # td3 exploration: uniform noise on the actor's action, decaying linearly over the td3 phase
+    # from the start to the end values
+    noise_start_m: float = 0.03
     noise_start_rad: float = math.radians(8.0)
     noise_end_m: float = 0.005
     noise_end_rad: float = math.radians(1.0)
@@ -117,6 +133,8 @@ class ExplorationConfig:
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
+    """The updates: batches, learning rates, losses, targets and buffers."""
+
     batch_size: int = 128
     onpolicy_fraction: float = 0.7  # of a batch, once the on-policy buffer has data
     lr: float = 3e-4  # heads and MLPs
@@ -128,40 +146,38 @@ class OptimConfig:
     # function of the trajectory's history); "set", the nearest of the expert's goal and the
     # candidate grasps nearest the hand (policy.training.replay.GOAL_CANDIDATES): any of them is right
     goal_loss: str = "expert"
-    bc_weight: float = 0.2  # lambda of the td3 actor loss
+    # lambda of the td3 actor loss (the paper's 0.2): mostly behaviour cloning, so that a short
+    # TD3 phase refines the DAgger policy instead of undoing it
+    bc_weight: float = 0.95
     gamma: float = 0.95
-    tau: float = 0.001  # Polyak rate of the actor target and critic target twin 1 (0.999 kept)
-    twin2_copy_every: int = 3000  # critic target twin 2: hard copy every this many updates
-    policy_delay: int = 2
+    # Polyak rate of the actor target and critic target twin 1 (the paper's 0.001): a TD3 phase of
+    # a few hundred updates would barely move the paper's targets
+    tau: float = 0.005
+    twin2_copy_every: int = 200  # critic target twin 2: hard copy every this many updates (the paper's 3000)
+    policy_delay: int = 2  # td3: one actor update per this many critic updates
     # decay of an exponential average of the actor's weights, taken after every actor step;
-    # rollouts, the held-out loss and the saved policies use the average (0: the actor itself):
-    # a policy that does not depend on which update came last. Measured
-    # (session 10, 0.995 from the DAgger checkpoint of a candidate run, 8 more DAgger iterations
-    # against the same continuation without it, the same rollout jobs): 30% rollout success
-    # against 60%, 98 timeouts of 256 against 14, when the average ran with the live actor's
-    # BatchNorm statistics, which do not fit its weights; it needs statistics_batches (not
-    # measured with them yet, so off)
+    # rollouts, the held-out loss and the saved policies use the average. 0: the actor itself.
+    # Needs statistics_batches: the average has no BatchNorm statistics of its own
     actor_average: float = 0.0
     # the acting actor's BatchNorm statistics recomputed on this many batches after every
     # iteration's updates (Agent.refresh_statistics); 0 keeps the running averages training
-    # leaves (momentum 0.1: about its last ten batches). Session 11, two runs with the same
-    # weights through BC: held-out BC loss at iteration 15 0.065 with 0, 0.033 with 16; DAgger
-    # rollout success 40% and 71% on average (README, Training the shipped policy)
+    # leaves (momentum 0.1: about its last ten batches), which fit the weights that act far worse
     statistics_batches: int = 16
-    target_noise: float = 0.2  # TD3 smoothing, fractions of the action bound
-    target_noise_clip: float = 0.5
+    target_noise: float = 0.2  # TD3 target smoothing, in fractions of the action bound ...
+    target_noise_clip: float = 0.5  # ... clipped to this
     smooth_l1: bool = True  # critic TD loss as in the original code
     bf16: bool = False  # autocast the network passes to bfloat16 (CPU AMX / GPU)
-    expert_capacity: int = 50_000
-    onpolicy_capacity: int = 100_000
+    expert_capacity: int = 50_000  # transitions kept of the expert's (demonstrations, DAgger labels)
+    onpolicy_capacity: int = 100_000  # ... and of the learner's rollouts
 
 
 @dataclasses.dataclass(frozen=True)
 class ValidationConfig:
     """Model selection (policy/training/validation.py): the actor runs `handover trials`' trials
-    on these scenes every ``every`` iterations after bc; ``policy.pt`` is the best snapshot."""
+    on these scenes every ``every`` iterations after bc; ``policy.pt`` is the best snapshot,
+    because the learner's success swings from one iteration to the next."""
 
-    every: int = 0  # 0: no validation, policy.pt is the last actor
+    every: int = 8  # 0: no validation, policy.pt is the last actor
     objects: tuple[str, ...] = tuple(HOUSEHOLD_OBJECTS)  # the evaluation's objects ...
     settings: tuple[str, ...] = SETTINGS
     repeats: int = 1
@@ -183,15 +199,28 @@ class ValidationConfig:
             raise ValueError(f"validation.settings: unknown {bad or 'empty'}; choose from {', '.join(SETTINGS)}")
 
 
+# The shipped policy (policy/gaddpg.py GADDPGConfig and policy/features.py FeatureConfig say what
+# each field does): 128 of the person's hand points beside the 1024 object points, the points led
+# by the track's velocity over one policy step (0.15 s) and the object points aggregated over the
+# track's last 8 frames, and up to 2 final-approach steps toward the goal head's grasp before a
+# close. GADDPGConfig's own defaults stay the plain policy: a checkpoint that lacks a field loads
+# at that default.
+SHIPPED_POLICY = GADDPGConfig(features=FeatureConfig(hand_points=128, lead_s=0.15, aggregate_frames=8),
+                              final_approach_steps=2)
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    seed: int = 0
+    """``handover train``'s configuration; its defaults are the shipped recipe
+    (configs/train/gaddpg.toml spells them out)."""
+
+    seed: int = 0  # the initial weights, the scene draws and every rollout's noise
     workers: int = 2  # rollout processes; 1 runs them in this process
-    device: str = "auto"  # auto (cuda if present), cpu or cuda
+    device: str = "auto"  # of the updates: auto (cuda if present), cpu or cuda
     threads: int = 0  # torch threads for the updates; 0: torch's default
-    safety_layer: bool = True  # rollouts through the safety stage (as `handover trials`); demos too
-    policy: GADDPGConfig = GADDPGConfig()
-    trial: TrialConfig = TrialConfig()
+    safety_layer: bool = True  # rollouts and demonstrations through the safety stage, as `handover trials`
+    policy: GADDPGConfig = SHIPPED_POLICY
+    trial: TrialConfig = TrialConfig()  # the rollouts' world, camera, judge and expert: `handover trials`' defaults
     scenes: SceneConfig = SceneConfig()
     schedule: ScheduleConfig = ScheduleConfig()
     exploration: ExplorationConfig = ExplorationConfig()

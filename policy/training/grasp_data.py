@@ -12,7 +12,7 @@ hand frame (``policy.features.policy_input``). The shared grasp executive then c
 carries or reopens, and the label is 1 when the judge calls the trial a success (released by
 the person, held by both fingers at the goal, no hand contact), else 0.
 
-Training code: it drives ``sim_handover`` (DESIGN.md); inference (``policy.grasp_score``)
+Training code: it drives ``sim_handover`` (import rules: docs/architecture.md); inference (``policy.grasp_score``)
 does not.
 """
 
@@ -36,8 +36,9 @@ from core.camera import frame_to_points
 from core.transforms import limit_delta
 from sim_handover.grasps import with_finger_swaps
 from core.interface import Action, Observation
-from sim_handover.motions import SETTINGS
-from sim_handover.objects import HOUSEHOLD_OBJECTS, pool_split, resolve_object
+from core.suite import SETTINGS
+from core.suite import HOUSEHOLD_OBJECTS
+from sim_handover.objects import pool_split, resolve_object
 from core.transforms import delta_from_pose, invert, make_pose, rotation_about_axis, rotation_angle
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 

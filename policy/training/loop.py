@@ -1,4 +1,4 @@
-"""``handover train``: the training loop, its checkpoints and its metrics (DESIGN.md, Commands).
+"""``handover train``: the training loop, its checkpoints and its metrics (docs/training.md).
 
 Each iteration: rollouts in worker processes (demonstrations in the bc phase, learner rollouts
 later), then ``updates_per_iteration`` (``td3_updates_per_iteration`` in the td3 phase) updates
@@ -12,6 +12,8 @@ each phase ``policy_<phase>.pt``, the actor as that phase left it. With ``[valid
 and ``policy.pt`` is the one that did best on the validation trials, not the last. ``--resume``
 continues after the last checkpoint. Every random choice of an iteration is seeded by the
 config's seed and the iteration, so a resumed run makes the choices the uninterrupted run would.
+At its start a run writes ``recipe.toml`` (its config spelled out, which ``handover train
+--config`` takes back) and ``provenance.json`` (the recipe file, commit, command and seed).
 """
 
 from __future__ import annotations
@@ -24,7 +26,6 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
-import sys
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -33,6 +34,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from core.config import toml_text
+from core.errors import Terminated
 from policy.gaddpg import save_policy
 from policy.training.replay import ReplayBuffer
 from policy.training.agent import Agent
@@ -40,7 +43,8 @@ from policy.training.config import SceneConfig, TrainConfig
 from policy.training.plot import plot_training, read_metrics
 from policy.training.rollout import RolloutJob, RolloutResult, holdable, run_rollout, worker_init
 from policy.training.validation import best_row, due, validate
-from sim_handover.objects import HOUSEHOLD_OBJECTS, pool_split
+from core.suite import HOUSEHOLD_OBJECTS
+from sim_handover.objects import pool_split
 from sim_handover.trial.runner import TrialKey
 
 STATE_SCHEMA = "handover.train-state/1"
@@ -69,7 +73,7 @@ def scene_objects(scenes: SceneConfig, seed: int) -> tuple[list[str], list[str]]
     unknown = [name for name, _ in scenes.object_weights if name not in library + pool]
     if unknown:
         raise ValueError(f"scenes.object_weights: {', '.join(unknown)} not among the training objects "
-                         "of scenes.objects")
+                         "of scenes.objects (object_weights = [] draws them uniformly)")
     if scenes.pool_objects and len(pool) > scenes.pool_objects:
         pick = np.random.default_rng([seed, 7]).choice(len(pool), scenes.pool_objects, replace=False)
         pool = [pool[i] for i in sorted(pick)]
@@ -117,7 +121,7 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
 
 def _draw_object(names: list[str], weights: dict[str, float], rng: np.random.Generator) -> str:
     w = np.array([weights.get(name, 1.0) for name in names])
-    if np.all(w == 1.0):  # uniform: the draw runs made before weights existed
+    if np.all(w == 1.0):  # uniform: the draw of a recipe without weights, so its rollouts reproduce
         return str(names[rng.integers(len(names))])
     return str(names[rng.choice(len(names), p=w / w.sum())])
 
@@ -209,8 +213,8 @@ def _stored_objects(path: Path, config: TrainConfig) -> tuple[tuple[list[str], l
     return (stored["library"], stored["pool"]), stored.get("search_s")
 
 
-def _exit_on_sigterm(signum, frame):
-    sys.exit(128 + signum)  # unwinds: the pool is terminated, the last checkpoint stays whole
+def _raise_on_sigterm(signum, frame):
+    raise Terminated(signum)  # unwinds: the pool is terminated, the last checkpoint stays whole
 
 
 @dataclasses.dataclass
@@ -228,6 +232,14 @@ class RunFiles:
     @property
     def objects(self) -> Path:
         return self.out / "objects.json"
+
+    @property
+    def recipe(self) -> Path:
+        return self.out / "recipe.toml"
+
+    @property
+    def provenance(self) -> Path:
+        return self.out / "provenance.json"
 
     def phase_policy(self, phase: str) -> Path:
         return self.out / f"policy_{phase}.pt"
@@ -263,6 +275,26 @@ def _check_resumable(stored: dict, config: TrainConfig, path: Path) -> None:
                              "it was trained with (only schedules may change)")
 
 
+RECIPE_HEADER = ("The recipe this run was trained with, every field spelled out (provenance.json: the recipe\n"
+                 "file, commit and command it came from).\n"
+                 "  handover train --config recipe.toml --out DIR repeats it.")
+
+
+def write_run_record(files: RunFiles, config: TrainConfig, provenance: dict | None, start: int) -> None:
+    """recipe.toml (the config, flat) and provenance.json (``provenance`` and the seed) of a run
+    starting at iteration ``start``; a resumed run (start > 0) adds its own provenance under
+    ``resumed``, since another commit or recipe may run the later iterations."""
+    _atomic_write_text(files.recipe, toml_text(_plain(config), RECIPE_HEADER))
+    entry = {**(provenance or {}), "seed": config.seed}
+    if start and files.provenance.exists():
+        record = json.loads(files.provenance.read_text())
+        record["resumed"] = [r for r in record.get("resumed", []) if r.get("from_iteration", 0) < start]
+        record["resumed"].append({"from_iteration": start, **entry})
+    else:
+        record = entry
+    _atomic_write_text(files.provenance, json.dumps(record, indent=1) + "\n")
+
+
 def _plain(config: TrainConfig) -> dict:
     """The config as plain JSON values (enums become their values), for files and checkpoints."""
     return json.loads(json.dumps(dataclasses.asdict(config)))
@@ -277,10 +309,12 @@ def _summarise_rollouts(results: list[RolloutResult]) -> dict:
 
 
 def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool = True,
-          version: str | None = None, machine: str | None = None) -> list[dict]:
+          version: str | None = None, machine: str | None = None, provenance: dict | None = None) -> list[dict]:
     """Train (or continue training) into ``out``; returns the metrics of the iterations run now.
     ``version`` (the software's) and ``machine`` (what ran it) go into every metrics row: a
-    resumed run says which code ran which iterations, and where its seconds were spent."""
+    resumed run says which code ran which iterations, and where its seconds were spent.
+    ``provenance`` (the recipe file, the commit, the command) goes into provenance.json beside
+    recipe.toml, the config spelled out (``write_run_record``)."""
     files = RunFiles(Path(out))
     if files.state.exists() and not resume:
         raise FileExistsError(f"{files.state} exists: pass --resume to continue that run, or choose another --out")
@@ -289,7 +323,7 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
     files.out.mkdir(parents=True, exist_ok=True)
     total = config.schedule.iterations
     with contextlib.ExitStack() as stack:
-        previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+        previous = signal.signal(signal.SIGTERM, _raise_on_sigterm)
         stack.callback(signal.signal, signal.SIGTERM, previous)
         # forked first, before torch spins up its threads
         pool = stack.enter_context(RolloutPool(config.workers))
@@ -329,6 +363,7 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         elif files.metrics.exists():
             files.metrics.unlink()  # a fresh run in a directory without a checkpoint
         _atomic_write_text(files.out / "config.json", json.dumps(_plain(config), indent=1))
+        write_run_record(files, config, provenance, start)
         _atomic_write_text(files.objects, json.dumps({"seed": config.seed, "scenes": _plain(config)["scenes"],
                                                       "library": objects[0], "pool": objects[1],
                                                       "search_s": search_s}))

@@ -118,8 +118,8 @@ class ReplayBuffer:
 
     @classmethod
     def load(cls, path: Path, capacity: int, n_points: int, trunk: TrunkConfig | None = None) -> "ReplayBuffer":
-        """A saved buffer; with ``trunk``, indices the file lacks (saved before buffers kept
-        them) are computed from its points: about 0.3 s per 128 steps on 2 cores."""
+        """A saved buffer; with ``trunk``, indices the file lacks (a buffer saved without them)
+        are computed from its points, once, on loading."""
         with np.load(path) as z:
             if int(z["capacity"]) != capacity or z["points"].shape[1:] != (n_points, 3):
                 raise ValueError(f"{path}: buffer of capacity {int(z['capacity'])} and {z['points'].shape[1]} points, "

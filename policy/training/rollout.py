@@ -20,6 +20,7 @@ An episode is one grasp attempt: it ends when the gripper closes or the trial en
 from __future__ import annotations
 
 import dataclasses
+import signal
 import time
 import traceback
 from pathlib import Path
@@ -236,3 +237,5 @@ def holdable(name: str, trial: TrialConfig) -> bool:
 
 def worker_init() -> None:
     torch.set_num_threads(1)  # one core per rollout process; the trainer keeps its own threads
+    # the trainer's SIGTERM handler unwinds the trainer; a worker just ends (the pool terminates it so)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)

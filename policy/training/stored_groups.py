@@ -4,9 +4,9 @@ The trunk's indices (``sample_groups``: FPS centres and ball-query neighbours of
 depend on a state's points only, so a replay buffer can compute them once when it stores the
 state instead of on every batch that draws it: an iteration draws about 15,000 steps (100
 updates of 128 plus the statistics batches) and stores about 1000-1500 new ones, and sampling
-cost about a third of a BC update on 2 cores (`handover bench policy`,
-``policy_bc_update_ms``: 300 ms with stored indices against 464 ms recomputing them, Intel Xeon
-Skylake-SP, session 28), against about 2 ms per step to store them. The indices are the same
+costs about a third of a BC update (`handover bench policy`: ``policy_bc_update_ms`` with stored
+indices against its ``computed_groups_median_ms`` recomputing them, 300 against 464 ms), against
+about 2 ms per step to store them. The indices are the same
 either way: sampling treats every cloud of a batch alone (tests check them against a batch's).
 """
 

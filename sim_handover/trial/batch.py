@@ -1,5 +1,5 @@
 """Batch evaluation: every object x setting x repeat, in worker processes, with a progress bar,
-the paper's object x setting success table and the Trials JSON (DESIGN.md)."""
+the paper's object x setting success table and the Trials JSON (docs/architecture.md)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import multiprocessing as mp
 import os
+import shlex
 import sys
 import traceback
 from collections import defaultdict
@@ -60,10 +61,9 @@ def run_job(job: BatchJob) -> TrialResult | dict:
 
 def one_core_per_trial() -> None:
     """A trial worker's initializer: one thread for the numeric libraries. Batch-1 inference
-    gains nothing from a second thread that the other trial processes need: 10 trials of the
-    session-6 policy on 2 workers (2 cores, a training run beside them) took 105 s with torch's
-    default of 2 threads per worker and 20 s with 1, with the same outcomes and times (its 150
-    trials too: the same as with 2 threads, in 2 min 18 s)."""
+    gains nothing from a second thread that the other trial processes need: with torch's default
+    of one thread per core in every worker, the workers oversubscribe the cores and trials slow
+    down, with the same outcomes."""
     os.environ.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")  # for a torch imported later
     torch = sys.modules.get("torch")  # and one imported already
     if torch is not None:
@@ -112,13 +112,28 @@ def trial_record(result: TrialResult | dict) -> dict:
     return result.to_json() if isinstance(result, TrialResult) else error_trial(result["key"], result["error"])
 
 
+def _repository_relative(path: str | None) -> str | None:
+    """A checkpoint inside the repository as a path from its root, so documents carry no checkout's folder."""
+    if path is None:
+        return None
+    root = Path(__file__).resolve().parents[2]
+    resolved = Path(path).resolve()
+    return str(resolved.relative_to(root)) if resolved.is_relative_to(root) else path
+
+
 def trials_document(results: list[TrialResult | dict], policy: str, checkpoint: str | None, version: str,
-                    seed: int, mode: str, config: dict, machine: str | None = None) -> dict:
+                    seed: int, mode: str, config: dict, machine: str | None = None,
+                    command: str | None = None) -> dict:
     """``machine``: what ran the trials (CPU model, cores); outcomes of the same trials can differ
-    across CPU types, since the policy's actions differ by float rounding and trials amplify it."""
+    across CPU types, since the policy's actions differ by float rounding and trials amplify it.
+    ``command``: the command line that ran them (default: this process's, program file name
+    without its folder), so that a committed result says how to reproduce it."""
+    if command is None:
+        command = shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else ""
     trials = [trial_record(r) for r in results]
-    return {"schema": TRIALS_SCHEMA, "policy": policy, "checkpoint": checkpoint, "version": version, "seed": seed,
-            "mode": mode, "config": config, "machine": machine, "trials": trials, "summary": summarize(trials)}
+    return {"schema": TRIALS_SCHEMA, "policy": policy, "checkpoint": _repository_relative(checkpoint), "version": version, "seed": seed,
+            "mode": mode, "config": config, "machine": machine, "command": command, "trials": trials,
+            "summary": summarize(trials)}
 
 
 def format_table(doc: dict) -> str:

@@ -3,7 +3,8 @@
 ``handover trials --mode lockstep`` runs the simulator, the policy with its executive and
 the safety stage in one process; the stage is the very :class:`safety.stage.SafetyStage` the
 safety node runs, fed the same action fields the node receives, with the world's kinematic
-model (sim_handover/kinematics.py, the safety node's IK too) for IK and geometry.
+model (sim_handover/kinematics.py; the node has the same chain in numpy,
+core/panda_kinematics.py) for IK and geometry.
 
 The separation monitor's hand points come from where the live safety node gets them: the
 perception of the camera frames (perception/pipeline.py on each frame of the step, timed by

@@ -19,7 +19,7 @@ import numpy as np
 
 from core.camera import CameraConfig, Label
 from sim_handover.camera import RaycastCamera
-from policy.executive import ArmCommand, ExecutiveConfig, GraspExecutive, RobotSnapshot
+from policy.executive import ArmCommand, ExecutiveConfig, GraspExecutive, PolicyStageConfig, RobotSnapshot
 from sim_handover.expert import ExpertConfig
 from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps, with_finger_swaps
 from sim_handover.hand import Grip, candidate_grips, hand_parts_for, sample_hold
@@ -56,6 +56,9 @@ class TrialConfig:
         steps = self.policy_dt_s * self.world.physics_hz
         if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
             raise ValueError(f"policy_dt_s x world.physics_hz to be a whole number of physics steps, got {steps:g}")
+
+    def policy_stage(self) -> PolicyStageConfig:
+        return PolicyStageConfig(self.executive, self.policy_dt_s, self.judge.timeout_s, tuple(self.judge.goal_position_m))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,14 +206,37 @@ def ik_joint_command(command: ArmCommand, runner: "TrialRunner") -> JointCommand
     return JointCommand(q, command.duration_s, command.gripper_closed)
 
 
-class TrialRunner:
-    """One trial: the world, its camera and judge, and the robot side of the loop.
+@dataclasses.dataclass(frozen=True)
+class RobotReading:
+    """What the robot's own sensors report at ``time_s`` (trial time): what a real arm publishes."""
 
-    Lock-step (``policy`` given): ``run()`` to the end, or ``step()`` one policy step at a
+    time_s: float
+    joint_positions: np.ndarray
+    finger_width_m: float
+    T_world_ee: np.ndarray
+    finger_speed_mps: float
+    gripper_closed: bool  # as last commanded
+
+
+class TrialRunner:
+    """One trial as a stepping object: the world, its camera and judge, and the robot side of
+    the loop. Lock-step trials and the live simulator node drive it through the same calls:
+
+    - :meth:`physics_step` advances the world one physics step (camera frames, judge, safety
+      figures); :attr:`done` once the judge has decided;
+    - :attr:`policy_step_due`: the next physics step begins a policy step (every ``substeps``),
+      the moment for :meth:`robot_snapshot` / :meth:`robot_reading` and :meth:`observation`;
+      :meth:`finish_policy_step` counts it taken;
+    - :meth:`apply` a joint command at the robot;
+    - :meth:`take_frames` and :meth:`take_events` hand out the camera frames and timeline
+      events since the last call, :meth:`remaining_events` those the outcome adds at the end;
+    - :meth:`result` judges the trial, :meth:`close` ends the world.
+
+    Lock-step (``policy`` given): :meth:`run` to the end, or :meth:`step` one policy step at a
     time (live views); each step runs the grasp executive with the policy, turns its arm
     command into joint targets (``to_joints``; by default the world's own IK) and steps the
-    physics. Live (``policy=None``): the simulator node calls :meth:`physics_step` in
-    wall-clock time and :meth:`apply` for each joint command that arrives.
+    physics. Live (``policy=None``): the simulator node steps the physics in wall-clock time
+    and applies each joint command that arrives (app/nodes/sim_node.py).
     """
 
     def __init__(self, key: TrialKey, policy: Policy | None, config: TrialConfig = TrialConfig(),
@@ -232,8 +258,8 @@ class TrialRunner:
         self.to_joints = to_joints or ik_joint_command
         if policy is not None:
             policy.reset(key.trial_seed)
-        self.step_index = 0
-        self.gripper_closed = False
+        self.step_index = 0  # policy steps taken
+        self._gripper_closed = False  # at the robot: as last commanded
         self.attempts = 0
         # why the policy asked for each close (lock-step trials see its actions; a live trial's
         # commands come from the safety node, without the reason: None)
@@ -259,10 +285,66 @@ class TrialRunner:
         self.events: list[dict] = [{"t_s": 0.0, "kind": "trial_start"}, {"t_s": 0.0, "kind": "robot_motion_start"}]
         if w.motion.moving:
             self.events.append({"t_s": float(w.motion.times[0]), "kind": "human_motion_start"})
+        self._events_taken = 0
 
     @property
     def phase(self) -> str:
         return self.executive.phase
+
+    @property
+    def time_s(self) -> float:
+        """Trial time (simulated seconds)."""
+        return self.world.time
+
+    @property
+    def done(self) -> bool:
+        """The judge has decided the outcome: no more steps."""
+        return self.judge.done
+
+    @property
+    def gripper_closed(self) -> bool:
+        """The gripper as last commanded at the robot."""
+        return self._gripper_closed
+
+    @property
+    def policy_step_due(self) -> bool:
+        """The next physics step begins a policy step (one every ``substeps`` physics steps)."""
+        return self._physics_steps == 0
+
+    def finish_policy_step(self) -> None:
+        """Count a policy step as taken (the observations' ``step``)."""
+        self.step_index += 1
+
+    def robot_reading(self) -> RobotReading:
+        w = self.world
+        return RobotReading(w.time, w.joint_positions(), w.finger_width(), w.T_world_ee(), w.finger_speed(),
+                            self._gripper_closed)
+
+    def take_frames(self) -> list:
+        """The camera frames rendered since the last call (or the last observation)."""
+        frames, self.frames = self.frames, []
+        return frames
+
+    def take_events(self) -> list[dict]:
+        """The timeline events (``{"t_s", "kind", "detail"?}``) since the last call, as they happen."""
+        events = self.events[self._events_taken:]
+        self._events_taken = len(self.events)
+        return events
+
+    def remaining_events(self, result: TrialResult) -> list[dict]:
+        """The events of ``result``'s timeline that :meth:`take_events` has not handed out:
+        those the outcome adds at the end (success or failure, the motions' ends, trial_end)."""
+        taken = {(e["kind"], e["t_s"]) for e in self.events[:self._events_taken]}
+        return [e for e in result.events if (e["kind"], e["t_s"]) not in taken]
+
+    def close(self) -> None:
+        self.world.close()
+
+    def __enter__(self) -> TrialRunner:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def _reachable(self, T_world_ee: np.ndarray) -> bool:
         # from here, as the arm would move: no retries from far-away postures
@@ -311,7 +393,7 @@ class TrialRunner:
                 self.final_close_grasp_error_m = self.grasp_error_m()
             else:
                 self._event("grasp_open", attempt=self.attempts)
-            self.gripper_closed = command.gripper_closed
+            self._gripper_closed = command.gripper_closed
         if command.protective_stop and not self._stopped:
             self.protective_stops += 1
             self._event("protective_stop")
@@ -376,7 +458,7 @@ class TrialRunner:
         for _ in range(self.substeps):
             if not self.physics_step():
                 break
-        self.step_index += 1
+        self.finish_policy_step()
         return not self.judge.done
 
     def timeline(self) -> list[dict]:
@@ -420,4 +502,4 @@ class TrialRunner:
                     break
             return self.result()
         finally:
-            self.world.close()
+            self.close()

@@ -1,0 +1,5 @@
+"""``python -m app.cli``: the ``handover`` command."""
+
+from app.cli.main import main
+
+main()

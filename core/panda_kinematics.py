@@ -1,0 +1,143 @@
+"""The Panda's kinematic model in numpy: forward kinematics, link origins, point Jacobians, IK.
+
+The chain is the one PyBullet builds from pybullet_data's ``franka_panda/panda.urdf`` (xacro's
+output of franka_ros' ``panda_arm_hand.urdf.xacro``), the model the simulator and
+sim_handover/kinematics.py load: each joint's ``<origin xyz rpy>`` and ``<axis>`` as that file
+states them (every arm axis is the joint frame's z), with the base at the world origin. Link
+indices are PyBullet's (link i is the child of joint i): 0..6 ``panda_link1..7``, 7
+``panda_link8`` (the flange), 8 ``panda_hand`` (core.panda.HAND_LINK). A link's frame is its
+URDF frame, what ``getLinkState(...)[4:6]`` reports, not its centre of mass. The fingers
+(joints 9, 10) are children of the hand and move none of these frames.
+
+Nothing here needs a simulator, so processes without PyBullet (the live safety node) use it
+for IK and the safety stage's geometry.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from core.panda import ARM_JOINTS, HAND_LINK, Q_MAX, Q_MIN
+from core.transforms import rotvec_from_rotation
+
+HALF_PI_URDF = 1.57079632679  # the URDF's literal, not math.pi / 2
+#: (xyz, rpy) of the origins of panda_joint1..7 (revolute about z), then panda_joint8 and
+#: panda_hand_joint (fixed), from pybullet_data's franka_panda/panda.urdf
+JOINT_ORIGINS = (
+    ((0.0, 0.0, 0.333), (0.0, 0.0, 0.0)),
+    ((0.0, 0.0, 0.0), (-HALF_PI_URDF, 0.0, 0.0)),
+    ((0.0, -0.316, 0.0), (HALF_PI_URDF, 0.0, 0.0)),
+    ((0.0825, 0.0, 0.0), (HALF_PI_URDF, 0.0, 0.0)),
+    ((-0.0825, 0.384, 0.0), (-HALF_PI_URDF, 0.0, 0.0)),
+    ((0.0, 0.0, 0.0), (HALF_PI_URDF, 0.0, 0.0)),
+    ((0.088, 0.0, 0.0), (HALF_PI_URDF, 0.0, 0.0)),
+    ((0.0, 0.0, 0.107), (0.0, 0.0, 0.0)),
+    ((0.0, 0.0, 0.0), (0.0, 0.0, -0.785398163397)),
+)
+N_ARM = len(ARM_JOINTS)
+IK_DAMPING = 0.02  # damped least squares: keeps steps sane near singularities
+DAMPING_6 = IK_DAMPING**2 * np.eye(6)
+
+
+def _origin(xyz, rpy) -> np.ndarray:
+    """A URDF origin as a 4x4: translation xyz, rotation Rz(yaw) Ry(pitch) Rx(roll)."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    T = np.eye(4)
+    T[:3, :3] = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                 [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                 [-sp, cp * sr, cp * cr]]
+    T[:3, 3] = xyz
+    return T
+
+
+ORIGINS = tuple(_origin(xyz, rpy) for xyz, rpy in JOINT_ORIGINS)
+
+
+class PandaModel:
+    """``home_joints``: the posture IK is retried from when it misses from the current joints.
+
+    Frames of the last joint vector are kept, so a pose, its link origins and its Jacobian at
+    the same joints cost one pass down the chain (kept as one tuple: threads sharing a model
+    never see one joint vector's key with another's frames).
+    """
+
+    def __init__(self, home_joints):
+        self.home_joints = np.asarray(home_joints, dtype=float)
+        self._last: tuple[bytes | None, list[np.ndarray]] = (None, [])
+
+    def _chain(self, q) -> list[np.ndarray]:
+        """World 4x4 frames of links 0..8 at arm joints q (PyBullet's link indices)."""
+        q = np.asarray(q, dtype=float)
+        key = q.tobytes()
+        last_key, frames = self._last
+        if key != last_key:
+            if q.shape != (N_ARM,):
+                raise ValueError(f"expected {N_ARM} arm joint positions, got shape {q.shape}")
+            frames, T = [], np.eye(4)
+            rz = np.eye(4)
+            for i, origin in enumerate(ORIGINS):
+                T = T @ origin
+                if i < N_ARM:
+                    c, s = math.cos(q[i]), math.sin(q[i])
+                    rz[0, 0], rz[0, 1], rz[1, 0], rz[1, 1] = c, -s, s, c
+                    T = T @ rz
+                frames.append(T)
+            self._last = (key, frames)
+        return frames
+
+    def forward(self, q) -> np.ndarray:
+        """T_world_ee: the hand link's frame at joints q."""
+        return self._chain(q)[HAND_LINK].copy()
+
+    def link_origins(self, q, links: Sequence[int]) -> np.ndarray:
+        """(len(links), 3) world origins of those links' frames at joints q."""
+        frames = self._chain(q)
+        return np.array([frames[i][:3, 3] for i in links])
+
+    def point_jacobian(self, q, point_in_hand=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """6x7 geometric Jacobian (linear rows, then angular) of a point fixed in the hand link's
+        frame, in world coordinates."""
+        frames = self._chain(q)
+        T_hand = frames[HAND_LINK]
+        p = T_hand[:3, :3] @ np.asarray(point_in_hand, dtype=float) + T_hand[:3, 3]
+        axes = np.array([frames[i][:3, 2] for i in range(N_ARM)])  # joint i turns link i about its z
+        arms = p - np.array([frames[i][:3, 3] for i in range(N_ARM)])
+        return np.vstack([np.cross(axes, arms).T, axes.T])
+
+    def solve_ik(self, T_world_ee: np.ndarray, q_now, iterations: int = 8,
+                 other_seeds: bool = True) -> tuple[np.ndarray, float, float]:
+        """Joint positions reaching the hand pose from ``q_now``, with the residual position
+        (m) and orientation (rad) errors measured by forward kinematics.
+
+        Damped least-squares steps on the full 6-D error, within the joint limits, from
+        ``q_now``; if that misses (and ``other_seeds``), again from the home posture, and the
+        better of the two is returned.
+        """
+        T_world_ee = np.asarray(T_world_ee, dtype=float)
+        q_now = np.clip(np.asarray(q_now, dtype=float), Q_MIN, Q_MAX)
+        best = None
+        for seed in ((q_now, self.home_joints) if other_seeds else (q_now,)):
+            solution = self._refine(T_world_ee, seed, iterations)
+            if best is None or solution[1] + 0.1 * solution[2] < best[1] + 0.1 * best[2]:
+                best = solution
+            if best[1] < 1e-3 and best[2] < 1e-2:
+                break
+        return best
+
+    def _refine(self, T_world_ee: np.ndarray, q: np.ndarray, iterations: int) -> tuple[np.ndarray, float, float]:
+        """Damped least-squares steps from q."""
+        for it in range(iterations + 1):
+            reached = self._chain(q)[HAND_LINK]
+            error = np.concatenate([T_world_ee[:3, 3] - reached[:3, 3],
+                                    rotvec_from_rotation(T_world_ee[:3, :3] @ reached[:3, :3].T)])
+            position, rotation = error[:3], error[3:]
+            position_error, rotation_error = math.sqrt(position.dot(position)), math.sqrt(rotation.dot(rotation))
+            if (position_error < 2e-4 and rotation_error < 2e-3) or it == iterations:
+                break
+            J = self.point_jacobian(q)
+            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + DAMPING_6, error), Q_MIN, Q_MAX)
+        return q, position_error, rotation_error

@@ -14,7 +14,7 @@ import pytest
 from app.bench.pipeline import free_loopback_port
 from core.outcomes import OUTCOMES
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "examples"
 RESULT = re.compile(r"^(?P<policy>[\w+.]+): (?P<outcome>\w+), time to handover (?P<time>[\d.]+ s|none), "
                     r"grasp attempts (?P<attempts>\d+)", re.MULTILINE)

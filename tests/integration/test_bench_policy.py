@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 import dataclasses
 from pathlib import Path
 
@@ -13,9 +15,10 @@ from policy.features import FeatureConfig
 from policy.gaddpg import build_actor, save_policy
 from policy.training.config import TrainConfig
 
-TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "smoke.toml"
+TINY = Path(__file__).resolve().parents[2] / "configs" / "train" / "smoke.toml"
 
 
+@pytest.mark.slow
 def test_the_checkpoint_is_timed_at_its_own_input_size_with_the_hand(tmp_path):
     tiny = load_config(TrainConfig, TINY).policy
     threads = torch.get_num_threads()
@@ -36,6 +39,7 @@ def test_the_checkpoint_is_timed_at_its_own_input_size_with_the_hand(tmp_path):
     assert torch.get_num_threads() == threads  # the bench's 2 threads were only its own
 
 
+@pytest.mark.slow
 def test_without_a_checkpoint_only_the_fixed_size_figures_are_reported():
     tiny = load_config(TrainConfig, TINY).policy
     doc = bench_policy(trunk=tiny.network.trunk, calls=2, updates=1, batch=2, bc_updates=1)

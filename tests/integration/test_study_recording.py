@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 import json
 import subprocess
 import sys
@@ -9,9 +11,10 @@ from pathlib import Path
 
 from study.store import StudyStore
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_trials_cli_records_into_the_study_store(tmp_path):
     db, out = tmp_path / "study.db", tmp_path / "trials.json"
     cmd = [sys.executable, "-m", "app.cli.main", "trials", "--policy", "expert", "--objects", "pen,remote",

@@ -24,7 +24,7 @@ from core.errors import InputError
 from core.outcomes import summarize
 from core.suite import HOUSEHOLD_OBJECTS, SETTINGS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 STRONG = ("success", "success", "drop", "success", "hand_contact", "timeout", "success")
 WEAK = ("success", "drop", "drop", "hand_contact", "timeout")
 

@@ -3,6 +3,8 @@ and the command lines the live graph starts its nodes with are the CLI's own opt
 
 from __future__ import annotations
 
+import pytest
+
 import signal
 import subprocess
 import sys
@@ -15,9 +17,10 @@ from app.bench.pipeline import free_loopback_port, synthetic_cloud
 from app.runtime.messages import Codec, Decoder, PerceptionTrack, topics
 from app.runtime.transport import TransportConfig, open_session
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_node_cli_answers_clouds_and_stops_on_sigint():
     port = free_loopback_port()
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "node", "perception", "--listen",

@@ -65,6 +65,7 @@ def test_a_traced_trial_ends_as_the_same_trial_untraced(tmp_path):
     assert plot_trace(doc, tmp_path / "trace.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_trace_follows_the_trials_of_a_trials_file_under_their_configuration(tmp_path, capsys):
     from app.cli.trials import trace, trials
 

@@ -64,6 +64,6 @@ def test_ablation_command_runs_every_row_on_the_same_trials(tmp_path, monkeypatc
 
 
 def test_every_default_row_names_a_committed_checkpoint_or_a_builtin_policy():
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     for label, policy in parse_rows(DEFAULT_ROWS):
         assert policy in POLICY_NAMES or (root / policy).is_file(), f"ablation row {label!r}: no {policy}"

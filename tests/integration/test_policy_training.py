@@ -23,7 +23,7 @@ from policy.training.config import SceneConfig, TrainConfig
 from policy.training.loop import iteration_jobs, scene_objects, train
 from core.transforms import make_pose, rotation_from_euler_xyz, transform_points
 
-TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "smoke.toml"
+TINY = Path(__file__).resolve().parents[2] / "configs" / "train" / "smoke.toml"
 
 angles = st.floats(-np.pi, np.pi, allow_nan=False)
 offsets = st.floats(-1.0, 1.0, allow_nan=False)
@@ -135,6 +135,7 @@ def _bc_loss(actor, batch, config) -> float:
     return bc_loss(action, torch.as_tensor(batch["expert_action"]), torch.as_tensor(batch["has_expert"])).item()
 
 
+@pytest.mark.slow
 def test_tiny_training_lowers_the_bc_loss_and_resumes_through_every_phase(tmp_path, monkeypatch):
     full = _tiny()
     bc_only = _tiny(dagger_iterations=0, td3_iterations=0)
@@ -285,6 +286,7 @@ def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss():
     assert "actor_q_grad_norm" not in warm_up and "actor_loss" in warm_up  # no Q term while the critic warms up
 
 
+@pytest.mark.slow
 def test_the_weight_average_follows_every_actor_step_and_is_what_a_run_saves(tmp_path):
     config = _tiny(dagger_iterations=0, td3_iterations=0, bc_iterations=1)
     config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, actor_average=0.9))
@@ -322,6 +324,7 @@ def test_sync_targets_copies_the_trained_networks():
     assert same(agent.actor, agent.actor_target) and same(agent.critic, agent.critic_target)
 
 
+@pytest.mark.slow
 def test_hindsight_fine_tuning_labels_goals_from_the_closing_pose_and_keeps_the_trunks(tmp_path):
     """bc, then a hindsight phase on an object no expert sees: goals only on successful final
     attempts, no action labels, trunk weights untouched, heads tuned."""
@@ -381,6 +384,7 @@ def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame():
     assert not episode["goal_candidates_mask"].any()  # the hindsight goal is the only right answer
 
 
+@pytest.mark.slow
 def test_a_run_with_parallel_workers_finishes_and_exits(tmp_path):
     """Forked rollout workers: the command returns once the run is done."""
     import subprocess
@@ -390,7 +394,7 @@ def test_a_run_with_parallel_workers_finishes_and_exits(tmp_path):
     config.write_text(f'extends = "{TINY}"\nworkers = 2\n[schedule]\nbc_iterations = 1\ndagger_iterations = 0\n'
                       'td3_iterations = 0\ndemos_per_iteration = 2\nupdates_per_iteration = 5\n')
     done = subprocess.run([sys.executable, "-m", "app.cli.main", "train", "--config", str(config), "--out", str(tmp_path / "run"),
-                           "--no-progress"], cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True,
+                           "--no-progress"], cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True,
                           timeout=240)
     assert done.returncode == 0, done.stderr[-2000:]
     assert [r["rollouts"] for r in _rows(tmp_path / "run")] == [2]
@@ -402,6 +406,7 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
     return load_policy(path, torch.device("cpu"))[0].state_dict()
 
 
+@pytest.mark.slow
 def test_validation_makes_the_best_snapshot_the_runs_policy_and_leaves_training_as_it_was(tmp_path, monkeypatch):
     import policy.training.loop as loop
     from policy.training.config import ValidationConfig

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 import signal
 import subprocess
 import sys
@@ -14,9 +16,10 @@ import psutil
 from app.bench.pipeline import free_loopback_port
 from study.store import StudyStore
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_live_session_runs_records_serves_and_stops_cleanly(tmp_path):
     port, db = free_loopback_port(), tmp_path / "study.db"
     proc = subprocess.Popen([sys.executable, "-m", "app.cli.main", "run", "--port", str(port), "--db", str(db)], cwd=ROOT,

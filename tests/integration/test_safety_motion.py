@@ -153,6 +153,7 @@ def test_stale_perception_stops_and_fresh_perception_resumes():
     assert result.protective_stops >= 1 and result.outcome == "success"
 
 
+@pytest.mark.slow
 def test_collision_reflex_bounds_the_tracking_error_when_a_contact_holds_the_arm():
     # the expert's fingers strike the held newspaper on this trial: without the reflex the wrist
     # falls far behind its reference and keeps pushing against the person's grip, and a reflex

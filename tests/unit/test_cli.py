@@ -12,7 +12,7 @@ from app.cli.main import ERROR_STATUS, main
 from core.config import SpecError
 from core.errors import ConfigError, HandoverError, InputError, Terminated
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 LIBRARY = ("core", "perception", "safety", "study", "policy", "sim_handover", "app")
 
 

@@ -142,6 +142,7 @@ def wait_until(condition, what: str):
     raise AssertionError(f"timed out after {TIMEOUT_S:.0f} s waiting for {what}")
 
 
+@pytest.mark.slow
 def test_dashboard_in_headless_chromium(dashboard, browser):
     from selenium.webdriver.common.by import By
 

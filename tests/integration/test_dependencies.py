@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PROJECT = ("core", "perception", "safety", "study", "policy", "sim_handover", "app")
 
 #: package (most specific prefix wins) -> the project packages its modules may import

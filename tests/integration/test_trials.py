@@ -33,7 +33,7 @@ from core.suite import HOUSEHOLD_OBJECTS
 from sim_handover.objects import household_object
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult, TrialRunner, build_world, grasp_set
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MAX_TRIES = 3
 
 TRIAL_FIELDS = {"object", "setting", "repeat", "seed", "outcome", "failures", "time_to_handover_s",
@@ -99,6 +99,7 @@ def test_different_seeds_change_the_scene():
     assert len({s[2] for s in scenes}) == 4  # the tremor phase too
 
 
+@pytest.mark.slow
 def test_grasp_set_cache_round_trip(tmp_path, monkeypatch):
     """Sampled then cached grasps are the same set as those read back from the cache."""
     monkeypatch.setattr(trial_module, "GRASP_CACHE_DIR", tmp_path)
@@ -117,6 +118,7 @@ def test_grasp_set_cache_round_trip(tmp_path, monkeypatch):
     np.testing.assert_allclose(fresh[:, 3], np.tile([0, 0, 0, 1], (len(fresh), 1)))
 
 
+@pytest.mark.slow
 def test_grasp_set_does_not_depend_on_cache_history(tmp_path, monkeypatch):
     box = household_object("medicine_box")
     twin = dataclasses.replace(box, name="pill_box")  # same geometry, another name

@@ -57,7 +57,7 @@ def test_the_learned_policy_acts_on_the_perception_node_track(tmp_path):
     from policy.gaddpg import build_actor, save_policy
     from policy.training.config import TrainConfig
 
-    config = load_config(TrainConfig, Path(__file__).resolve().parents[1] / "configs" / "train" / "smoke.toml").policy
+    config = load_config(TrainConfig, Path(__file__).resolve().parents[2] / "configs" / "train" / "smoke.toml").policy
     torch.manual_seed(0)
     save_policy(tmp_path / "policy.pt", build_actor(config).eval(), config)
     stage = PolicyStage(functools.partial(make_policy, str(tmp_path / "policy.pt")))
@@ -70,6 +70,7 @@ def test_the_learned_policy_acts_on_the_perception_node_track(tmp_path):
 STATIC = [TrialKey("mug", "left", 0, 0), TrialKey("remote", "right", 0, 0)]
 
 
+@pytest.mark.slow
 def test_realtime_trials_agree_with_lockstep_in_outcome_on_static_settings():
     lockstep = [TrialRunner(k, make_policy("expert")).run() for k in STATIC]
     realtime, stats = run_realtime_trials(STATIC, "expert", functools.partial(make_policy, "expert"))
@@ -93,6 +94,7 @@ def test_realtime_trials_agree_with_lockstep_in_outcome_on_static_settings():
         assert not [e for e in stops if e.get("reason") == "collision_reflex"]
 
 
+@pytest.mark.slow
 def test_servo_runs_through_the_policy_node():
     key = TrialKey("mug", "middle", 0, 0)
     [result], stats = run_realtime_trials([key], "servo", functools.partial(make_policy, "servo"))
@@ -102,6 +104,7 @@ def test_servo_runs_through_the_policy_node():
     assert result.grasp_attempts >= 1
 
 
+@pytest.mark.slow
 def test_estop_mid_approach_stops_the_robot_until_the_trial_ends():
     key = TrialKey("plate", "middle", 0, 0)
     short = dataclasses.replace(TrialConfig().judge, timeout_s=8.0)

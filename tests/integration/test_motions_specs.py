@@ -277,7 +277,7 @@ def test_the_expert_section_reaches_the_expert_and_the_training_teacher(tmp_path
     assert RecordingPolicy(job, None).expert.config.on_line == 1.0
 
 
-@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[1] / "configs" / "trial").glob("*.toml")),
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[2] / "configs" / "trial").glob("*.toml")),
                          ids=lambda p: p.name)
 def test_every_trial_config_in_the_repository_loads_and_changes_something(path):
     assert load_config(TrialConfig, path) != TrialConfig()

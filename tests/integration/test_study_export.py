@@ -18,7 +18,7 @@ from study.export import export_study
 from study.questionnaire import QuestionnaireError, load_questionnaire
 from study.store import StudyStore
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _run_trials(db: Path, participant: str, out: Path, seed: int) -> dict:
@@ -47,6 +47,7 @@ def study(tmp_path_factory):
     return db, out, docs
 
 
+@pytest.mark.slow
 def test_files_written_and_readable(study):
     pq = pytest.importorskip("pyarrow.parquet")
     _, out, _ = study
@@ -75,6 +76,7 @@ def test_files_written_and_readable(study):
     assert "expert" in html and "0.1.0" in html        # session metadata: policy, software version
 
 
+@pytest.mark.slow
 def test_numbers_match_the_trials_json(study):
     from sim_handover.trial.batch import summarize
 
@@ -212,6 +214,7 @@ def test_questionnaire_errors_name_file_and_field(tmp_path, text, words):
     assert isinstance(e.value, ValueError)
 
 
+@pytest.mark.slow
 def test_cli_bad_questionnaire_and_missing_db(tmp_path):
     bad = tmp_path / "q.toml"
     bad.write_text("[scale]\npoints = 0\n")

@@ -22,7 +22,7 @@ from app.recording.trial_events import TrialEventError, trial_end_detail, trial_
 from app.runtime.transport import TransportConfig, open_session
 from study.store import StudyStore, to_trial_json
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 VERSION = "0.1.0+gtest"
 
 
@@ -286,6 +286,7 @@ PUBLISHER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_recorder_killed_mid_trial_loses_no_finished_trial(tmp_path):
     db, ns, port = tmp_path / "study.db", "killtest", _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"

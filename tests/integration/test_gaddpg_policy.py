@@ -25,7 +25,7 @@ from core.outcomes import OUTCOMES
 from core.transforms import make_pose, transform_points
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
-TINY = Path(__file__).resolve().parents[1] / "configs" / "train" / "smoke.toml"
+TINY = Path(__file__).resolve().parents[2] / "configs" / "train" / "smoke.toml"
 
 
 @pytest.fixture(scope="module")
@@ -262,6 +262,7 @@ def test_gaddpg_runs_a_trial_from_a_checkpoint_on_perception_only(checkpoint):
     assert all(np.allclose(a.T_ee_goal[:3, :3] @ a.T_ee_goal[:3, :3].T, np.eye(3), atol=1e-6) for a in acted)
 
 
+@pytest.mark.slow
 def test_parallel_trials_of_a_learned_policy_finish(checkpoint, tmp_path):
     """The command loads the policy before the batch (to fail early); its trial workers must
     not inherit that process's torch thread pools (forked, they hung on their locks)."""
@@ -272,12 +273,13 @@ def test_parallel_trials_of_a_learned_policy_finish(checkpoint, tmp_path):
     out = tmp_path / "trials.json"
     done = subprocess.run([sys.executable, "-m", "app.cli.main", "trials", "--policy", str(checkpoint), "--objects", "mug",
                            "--settings", "middle,left", "--workers", "2", "--no-progress", "--out", str(out)],
-                          cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=300)
+                          cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     trials = json.loads(out.read_text())["trials"]
     assert len(trials) == 2 and all(t["outcome"] in OUTCOMES and t["outcome"] != "error" for t in trials)
 
 
+@pytest.mark.slow
 def test_the_gate_comparison_runs_in_worker_processes_after_the_parent_loaded_torch(checkpoint):
     """`handover gate-trials --workers 2` loads the policy in the parent first (to fail early);
     with forked workers the children hung on the torch thread pools' inherited locks."""

@@ -44,6 +44,7 @@ def test_bad_counts_are_refused():
         bench_pipeline_browsers(browsers=0)
 
 
+@pytest.mark.slow
 def test_websocket_viewers_receive_the_dashboard_stream():
     record: dict = {}
     result = bench_pipeline_stages(frames=60, watchers=lambda s, ns: watched_by_streams(s, ns, 2, record))
@@ -52,6 +53,7 @@ def test_websocket_viewers_receive_the_dashboard_stream():
     assert 0.0 < record["watch_cpu_cores"] < 2.0
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux scheduling classes")
 def test_busy_loops_spin_at_the_idle_priority_and_stop():
     record: dict = {}
@@ -82,6 +84,7 @@ def _scheduling_classes(driver) -> list[int]:
     return classes
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux scheduling classes")
 def test_idle_browsers_keep_every_thread_in_the_idle_class():
     """Chromium run as root sets its compositor and IO threads to nice -8 itself (so nice 19 on

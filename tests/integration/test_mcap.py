@@ -30,7 +30,7 @@ from app.nodes.mcap_node import McapNode
 from app.recording.replay import replay_messages, run_replay
 from app.runtime.transport import TransportConfig, open_session
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _pose(seq: int) -> np.ndarray:

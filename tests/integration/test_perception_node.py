@@ -3,6 +3,8 @@ loopback (127.0.0.1 with explicit ports), in this process and in a spawned one."
 
 from __future__ import annotations
 
+import pytest
+
 import multiprocessing as mp
 import queue
 import time
@@ -159,6 +161,7 @@ def test_malformed_clouds_are_counted_and_dropped_and_node_keeps_answering():
         node_session.close()
 
 
+@pytest.mark.slow
 def test_bench_transport_perception_short_run():
     out = bench_transport_perception(frames=120, fps=30.0)
     for name in ("transport_perception_latency_ms", "perception_node_step_ms", "frames_lost"):

@@ -15,7 +15,7 @@ from app.eval.ablation import DEFAULT_ROWS, parse_rows
 from core.config import differing_fields, load_config, load_toml
 from policy.training.config import TrainConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RECIPES = ROOT / "configs" / "train"
 SHIPPED = RECIPES / "gaddpg.toml"
 CHECKPOINTS = ROOT / "checkpoints"

@@ -16,7 +16,7 @@ import pytest
 from study import schema
 from study.store import StudyDataError, StudyStore, to_trial_json
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def trial_record(**over) -> dict:

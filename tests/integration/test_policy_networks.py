@@ -314,6 +314,7 @@ def test_every_head_sends_gradient_to_its_trunk(head):
 # ----------------------------------------------------------------------------- overfit
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("trunk", [TrunkConfig(), TrunkConfig()], ids=["default", "cpu_small_bn"])
 def test_actor_bc_overfits_fixed_batch(trunk):
     torch.manual_seed(0)

@@ -115,6 +115,7 @@ def servo_pipeline():
         yield pipeline
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["estop", "safety_killed", "policy_killed", "estop_safety_killed"])
 def test_live_fault_reaches_the_safe_state_and_the_record_is_complete(servo_pipeline, case):
     report = live_case(case, *servo_pipeline)

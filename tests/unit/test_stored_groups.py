@@ -3,6 +3,8 @@ kept through the ring, a save and a load, and an update on them is the update wi
 
 from __future__ import annotations
 
+import pytest
+
 import copy
 import dataclasses
 from pathlib import Path
@@ -21,7 +23,7 @@ from core.config import load_config
 
 def _smoke() -> TrainConfig:
     """The smoke recipe's configuration (its small network and point counts)."""
-    return load_config(TrainConfig, Path(__file__).resolve().parents[1] / "configs" / "train" / "smoke.toml")
+    return load_config(TrainConfig, Path(__file__).resolve().parents[2] / "configs" / "train" / "smoke.toml")
 
 
 def _filled(trunk: TrunkConfig | None, n_points: int, capacity: int = 300) -> ReplayBuffer:
@@ -63,6 +65,7 @@ def test_a_buffer_saved_without_indices_gets_them_on_loading(tmp_path):
     _assert_groups_of_points(loaded.sample(64, np.random.default_rng(2)), trunk)
 
 
+@pytest.mark.slow
 def test_updates_on_stored_indices_are_the_updates_without_them():
     config = _smoke()
     config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, policy_delay=1))

@@ -8,11 +8,11 @@ import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from core.errors import PolicyError
+from core.interface import Policy
 from perception.pipeline import PerceptionConfig
 from policy.servo import ServoConfig, ServoPolicy
 from sim_handover.expert import ExpertConfig, ExpertPlanner
-from core.errors import PolicyError
-from core.interface import Policy
 
 if TYPE_CHECKING:  # the gate's module loads torch: only where a +gate policy is made
     from policy.grasp_gate import GateConfig
@@ -88,7 +88,8 @@ def gate_config(name: str) -> GateConfig:
 def _shipped_gate(name: str, overrides: dict | None = None):
     from policy.checkpoint import CheckpointError
     from policy.grasp_gate import ScoreGate
-    from policy.grasp_score import DEFAULT_CHECKPOINT as GRASP_SCORE_CHECKPOINT, GraspScorer
+    from policy.grasp_score import DEFAULT_CHECKPOINT as GRASP_SCORE_CHECKPOINT
+    from policy.grasp_score import GraspScorer
 
     try:
         return ScoreGate(GraspScorer.from_checkpoint(GRASP_SCORE_CHECKPOINT),

@@ -10,8 +10,8 @@ import dataclasses
 import enum
 import json
 import math
-import types
 import tomllib
+import types
 import typing
 from pathlib import Path
 from typing import Any

@@ -30,15 +30,7 @@ from app.policies import make_policy
 from app.recording.mcap_io import RecordingReader, SessionMcapWriter
 from app.recording.replay import run_replay
 from app.recording.trial_events import trial_start_detail, trial_stream
-from app.runtime.messages import (
-    Array,
-    CameraCloud,
-    Codec,
-    Header,
-    RobotState,
-    TrialEvent,
-    topics,
-)
+from app.runtime.messages import Array, CameraCloud, Codec, Header, RobotState, TrialEvent, topics
 from app.runtime.transport import TransportConfig
 from core.camera import frame_to_points
 from sim_handover.trial.lockstep import LockstepSafety

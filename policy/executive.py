@@ -18,9 +18,8 @@ from typing import Callable
 
 import numpy as np
 
-from core.transforms import limit_delta
 from core.interface import Action
-from core.transforms import make_pose, pose_from_delta
+from core.transforms import limit_delta, make_pose, pose_from_delta
 
 PHASES = ("approach", "closing", "retreat", "reopening")
 

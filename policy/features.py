@@ -14,9 +14,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from core.transforms import invert, transform_points
 from perception.cloud import resample
 from perception.pipeline import Track
-from core.transforms import invert, transform_points
 
 
 @dataclasses.dataclass(frozen=True)

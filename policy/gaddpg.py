@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from core.interface import Action, Observation
+from core.transforms import delta_from_pose, make_pose
 from perception.pipeline import PerceptionConfig, Track
 from policy.cage import cage_count
 from policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -30,8 +32,6 @@ from policy.fused_actor import FusedActor
 from policy.networks import ActionBounds, Actor, Critic
 from policy.perceive import PerceptionFeed
 from policy.pointnet import TrunkConfig
-from core.interface import Action, Observation
-from core.transforms import delta_from_pose, make_pose
 
 CHECKPOINT_SCHEMA = "handover.gaddpg/1"
 

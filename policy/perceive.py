@@ -11,8 +11,8 @@ from __future__ import annotations
 import dataclasses
 from collections import deque
 
-from perception.pipeline import Perception, PerceptionConfig, Track
 from core.camera import frame_to_points
+from perception.pipeline import Perception, PerceptionConfig, Track
 
 
 class PerceptionFeed:

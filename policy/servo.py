@@ -13,12 +13,11 @@ import dataclasses
 
 import numpy as np
 
+from core.interface import Action, Observation
+from core.transforms import delta_from_pose, invert, limit_delta, make_pose, rotation_angle
 from perception.pipeline import PerceptionConfig, Track
 from policy.cage import cage_count
 from policy.perceive import PerceptionFeed
-from core.transforms import limit_delta
-from core.interface import Action, Observation
-from core.transforms import delta_from_pose, invert, make_pose, rotation_angle
 
 PALM_FRONT_M = 0.066  # the palm's front face along the approach axis of the hand frame
 

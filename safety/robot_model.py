@@ -13,8 +13,8 @@ from typing import Protocol
 
 import numpy as np
 
-from safety.limits import PANDA_LIMITS
 from core.interface import JointLimits
+from safety.limits import PANDA_LIMITS
 
 #: The Panda's rated limits as its joint controller knows them (the follower's and the meter's).
 PANDA_JOINT_LIMITS = JointLimits(PANDA_LIMITS.velocity, PANDA_LIMITS.acceleration, PANDA_LIMITS.jerk)

@@ -29,11 +29,23 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from safety.limits import DEFAULT_MARGINS, PANDA_LIMITS, JointMargins, clamp_to_limits
-from safety.separation import (DEFAULT_SEPARATION, SeparationConfig, SeparationDecision, approach_speed,
-                               min_distance, separation_decision)
+from safety.separation import (
+    DEFAULT_SEPARATION,
+    SeparationConfig,
+    SeparationDecision,
+    approach_speed,
+    min_distance,
+    separation_decision,
+)
 from safety.trajectory import DEFAULT_PROFILE, HRISpeedProfile, TrajectoryError, plan_with_cartesian_cap
-from safety.validation import ActionBounds, DEFAULT_BOUNDS, ValidationCounters, action_or_hold, validate_joint_target
-from safety.validation import _goal_matrix
+from safety.validation import (
+    DEFAULT_BOUNDS,
+    ActionBounds,
+    ValidationCounters,
+    _goal_matrix,
+    action_or_hold,
+    validate_joint_target,
+)
 from safety.watchdog import HALT, PROTECTIVE_STOP, WatchdogStatus
 from safety.workspace import DEFAULT_WORKSPACE, WorkspaceBox, clip_to_workspace
 

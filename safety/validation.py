@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safety.limits import PANDA_LIMITS, JointMargins, PandaLimits, N_JOINTS
+from safety.limits import N_JOINTS, PANDA_LIMITS, JointMargins, PandaLimits
 
 #: Every reason a validator can return.
 REASONS = ("not_an_action", "missing_field", "unknown_field", "wrong_type", "wrong_length",

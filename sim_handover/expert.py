@@ -20,16 +20,9 @@ import dataclasses
 
 import numpy as np
 
-from sim_handover.grasps import with_finger_swaps
 from core.interface import Action, Observation
-from core.transforms import (
-    delta_from_pose,
-    invert,
-    limit_delta,
-    make_pose,
-    point_matching_distances,
-    rotation_angle,
-)
+from core.transforms import delta_from_pose, invert, limit_delta, make_pose, point_matching_distances, rotation_angle
+from sim_handover.grasps import with_finger_swaps
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,8 +12,8 @@ import dataclasses
 import numpy as np
 import open3d as o3d
 
-from sim_handover.shapes import TriMesh
 from core.transforms import make_pose, rotation_about_axis
+from sim_handover.shapes import TriMesh
 
 # Gripper volumes in the hand frame (from the pybullet_data Panda collision meshes).
 PALM_BOX = (np.array([-0.032, -0.104, -0.03]), np.array([0.032, 0.104, 0.066]))

@@ -12,8 +12,8 @@ import dataclasses
 
 import numpy as np
 
-from sim_handover.shapes import Part, TriMesh
 from core.transforms import make_pose, rotation_about_axis
+from sim_handover.shapes import Part, TriMesh
 
 FINGER_WIDTH_M = 0.080  # four fingers side by side
 FINGER_THICKNESS_M = 0.018

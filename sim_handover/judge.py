@@ -10,7 +10,6 @@ import numpy as np
 from sim_handover.world import ContactState
 
 
-
 @dataclasses.dataclass(frozen=True)
 class JudgeConfig:
     goal_position_m: tuple[float, float, float] = (0.30, 0.0, 0.55)  # near the robot, away from the person

@@ -19,7 +19,13 @@ import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
 from core.panda import ARM_JOINTS, FINGER_OPEN_M, HAND_LINK, Q_MAX, Q_MIN
-from core.transforms import make_pose, quat_from_rotation, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz, rotvec_from_rotation
+from core.transforms import (
+    make_pose,
+    quat_from_rotation,
+    quat_wxyz_from_xyzw,
+    quat_xyzw_from_wxyz,
+    rotvec_from_rotation,
+)
 
 PANDA_URDF = "franka_panda/panda.urdf"
 IK_DAMPING = 0.02  # damped least squares: keeps steps sane near singularities

@@ -12,10 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_handover.specs import Fields
 from core.config import SpecError, load_toml
 from core.suite import SETTINGS
-
+from sim_handover.specs import Fields
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pybullet_data
 
-from sim_handover.shapes import Part, TriMesh, body_mesh
-from sim_handover.specs import Fields
 from core.config import SpecError, load_toml
 from core.suite import HOUSEHOLD_OBJECTS
 from core.transforms import make_pose, rotation_from_euler_xyz
+from sim_handover.shapes import Part, TriMesh, body_mesh
+from sim_handover.specs import Fields
 
 
 @dataclasses.dataclass(frozen=True)

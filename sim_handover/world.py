@@ -17,19 +17,19 @@ import pybullet as pb
 import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
-from sim_handover.camera import LabelledMesh
 from core.camera import Label
-from sim_handover.follower import JointFollower
-from core.panda import ARM_JOINTS, FINGER_JOINTS, FINGER_OPEN_M, HAND_LINK, HOME_JOINTS
-from sim_handover.kinematics import PANDA_URDF, PandaKinematics, pb_from_pose, pose_from_pb, quiet_stdout
-from sim_handover.hold import BodyState, HoldGains, HoldTarget, hold_wrench
-from sim_handover.hand import Grip, HoldPose, R_world_hand, hand_parts_for
 from core.interface import JointLimits
-from sim_handover.motions import Motion
-from sim_handover.panda_dynamics import identified_panda_urdf
-from sim_handover.objects import MAX_PARTS, ObjectModel
-from sim_handover.shapes import Part, TriMesh, body_mesh
+from core.panda import ARM_JOINTS, FINGER_JOINTS, FINGER_OPEN_M, HAND_LINK, HOME_JOINTS
 from core.transforms import invert, make_pose, transform_points
+from sim_handover.camera import LabelledMesh
+from sim_handover.follower import JointFollower
+from sim_handover.hand import Grip, HoldPose, R_world_hand, hand_parts_for
+from sim_handover.hold import BodyState, HoldGains, HoldTarget, hold_wrench
+from sim_handover.kinematics import PANDA_URDF, PandaKinematics, pb_from_pose, pose_from_pb, quiet_stdout
+from sim_handover.motions import Motion
+from sim_handover.objects import MAX_PARTS, ObjectModel
+from sim_handover.panda_dynamics import identified_panda_urdf
+from sim_handover.shapes import Part, TriMesh, body_mesh
 
 FINGER_LINKS = (9, 10)
 GRAVITY = (0.0, 0.0, -9.81)

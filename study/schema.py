@@ -35,6 +35,7 @@ from __future__ import annotations
 import sqlite3
 
 from core.errors import InputError
+
 # the simulator's outcome vocabulary: a pure module, no simulator comes with it
 from core.outcomes import FAILURES, OUTCOMES  # noqa: F401  (study.store imports them from here)
 

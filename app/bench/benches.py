@@ -10,11 +10,10 @@ import time
 import numpy as np
 
 from app.version import command_line, machine_description, software_version
-from sim_handover.camera import RaycastCamera
 from core.camera import frame_to_points
+from core.suite import HOUSEHOLD_OBJECTS, MOVING_SETTINGS, SETTINGS
+from sim_handover.camera import RaycastCamera
 from sim_handover.expert import ExpertPlanner
-from core.suite import MOVING_SETTINGS, SETTINGS
-from core.suite import HOUSEHOLD_OBJECTS
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner, build_world
 
 BENCH_SCHEMA = "handover.bench/1"

@@ -30,8 +30,8 @@ import psutil
 
 from app.bench.pipeline import free_loopback_port
 from app.bench.stages import bench_pipeline_stages
-from app.runtime.heartbeat import HeartbeatMonitor
 from app.runtime.graph import node_argv
+from app.runtime.heartbeat import HeartbeatMonitor
 from app.runtime.priority import enter_idle_session, idle_session
 from app.runtime.realtime import wait_alive
 from app.runtime.supervisor import SupervisorConfig

@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from app.recording.trial_events import trial_start_detail
 from app.runtime.messages import (
     Array,
     CameraCloud,
@@ -29,7 +30,6 @@ from app.runtime.messages import (
     TrialEvent,
     topics,
 )
-from app.recording.trial_events import trial_start_detail
 from core.camera import CameraConfig, Label
 
 HOME_JOINTS = (0.0, -0.4, 0.0, -2.6, 0.0, 3.1, 0.785)

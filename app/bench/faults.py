@@ -24,10 +24,10 @@ import uuid
 
 import numpy as np
 
-from app.runtime.heartbeat import HeartbeatMonitor
-from sim_handover.trial.lockstep import CameraOrTrueHand, HandSighting, LockstepSafety
-from app.runtime.messages import Codec, EStop, Header, topics
 from app.policies import make_policy
+from app.runtime.heartbeat import HeartbeatMonitor
+from app.runtime.messages import Codec, EStop, Header, topics
+from sim_handover.trial.lockstep import CameraOrTrueHand, HandSighting, LockstepSafety
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult, TrialRunner
 
 KEY = TrialKey("mug", "middle", 0, 0)

@@ -27,8 +27,8 @@ import time
 
 import numpy as np
 
-from app.runtime.messages import Array, CameraCloud, Codec, Decoder, Header, PerceptionTrack, topics
 from app.nodes.perception_node import run_perception_node
+from app.runtime.messages import Array, CameraCloud, Codec, Decoder, Header, PerceptionTrack, topics
 from app.runtime.transport import TransportConfig, open_session
 from perception.cloud import HAND_LABEL, OBJECT_LABEL
 from perception.pipeline import PerceptionConfig

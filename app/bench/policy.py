@@ -22,10 +22,10 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from policy.training import losses
 from policy.fused_actor import FusedActor
 from policy.networks import ActionBounds, Actor, Critic, normalise_goal
 from policy.pointnet import TrunkConfig, sample_groups
+from policy.training import losses
 from policy.training.replay import GOAL_CANDIDATES, ReplayBuffer
 
 POINTS = 1024
@@ -184,7 +184,6 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
     inference at its own input size (object plus hand points), which the 1024-point figure
     does not cover when the policy sees the hand, and the BC update at that policy's sizes."""
     from app.bench.benches import stats
-
     from policy.gaddpg import GADDPGConfig, NetworkConfig, load_policy
 
     trunk = NetworkConfig().trunk if trunk is None else trunk  # the shipped policy's trunk

@@ -28,7 +28,17 @@ from typing import Callable, ContextManager
 import numpy as np
 
 from app.bench.pipeline import _stats, synthetic_cloud
-from app.runtime.messages import Array, Codec, Decoder, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand, topics
+from app.runtime.messages import (
+    Array,
+    Codec,
+    Decoder,
+    Header,
+    PerceptionTrack,
+    PolicyAction,
+    RobotState,
+    SafetyCommand,
+    topics,
+)
 from app.runtime.realtime import live_pipeline
 from core.panda import HOME_JOINTS
 from core.panda_kinematics import PandaModel

@@ -164,13 +164,7 @@ def compare(a: tyro.conf.Positional[Path], b: tyro.conf.Positional[Path], plot: 
         b: second Trials JSON.
         plot: also write a PNG of each trial's measured joint peak in a against b.
     """
-    from app.eval.compare import (
-        compare_trials,
-        format_comparison,
-        load_trials_document,
-        machine_note,
-        plot_joint_peaks,
-    )
+    from app.eval.compare import compare_trials, format_comparison, load_trials_document, machine_note, plot_joint_peaks
 
     doc_a, doc_b = load_trials_document(a), load_trials_document(b)
     comparison = compare_trials(doc_a, doc_b)
@@ -305,13 +299,7 @@ def trace(policy: str, object: str | None = None, setting: str | None = None, re
     """
     from tqdm import tqdm
 
-    from app.eval.trace import (
-        TracingPolicy,
-        format_group_summary,
-        group_summary,
-        plot_trace,
-        trace_document,
-    )
+    from app.eval.trace import TracingPolicy, format_group_summary, group_summary, plot_trace, trace_document
     from sim_handover.objects import resolve_object
     from sim_handover.trial.lockstep import LockstepSafety
     from sim_handover.trial.runner import TrialConfig, TrialRunner

@@ -19,9 +19,17 @@ from typing import Literal
 
 import numpy as np
 
-from app.runtime.messages import (CameraCloud, Message, PerceptionTrack, PolicyAction, RobotState, SafetyStatus, TrialEvent,
-                          topics)
 from app.recording.trial_events import TrialEventError, parse_trial_start, result_from_end_detail, stamp
+from app.runtime.messages import (
+    CameraCloud,
+    Message,
+    PerceptionTrack,
+    PolicyAction,
+    RobotState,
+    SafetyStatus,
+    TrialEvent,
+    topics,
+)
 
 HandoverState = Literal["waiting", "approaching", "grasping", "retreating", "done"]
 

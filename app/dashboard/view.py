@@ -21,8 +21,8 @@ from app.dashboard.draw import (
     box_edge_segments,
     covariance_ellipsoid,
     frustum_fov_aspect,
-    has_estimate,
     gripper_outline_segments,
+    has_estimate,
     point_colors,
     pose_to_viser,
     view_points,
@@ -30,10 +30,9 @@ from app.dashboard.draw import (
 from app.dashboard.state import Snapshot
 from app.dashboard.text import grasp_markdown, handover_markdown, latency_markdown, safety_markdown, trials_markdown
 from app.runtime.messages import topics
-from safety.workspace import DEFAULT_WORKSPACE, WorkspaceBox
 from core.camera import CameraConfig, Label
-from core.suite import SETTINGS
-from core.suite import HOUSEHOLD_OBJECTS
+from core.suite import HOUSEHOLD_OBJECTS, SETTINGS
+from safety.workspace import DEFAULT_WORKSPACE, WorkspaceBox
 from study.questionnaire import Questionnaire, load_questionnaire
 
 TRACK_COLOR = (250, 40, 160)

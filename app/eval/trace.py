@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_handover.expert import ExpertConfig, ExpertPlanner
-from sim_handover.grasps import with_finger_swaps
 from core.interface import Action, Observation, Policy
 from core.transforms import point_matching_distances
+from sim_handover.expert import ExpertConfig, ExpertPlanner
+from sim_handover.grasps import with_finger_swaps
 
 SCHEMA = "handover.trace/1"
 MIN_STEP_M = 1e-3

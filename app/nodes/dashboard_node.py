@@ -24,8 +24,8 @@ from app.dashboard.controls import estop_message, session_message
 from app.dashboard.draw import check_bindable, server_url
 from app.dashboard.state import DashboardConfig, DashboardState
 from app.dashboard.view import DashboardView, ViewConfig
-from app.runtime.messages import topics
 from app.recording.trial_events import TrialEventError
+from app.runtime.messages import topics
 from app.runtime.node import Event, Node, Output, run_node, undeclare_all
 from app.runtime.transport import TransportConfig
 

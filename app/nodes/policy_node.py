@@ -20,10 +20,10 @@ import numpy as np
 from app.runtime.messages import Array, Header, PerceptionTrack, PolicyAction, RobotState, topics
 from app.runtime.node import Event, Node, run_node
 from app.runtime.transport import TransportConfig
-from perception.pipeline import Track
-from policy.executive import ArmCommand, GraspExecutive, PolicyStageConfig, RobotSnapshot
 from core.interface import Observation, Policy
 from core.transforms import delta_from_pose, invert
+from perception.pipeline import Track
+from policy.executive import ArmCommand, GraspExecutive, PolicyStageConfig, RobotSnapshot
 
 _log = logging.getLogger(__name__)
 

@@ -20,11 +20,17 @@ from collections import Counter
 from pathlib import Path
 
 from app.dashboard.controls import answers_from_params
+from app.recording.trial_events import (
+    TIMELINE_KINDS,
+    TrialEventError,
+    parse_trial_start,
+    result_from_end_detail,
+    stamp,
+    stored_event,
+)
 from app.runtime.messages import Decoder, SessionControl, TrialEvent, topics
 from app.runtime.node import Event, Node, run_node
 from app.runtime.transport import TransportConfig
-from app.recording.trial_events import (TIMELINE_KINDS, TrialEventError, parse_trial_start, result_from_end_detail, stamp,
-                              stored_event)
 from app.version import software_version
 from study.store import KEY_FIELDS, StudyDataError, StudyStore, validate_answers
 

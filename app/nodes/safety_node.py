@@ -33,15 +33,24 @@ import msgspec
 import numpy as np
 
 from app.runtime.heartbeat import HeartbeatMonitor
-from app.runtime.messages import EStop, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand, SafetyStatus, topics
+from app.runtime.messages import (
+    EStop,
+    Header,
+    PerceptionTrack,
+    PolicyAction,
+    RobotState,
+    SafetyCommand,
+    SafetyStatus,
+    topics,
+)
 from app.runtime.node import Event, Node, run_node
-from safety.robot_model import PandaRobotModel
 from app.runtime.transport import TransportConfig
-from safety.estop import RESET_COMMAND, EStopLatch
-from safety.stage import JointDecision, PersonView, SafetyStage, SafetyStageConfig, centroid_velocity
-from safety.watchdog import HALT, PROTECTIVE_STOP, InputSpec, Watchdog, WatchdogConfig, WatchdogStatus
 from core.panda import HOME_JOINTS
 from core.panda_kinematics import PandaModel
+from safety.estop import RESET_COMMAND, EStopLatch
+from safety.robot_model import PandaRobotModel
+from safety.stage import JointDecision, PersonView, SafetyStage, SafetyStageConfig, centroid_velocity
+from safety.watchdog import HALT, PROTECTIVE_STOP, InputSpec, Watchdog, WatchdogConfig, WatchdogStatus
 
 NODE_NAME = "safety"
 TICK_S = 0.02  # 50 Hz: five commands within the robot's 100 ms command watchdog

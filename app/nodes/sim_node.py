@@ -26,26 +26,35 @@ import collections
 import dataclasses
 import itertools
 import logging
-import threading
-import time
 import os
 import signal
+import threading
+import time
 import uuid
 from typing import Callable, Iterable, Iterator
 
 import numpy as np
 import zenoh
 
+from app.nodes.policy_node import PolicyStage, action_message
+from app.policies import PRIVILEGED_POLICIES
 from app.recording import trial_events
 from app.runtime.heartbeat import HeartbeatMonitor
-from app.runtime.messages import Array, CameraCloud, Header, RobotState, SafetyCommand, SessionControl, TrialEvent, topics
-from app.nodes.policy_node import PolicyStage, action_message
+from app.runtime.messages import (
+    Array,
+    CameraCloud,
+    Header,
+    RobotState,
+    SafetyCommand,
+    SessionControl,
+    TrialEvent,
+    topics,
+)
 from app.runtime.node import Event, Inbox, Node, run_node
-from app.policies import PRIVILEGED_POLICIES
-from safety.robot_model import PANDA_JOINT_LIMITS
 from app.runtime.transport import TransportConfig
 from core.camera import frame_to_points
 from core.interface import JointCommand, Policy
+from safety.robot_model import PANDA_JOINT_LIMITS
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult, TrialRunner
 
 _log = logging.getLogger(__name__)

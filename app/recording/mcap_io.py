@@ -39,9 +39,9 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from app.recording import mcap_viewer
-from core.errors import InputError
 from app.runtime.messages import SCHEMA_VERSION, ArrayError, Decoder, Header, topics
 from app.version import software_version
+from core.errors import InputError
 
 _log = logging.getLogger(__name__)
 

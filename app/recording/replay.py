@@ -17,8 +17,8 @@ from typing import Callable, Iterable, Sequence
 
 import zenoh
 
-from app.runtime.heartbeat import HeartbeatMonitor
 from app.recording.mcap_io import RecordedMessage, RecordingReader
+from app.runtime.heartbeat import HeartbeatMonitor
 from app.runtime.messages import topics
 from app.runtime.node import undeclare_all
 from app.runtime.transport import TransportConfig, open_session

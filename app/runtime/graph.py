@@ -25,8 +25,8 @@ from pathlib import Path
 
 import zenoh
 
-from app.runtime.supervisor import NodeSpec, SupervisorConfig, run_supervised
 from app.runtime.messages import Codec, EStop, Header, topics
+from app.runtime.supervisor import NodeSpec, SupervisorConfig, run_supervised
 from app.runtime.transport import TransportConfig, open_session
 
 

@@ -19,10 +19,10 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 from app.bench.pipeline import free_loopback_port
-from app.runtime.heartbeat import HeartbeatMonitor
-from app.runtime.graph import pipeline_specs
 from app.nodes.sim_node import SimNode, SimNodeConfig
 from app.policies import PRIVILEGED_POLICIES
+from app.runtime.graph import pipeline_specs
+from app.runtime.heartbeat import HeartbeatMonitor
 from app.runtime.supervisor import Supervisor, SupervisorConfig
 from app.runtime.transport import TransportConfig, open_session
 from core.interface import Policy

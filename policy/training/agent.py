@@ -11,11 +11,18 @@ import torch
 from torch import nn
 
 from policy.gaddpg import GADDPGConfig, build_actor, build_critic, network_inputs
-from policy.training.losses import (actor_loss, bc_loss, critic_loss, goal_aux_loss, goal_set_loss, target_policy_smoothing,
-                           td3_target)
 from policy.pointnet import sample_groups
-from policy.training.stored_groups import groups_of, has_groups
 from policy.training.config import OptimConfig
+from policy.training.losses import (
+    actor_loss,
+    bc_loss,
+    critic_loss,
+    goal_aux_loss,
+    goal_set_loss,
+    target_policy_smoothing,
+    td3_target,
+)
+from policy.training.stored_groups import groups_of, has_groups
 
 
 def _optimizer(module: nn.Module, optim: OptimConfig) -> torch.optim.Adam:

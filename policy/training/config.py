@@ -20,10 +20,9 @@ import math
 
 import numpy as np
 
+from core.suite import HOUSEHOLD_OBJECTS, SETTINGS
 from policy.features import FeatureConfig
 from policy.gaddpg import GADDPGConfig
-from core.suite import SETTINGS
-from core.suite import HOUSEHOLD_OBJECTS
 from sim_handover.objects import pool_split
 from sim_handover.trial.runner import TrialConfig
 

@@ -29,17 +29,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from core.camera import frame_to_points
+from core.interface import Action, Observation
+from core.suite import HOUSEHOLD_OBJECTS, SETTINGS
+from core.transforms import delta_from_pose, invert, limit_delta, make_pose, rotation_about_axis, rotation_angle
 from perception.cloud import CloudConfig, split_cloud
 from policy.features import FeatureConfig, policy_input
 from sim_handover.camera import RaycastCamera
-from core.camera import frame_to_points
-from core.transforms import limit_delta
 from sim_handover.grasps import with_finger_swaps
-from core.interface import Action, Observation
-from core.suite import SETTINGS
-from core.suite import HOUSEHOLD_OBJECTS
 from sim_handover.objects import pool_split, resolve_object
-from core.transforms import delta_from_pose, invert, make_pose, rotation_about_axis, rotation_angle
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
 DATASET_SCHEMA = "handover.grasp_score_data/1"

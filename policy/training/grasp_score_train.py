@@ -11,13 +11,13 @@ from typing import Callable
 
 import numpy as np
 
-from policy.training.grasp_data import SPLITS, GraspDataConfig, build_datasets, load_dataset
-from policy.grasp_score import TrainScoreConfig, fit_and_report
-from sim_handover.trial.batch import in_workers
 from core.interface import Action, Observation
-from sim_handover.objects import resolve_object
 from core.outcomes import summarize
 from core.transforms import invert
+from policy.grasp_score import TrainScoreConfig, fit_and_report
+from policy.training.grasp_data import SPLITS, GraspDataConfig, build_datasets, load_dataset
+from sim_handover.objects import resolve_object
+from sim_handover.trial.batch import in_workers
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
 

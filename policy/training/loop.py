@@ -36,14 +36,14 @@ from tqdm import tqdm
 
 from core.config import toml_text
 from core.errors import Terminated
+from core.suite import HOUSEHOLD_OBJECTS
 from policy.gaddpg import save_policy
-from policy.training.replay import ReplayBuffer
 from policy.training.agent import Agent
 from policy.training.config import SceneConfig, TrainConfig
 from policy.training.plot import plot_training, read_metrics
+from policy.training.replay import ReplayBuffer
 from policy.training.rollout import RolloutJob, RolloutResult, holdable, run_rollout, worker_init
 from policy.training.validation import best_row, due, validate
-from core.suite import HOUSEHOLD_OBJECTS
 from sim_handover.objects import pool_split
 from sim_handover.trial.runner import TrialKey
 

@@ -28,12 +28,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from core.interface import Action, Observation
+from core.transforms import invert, point_matching_distance, quat_from_rotation
 from policy.gaddpg import GADDPGConfig, GADDPGPolicy, PolicyObserver, load_policy
 from policy.training.replay import GOAL_CANDIDATES
 from sim_handover.expert import ExpertPlanner
-from core.interface import Action, Observation
 from sim_handover.objects import resolve_object
-from core.transforms import invert, point_matching_distance, quat_from_rotation
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner, build_world
 
 

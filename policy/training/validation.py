@@ -17,10 +17,10 @@ from pathlib import Path
 
 import torch
 
+from core.outcomes import summarize
 from policy.gaddpg import GADDPGPolicy
 from policy.training.config import TrainConfig
 from sim_handover.trial.batch import BatchJob, expand_trials, run_job, trial_record
-from core.outcomes import summarize
 
 
 def due(config: TrainConfig, iteration: int) -> bool:

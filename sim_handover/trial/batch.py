@@ -17,8 +17,8 @@ from typing import Callable, Iterator
 from tqdm import tqdm
 
 from core.interface import Policy
-from sim_handover.motions import TrialSpec
 from core.outcomes import summarize
+from sim_handover.motions import TrialSpec
 from sim_handover.objects import resolve_object
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult, TrialRunner
 from sim_handover.trial.video import ClipRecorder

@@ -21,15 +21,15 @@ from typing import Callable
 
 import numpy as np
 
+from core.camera import frame_to_points
+from core.interface import JointCommand, JointLimits
+from core.transforms import delta_from_pose, invert
+from perception.pipeline import Perception
+from policy.executive import ArmCommand
 from safety.robot_model import PANDA_JOINT_LIMITS, PandaRobotModel
 from safety.stage import JointDecision, PersonView, SafetyStage, SafetyStageConfig, centroid_velocity
-from safety.watchdog import InputSpec, PROTECTIVE_STOP, Watchdog, WatchdogConfig
-from perception.pipeline import Perception
-from core.camera import frame_to_points
-from policy.executive import ArmCommand
-from core.interface import JointCommand, JointLimits
+from safety.watchdog import PROTECTIVE_STOP, InputSpec, Watchdog, WatchdogConfig
 from sim_handover.shapes import body_mesh
-from core.transforms import delta_from_pose, invert
 
 HAND_SURFACE_POINTS = 400
 

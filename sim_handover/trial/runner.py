@@ -18,18 +18,18 @@ from typing import Callable
 import numpy as np
 
 from core.camera import CameraConfig, Label
-from sim_handover.camera import RaycastCamera
+from core.interface import Action, JointCommand, JointLimits, Observation, Policy, PrivilegedState
+from core.transforms import point_matching_distances
 from policy.executive import ArmCommand, ExecutiveConfig, GraspExecutive, PolicyStageConfig, RobotSnapshot
+from sim_handover.camera import RaycastCamera
 from sim_handover.expert import ExpertConfig
 from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps, with_finger_swaps
 from sim_handover.hand import Grip, candidate_grips, hand_parts_for, sample_hold
-from core.interface import Action, JointCommand, JointLimits, Observation, Policy, PrivilegedState
 from sim_handover.joint_meter import JointMeter
 from sim_handover.judge import JudgeConfig, OutcomeJudge
 from sim_handover.motions import MotionConfig, TrialSpec, setting_motion
 from sim_handover.objects import ObjectModel, resolve_object
 from sim_handover.shapes import body_mesh
-from core.transforms import point_matching_distances
 from sim_handover.world import HandoverWorld, WorldConfig
 
 GRASP_CACHE_DIR = Path.home() / ".cache" / "handover" / "grasps"

@@ -8,11 +8,17 @@ import time
 import psutil
 import pytest
 
-from app.bench.browsers import (LATENCY, bench_pipeline_browsers, busy_loops, headless_chromium,
-                                listening_endpoint, watched_by_streams)
+from app.bench.browsers import (
+    LATENCY,
+    bench_pipeline_browsers,
+    busy_loops,
+    headless_chromium,
+    listening_endpoint,
+    watched_by_streams,
+)
 from app.bench.pipeline import free_loopback_port
-from app.runtime.priority import autogroup_nice
 from app.bench.stages import bench_pipeline_stages
+from app.runtime.priority import autogroup_nice
 from app.runtime.transport import TransportConfig, open_session
 
 

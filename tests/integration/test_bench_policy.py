@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import pytest
-
 import dataclasses
 from pathlib import Path
 
+import pytest
 import torch
 
 from app.bench.policy import POINTS, bench_policy

@@ -22,11 +22,11 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from app.bench.browsers import headless_chromium
 from app.bench.dashboard import SyntheticSession
 from app.dashboard.draw import POINT_COLORS
-from app.runtime.messages import Codec, Decoder, EStop, Header, SafetyStatus, SessionControl, topics
-from app.bench.browsers import headless_chromium
 from app.nodes.dashboard_node import DashboardNode, DashboardNodeConfig
+from app.runtime.messages import Codec, Decoder, EStop, Header, SafetyStatus, SessionControl, topics
 from app.runtime.transport import TransportConfig, open_session
 from core.camera import Label
 

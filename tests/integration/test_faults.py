@@ -10,10 +10,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.bench.faults import FAULT_AT_S, lockstep_case, live_case, live_servo_pipeline, record_complete
-from app.runtime.messages import Array, Header, PerceptionTrack, SafetyCommand
+from app.bench.faults import FAULT_AT_S, live_case, live_servo_pipeline, lockstep_case, record_complete
 from app.nodes.safety_node import feed_watchdog, keepalive, node_watchdog
 from app.nodes.sim_node import CommandWatch
+from app.runtime.messages import Array, Header, PerceptionTrack, SafetyCommand
 from sim_handover.trial.runner import TrialKey, TrialResult
 
 

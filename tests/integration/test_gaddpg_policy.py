@@ -9,20 +9,20 @@ import numpy as np
 import pytest
 import torch
 
+from app.policies import make_policy, perception_of
+from app.runtime.graph import pipeline_specs
 from core.config import load_config
 from core.errors import PolicyError
-from app.runtime.graph import pipeline_specs
-from app.policies import make_policy, perception_of
-from perception.pipeline import PerceptionConfig, Track
-from policy.gaddpg import AttemptBudget, GADDPGPolicy, Observed, build_actor, save_policy
-from policy.cage import CAGE_MAX, CAGE_MIN
-from policy.features import FeatureConfig, aggregated_object_points, policy_input
-from policy.perceive import PerceptionFeed
-from policy.training.config import TrainConfig
 from core.interface import Observation
-from sim_handover.judge import JudgeConfig
 from core.outcomes import OUTCOMES
 from core.transforms import make_pose, transform_points
+from perception.pipeline import PerceptionConfig, Track
+from policy.cage import CAGE_MAX, CAGE_MIN
+from policy.features import FeatureConfig, aggregated_object_points, policy_input
+from policy.gaddpg import AttemptBudget, GADDPGPolicy, Observed, build_actor, save_policy
+from policy.perceive import PerceptionFeed
+from policy.training.config import TrainConfig
+from sim_handover.judge import JudgeConfig
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
 TINY = Path(__file__).resolve().parents[2] / "configs" / "train" / "smoke.toml"
@@ -283,8 +283,8 @@ def test_parallel_trials_of_a_learned_policy_finish(checkpoint, tmp_path):
 def test_the_gate_comparison_runs_in_worker_processes_after_the_parent_loaded_torch(checkpoint):
     """`handover gate-trials --workers 2` loads the policy in the parent first (to fail early);
     with forked workers the children hung on the torch thread pools' inherited locks."""
-    from sim_handover.trial.lockstep import LockstepSafety
     from policy.training.grasp_score_train import compare_gate
+    from sim_handover.trial.lockstep import LockstepSafety
 
     make_policy(str(checkpoint))  # the parent loads the policy first, as the CLI does
     torch.ones(64, 64) @ torch.ones(64, 64)  # ... and its torch thread pools are up

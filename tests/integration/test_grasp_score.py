@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from policy.training.grasp_data import GraspDataConfig, SampleSpec, generate_sample, split_objects
+from core.transforms import invert, make_pose
+from policy.features import FeatureConfig
 from policy.grasp_gate import CloseGate, GateConfig, GateDecision, ScoreGate
 from policy.grasp_score import (
     GraspScoreNet,
@@ -22,10 +23,9 @@ from policy.grasp_score import (
     roc_auc,
     train_network,
 )
+from policy.training.grasp_data import GraspDataConfig, SampleSpec, generate_sample, split_objects
 from policy.training.grasp_score_train import arrival_to_close_s, first_close_counts
-from policy.features import FeatureConfig
 from sim_handover.expert import ExpertPlanner
-from core.transforms import invert, make_pose
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
 # ------------------------------------------------------------------ labels from the simulator

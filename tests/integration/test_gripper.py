@@ -8,8 +8,8 @@ import dataclasses
 import pybullet as pb
 import pytest
 
-from sim_handover.trial.runner import TrialConfig, TrialKey, build_world, grasp_set
 from core.transforms import make_pose
+from sim_handover.trial.runner import TrialConfig, TrialKey, build_world, grasp_set
 from sim_handover.world import FINGER_JOINTS, WorldConfig
 
 KEY = TrialKey("medicine_box", "middle", 0, 0)  # a still hand: the grasp below stays put

@@ -4,10 +4,11 @@ steps a free body (semi-implicit Euler: the velocity first, then the position wi
 import numpy as np
 import pybullet as pb
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from sim_handover.hold import BodyState, HoldGains, HoldTarget, hold_wrench
 from core.transforms import rotation_about_axis, rotation_angle
+from sim_handover.hold import BodyState, HoldGains, HoldTarget, hold_wrench
 from sim_handover.trial.runner import TrialConfig, TrialKey, build_world
 from sim_handover.world import GRAVITY, WorldConfig, hold_gains
 

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 import sim_handover.judge as judge_module
-from sim_handover.expert import ExpertPlanner
 from core.interface import Action
-from sim_handover.judge import JudgeConfig, OutcomeJudge
 from core.outcomes import FAILURES, OUTCOMES
-from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner, build_world
 from core.transforms import make_pose
+from sim_handover.expert import ExpertPlanner
+from sim_handover.judge import JudgeConfig, OutcomeJudge
+from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner, build_world
 from sim_handover.world import FINGER_LINKS, ContactState
 
 DT = 1.0 / 240

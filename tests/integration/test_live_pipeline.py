@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.runtime.messages import Array, Codec, EStop, Header, PerceptionTrack, RobotState, topics
 from app.nodes.policy_node import PolicyStage, gate_threshold_of, policy_step
 from app.nodes.sim_node import SimNode
 from app.policies import gate_config, make_policy
+from app.runtime.messages import Array, Codec, EStop, Header, PerceptionTrack, RobotState, topics
 from app.runtime.realtime import live_pipeline, run_realtime_trials
 from policy.grasp_score import GraspScorer
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner

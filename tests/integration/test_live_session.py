@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
-
 import signal
 import subprocess
 import sys
@@ -12,6 +10,7 @@ import urllib.request
 from pathlib import Path
 
 import psutil
+import pytest
 
 from app.bench.pipeline import free_loopback_port
 from study.store import StudyStore

@@ -19,15 +19,34 @@ import zenoh
 from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
-from app.recording import mcap_viewer
 from app.bench.pipeline import free_loopback_port, synthetic_cloud
-from app.runtime.heartbeat import HeartbeatPublisher
-from app.recording.mcap_io import (RAW_ENCODING, McapConfig, McapFileError, RecordedMessage, RecordingReader,
-                         SessionMcapWriter, next_free_path)
-from app.runtime.messages import (Array, Codec, EStop, Header, PerceptionTrack, PolicyAction, RobotState, SafetyCommand,
-                          SafetyStatus, SessionControl, TrialEvent, topics)
 from app.nodes.mcap_node import McapNode
+from app.recording import mcap_viewer
+from app.recording.mcap_io import (
+    RAW_ENCODING,
+    McapConfig,
+    McapFileError,
+    RecordedMessage,
+    RecordingReader,
+    SessionMcapWriter,
+    next_free_path,
+)
 from app.recording.replay import replay_messages, run_replay
+from app.runtime.heartbeat import HeartbeatPublisher
+from app.runtime.messages import (
+    Array,
+    Codec,
+    EStop,
+    Header,
+    PerceptionTrack,
+    PolicyAction,
+    RobotState,
+    SafetyCommand,
+    SafetyStatus,
+    SessionControl,
+    TrialEvent,
+    topics,
+)
 from app.runtime.transport import TransportConfig, open_session
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -9,10 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.config import as_dict, load_config
+from core.config import SpecError, as_dict, load_config
 from core.suite import MOVING_SETTINGS, SETTINGS
 from sim_handover.motions import WORKSPACE_MAX, WORKSPACE_MIN, MotionConfig, load_trial_spec, setting_motion
-from core.config import SpecError
 from sim_handover.trial.runner import TrialConfig
 
 CFG = MotionConfig()

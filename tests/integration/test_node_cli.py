@@ -3,8 +3,6 @@ and the command lines the live graph starts its nodes with are the CLI's own opt
 
 from __future__ import annotations
 
-import pytest
-
 import signal
 import subprocess
 import sys
@@ -12,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from app.bench.pipeline import free_loopback_port, synthetic_cloud
 from app.runtime.messages import Codec, Decoder, PerceptionTrack, topics

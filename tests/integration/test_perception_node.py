@@ -3,17 +3,16 @@ loopback (127.0.0.1 with explicit ports), in this process and in a spawned one."
 
 from __future__ import annotations
 
-import pytest
-
 import multiprocessing as mp
 import queue
 import time
 
 import numpy as np
+import pytest
 
 from app.bench.pipeline import bench_transport_perception, free_loopback_port, synthetic_cloud
-from app.runtime.messages import Codec, Decoder, PerceptionTrack, RobotState, Array, Header, topics
 from app.nodes.perception_node import PerceptionNode, perception_step, run_perception_node
+from app.runtime.messages import Array, Codec, Decoder, Header, PerceptionTrack, RobotState, topics
 from app.runtime.transport import TransportConfig, open_session
 from perception.pipeline import Perception, PerceptionConfig
 

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from policy.training import losses
 from policy.networks import ActionBounds, Actor, Critic
 from policy.pointnet import (
     PointNet2Trunk,
@@ -22,6 +21,7 @@ from policy.pointnet import (
     sample_ball_layer,
     sample_groups,
 )
+from policy.training import losses
 
 B, N = 2, 1024
 

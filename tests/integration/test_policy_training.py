@@ -14,14 +14,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core.config import load_config
+from core.transforms import make_pose, rotation_from_euler_xyz, transform_points
 from policy.features import FeatureConfig, policy_input
 from policy.gaddpg import build_actor, load_policy, network_inputs
-from policy.training.losses import bc_loss
-from policy.training.replay import GOAL_CANDIDATES, ReplayBuffer
 from policy.training.agent import Agent
 from policy.training.config import SceneConfig, TrainConfig
 from policy.training.loop import iteration_jobs, scene_objects, train
-from core.transforms import make_pose, rotation_from_euler_xyz, transform_points
+from policy.training.losses import bc_loss
+from policy.training.replay import GOAL_CANDIDATES, ReplayBuffer
 
 TINY = Path(__file__).resolve().parents[2] / "configs" / "train" / "smoke.toml"
 
@@ -356,8 +356,8 @@ def test_hindsight_needs_objects():
 
 
 def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame():
-    from policy.training.rollout import RecordingPolicy, RolloutJob
     from core.transforms import quat_from_rotation
+    from policy.training.rollout import RecordingPolicy, RolloutJob
     from sim_handover.trial.runner import TrialKey
 
     config = _tiny()

@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 
 from app.dashboard.controls import questionnaire_params, session_message
-from app.runtime.messages import Codec, Decoder, Header, SessionControl, TrialEvent, topics
 from app.nodes.recorder_node import RecorderNode, questionnaire_step, recorder_step
 from app.recording.trial_events import TrialEventError, trial_end_detail, trial_start_detail, trial_stream
+from app.runtime.messages import Codec, Decoder, Header, SessionControl, TrialEvent, topics
 from app.runtime.transport import TransportConfig, open_session
 from study.store import StudyStore, to_trial_json
 

@@ -8,12 +8,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_handover.trial.lockstep import CameraOrTrueHand, LockstepSafety
 from app.policies import make_policy
 from safety.robot_model import PANDA_JOINT_LIMITS, PandaRobotModel
 from safety.stage import PersonView, SafetyStage
 from sim_handover.follower import JointFollower
 from sim_handover.kinematics import PandaKinematics
+from sim_handover.trial.lockstep import CameraOrTrueHand, LockstepSafety
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 from sim_handover.world import WorldConfig
 

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from core.transforms import invert, pose_from_delta, rotation_angle
 from safety.limits import PANDA_LIMITS
 from safety.stage import SafetyStage, SafetyStageConfig, delta_to_pose
 from sim_handover.kinematics import PandaKinematics
-from core.transforms import invert, pose_from_delta, rotation_angle
 from sim_handover.world import WorldConfig
 
 HOME = np.array(WorldConfig().home_joints)
@@ -101,7 +101,7 @@ def test_world_ik_is_the_kinematic_model(kinematics):
     """The simulator's IK is the PyBullet kinematic model's (the lock-step safety layer's): same
     answer from the same posture; the live safety node's numpy model reaches the same pose."""
     from core.panda_kinematics import PandaModel
-    from sim_handover.trial.runner import TrialKey, build_world, TrialConfig
+    from sim_handover.trial.runner import TrialConfig, TrialKey, build_world
 
     world, _ = build_world(TrialKey("mug", "middle", 0, 0), TrialConfig())
     try:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from core.transforms import invert, make_pose, transform_points
 from perception.pipeline import Track
 from policy.cage import CAGE_MAX, CAGE_MIN, cage_count
 from policy.servo import PALM_FRONT_M, ServoConfig, ServoPolicy, grasp_pose
 from sim_handover.trial.runner import TrialKey, TrialRunner
-from core.transforms import invert, make_pose, transform_points
 
 
 def synthetic_track(object_points, hand_points):

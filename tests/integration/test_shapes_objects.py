@@ -7,12 +7,11 @@ import textwrap
 import numpy as np
 import pytest
 
+from core.config import SpecError
 from core.suite import HOUSEHOLD_OBJECTS
+from core.transforms import make_pose
 from sim_handover.objects import POOL_SIZE, household_object, load_object_spec, pool_object, pool_split, resolve_object
 from sim_handover.shapes import Part, TriMesh, body_mesh
-from core.config import SpecError
-from core.transforms import make_pose
-
 
 # --- library objects -------------------------------------------------------------------------
 

@@ -19,14 +19,7 @@ import pytest
 
 from app.bench.pipeline import free_loopback_port
 from app.runtime.heartbeat import HeartbeatMonitor
-from app.runtime.supervisor import (
-    NodeSpec,
-    Supervisor,
-    SupervisorConfig,
-    describe_exit,
-    hang_reason,
-    restart_delay,
-)
+from app.runtime.supervisor import NodeSpec, Supervisor, SupervisorConfig, describe_exit, hang_reason, restart_delay
 from app.runtime.transport import TransportConfig, open_session
 
 NS = "pytest-supervisor"

@@ -8,13 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from sim_handover.trial.lockstep import LockstepSafety
-from app.policies import make_policy
 from app.eval.trace import TracingPolicy, plot_trace, trace_document, trace_row
+from app.policies import make_policy
 from core.errors import InputError, UsageError
 from core.interface import Action, Observation, PrivilegedState
-from sim_handover.judge import JudgeConfig
 from core.transforms import make_pose
+from sim_handover.judge import JudgeConfig
+from sim_handover.trial.lockstep import LockstepSafety
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 
 

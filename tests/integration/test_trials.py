@@ -16,6 +16,12 @@ import pytest
 
 import sim_handover.trial.runner as trial_module
 from app.policies import make_policy
+from core.errors import PolicyError
+from core.outcomes import FAILURES, OUTCOMES, summarize
+from core.suite import HOUSEHOLD_OBJECTS
+from sim_handover.expert import ExpertPlanner
+from sim_handover.hand import candidate_grips
+from sim_handover.objects import household_object
 from sim_handover.trial.batch import (
     TRIALS_SCHEMA,
     BatchJob,
@@ -25,12 +31,6 @@ from sim_handover.trial.batch import (
     run_batch,
     trials_document,
 )
-from sim_handover.expert import ExpertPlanner
-from core.errors import PolicyError
-from core.outcomes import FAILURES, OUTCOMES, summarize
-from sim_handover.hand import candidate_grips
-from core.suite import HOUSEHOLD_OBJECTS
-from sim_handover.objects import household_object
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult, TrialRunner, build_world, grasp_set
 
 REPO = Path(__file__).resolve().parents[2]

@@ -10,8 +10,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from core.camera import CameraConfig, Frame, Label, backproject_pixels, frame_to_points, project_points
-from sim_handover.camera import LabelledMesh, RaycastCamera
 from core.transforms import invert, transform_points
+from sim_handover.camera import LabelledMesh, RaycastCamera
 
 # A camera at the origin looking along +x makes the geometry easy to reason about: depth is
 # the world x coordinate, image right is world -y and image down is world -z.

@@ -6,7 +6,6 @@ import json
 
 import pytest
 
-from core.errors import InputError
 from app.eval.compare import (
     compare_trials,
     format_comparison,
@@ -15,6 +14,7 @@ from app.eval.compare import (
     mcnemar_exact_p,
     plot_joint_peaks,
 )
+from core.errors import InputError
 
 
 def doc(*outcomes_by_key):

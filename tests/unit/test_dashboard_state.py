@@ -17,8 +17,8 @@ from app.dashboard.controls import (
 from app.dashboard.draw import box_edge_segments, covariance_ellipsoid, gripper_outline_segments, has_estimate
 from app.dashboard.state import DashboardConfig, DashboardState
 from app.dashboard.text import grasp_markdown, latency_markdown, safety_markdown, trials_markdown
-from app.runtime.messages import Array, Header, PolicyAction, RobotState, SafetyStatus, TrialEvent, topics
 from app.recording.trial_events import TrialEventError
+from app.runtime.messages import Array, Header, PolicyAction, RobotState, SafetyStatus, TrialEvent, topics
 from core.transforms import GRIPPER_KEYPOINTS, make_pose, rotation_from_quat
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from policy.executive import ExecutiveConfig, GraspExecutive, RobotSnapshot
 from core.interface import Action
+from policy.executive import ExecutiveConfig, GraspExecutive, RobotSnapshot
 
 DT = 0.15
 GOAL = (0.1, 0.0, 0.6)

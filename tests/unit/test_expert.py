@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim_handover.expert import ExpertConfig, ExpertPlanner
 from core.transforms import invert, make_pose, rotation_about_axis, rotation_angle, rotation_from_euler_xyz
+from sim_handover.expert import ExpertConfig, ExpertPlanner
 
 # approach direction +x in the world (toward the person), fingers along world y
 GRASP = make_pose((0.6, 0.0, 0.3), rotation_about_axis([0, 1, 0], np.pi / 2))

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_handover.follower import N_JOINTS, JointFollower
 from core.interface import JointLimits
+from sim_handover.follower import N_JOINTS, JointFollower
 
 DT = 1.0 / 240.0
 LIMITS = JointLimits(velocity=np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]),

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from core.interface import JointLimits
-from sim_handover.joint_meter import JointMeter
 from core.outcomes import summarize
+from sim_handover.joint_meter import JointMeter
 
 DT = 0.01
 LIMITS = JointLimits(velocity=np.ones(2), acceleration=np.ones(2) * 10.0, jerk=np.ones(2) * 1000.0)

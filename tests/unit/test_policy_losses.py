@@ -10,9 +10,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from policy.training import losses
-from policy.networks import ActionBounds
 from core import transforms as tf
+from policy.networks import ActionBounds
+from policy.training import losses
 
 SETTINGS = settings(max_examples=25, deadline=None)
 angle = st.floats(-math.pi, math.pi, allow_nan=False)

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from safety.limits import PANDA_LIMITS, JointMargins, PandaLimits, clamp_to_limits, within_limits

@@ -2,10 +2,17 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from safety.separation import (SeparationConfig, approach_speed, min_distance, protective_distance,
-                               separation_decision, speed_scale)
+from safety.separation import (
+    SeparationConfig,
+    approach_speed,
+    min_distance,
+    protective_distance,
+    separation_decision,
+    speed_scale,
+)
 
 CFG = SeparationConfig()  # T_r 0.10, T_s 0.15, B = v_r T_s / 2, C 0.03, Z_d 0.02, Z_r 0.01
 

@@ -1,10 +1,17 @@
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from safety.limits import DEFAULT_MARGINS, PANDA_LIMITS, JointMargins
-from safety.trajectory import (HRISpeedProfile, TrajectoryError, plan_joint_trajectory, plan_stop,
-                               plan_with_cartesian_cap, scale_for_jacobian_norm)
+from safety.trajectory import (
+    HRISpeedProfile,
+    TrajectoryError,
+    plan_joint_trajectory,
+    plan_stop,
+    plan_with_cartesian_cap,
+    scale_for_jacobian_norm,
+)
 
 L, P = PANDA_LIMITS, HRISpeedProfile()
 LO, HI = DEFAULT_MARGINS.lower(L), DEFAULT_MARGINS.upper(L)

@@ -3,10 +3,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from safety.validation import (ActionBounds, ValidationCounters, action_or_hold, validate_action,
-                               validate_joint_target)
+from safety.validation import ActionBounds, ValidationCounters, action_or_hold, validate_action, validate_joint_target
 
 
 def good(**over):

@@ -3,22 +3,21 @@ kept through the ring, a save and a load, and an update on them is the update wi
 
 from __future__ import annotations
 
-import pytest
-
 import copy
 import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from app.bench.policy import synthetic_episode
+from core.config import load_config
 from policy.pointnet import TrunkConfig, sample_groups
-from policy.training.replay import ReplayBuffer
-from policy.training.stored_groups import group_fields
 from policy.training.agent import Agent
 from policy.training.config import TrainConfig
-from core.config import load_config
+from policy.training.replay import ReplayBuffer
+from policy.training.stored_groups import group_fields
 
 
 def _smoke() -> TrainConfig:

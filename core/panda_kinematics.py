@@ -16,7 +16,7 @@ for IK and the safety stage's geometry.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -119,25 +119,38 @@ class PandaModel:
         """
         T_world_ee = np.asarray(T_world_ee, dtype=float)
         q_now = np.clip(np.asarray(q_now, dtype=float), Q_MIN, Q_MAX)
-        best = None
-        for seed in ((q_now, self.home_joints) if other_seeds else (q_now,)):
-            solution = self._refine(T_world_ee, seed, iterations)
-            if best is None or solution[1] + 0.1 * solution[2] < best[1] + 0.1 * best[2]:
-                best = solution
-            if best[1] < 1e-3 and best[2] < 1e-2:
-                break
-        return best
+        seeds = (q_now, self.home_joints) if other_seeds else (q_now,)
+        return best_ik(lambda q: refine_ik(self.forward, self.point_jacobian, T_world_ee, q, iterations), seeds)
 
-    def _refine(self, T_world_ee: np.ndarray, q: np.ndarray, iterations: int) -> tuple[np.ndarray, float, float]:
-        """Damped least-squares steps from q."""
-        for it in range(iterations + 1):
-            reached = self._chain(q)[HAND_LINK]
-            error = np.concatenate([T_world_ee[:3, 3] - reached[:3, 3],
-                                    rotvec_from_rotation(T_world_ee[:3, :3] @ reached[:3, :3].T)])
-            position, rotation = error[:3], error[3:]
-            position_error, rotation_error = math.sqrt(position.dot(position)), math.sqrt(rotation.dot(rotation))
-            if (position_error < 2e-4 and rotation_error < 2e-3) or it == iterations:
-                break
-            J = self.point_jacobian(q)
-            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + DAMPING_6, error), Q_MIN, Q_MAX)
-        return q, position_error, rotation_error
+
+def refine_ik(forward: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[np.ndarray], np.ndarray],
+              T_world_ee: np.ndarray, q: np.ndarray, iterations: int) -> tuple[np.ndarray, float, float]:
+    """Damped least-squares steps from q toward the hand pose on the full 6-D error, within the
+    joint limits: the joints reached and their residual position (m) and orientation (rad) errors.
+    ``forward``: joints -> hand pose; ``jacobian``: joints -> the hand origin's 6x7 Jacobian."""
+    for it in range(iterations + 1):
+        reached = forward(q)
+        error = np.concatenate([T_world_ee[:3, 3] - reached[:3, 3],
+                                rotvec_from_rotation(T_world_ee[:3, :3] @ reached[:3, :3].T)])
+        # np.linalg.norm of a vector is sqrt(x.dot(x)); without its dispatch, the same floats
+        position, rotation = error[:3], error[3:]
+        position_error, rotation_error = math.sqrt(position.dot(position)), math.sqrt(rotation.dot(rotation))
+        if (position_error < 2e-4 and rotation_error < 2e-3) or it == iterations:
+            break
+        J = jacobian(q)
+        q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + DAMPING_6, error), Q_MIN, Q_MAX)
+    return q, position_error, rotation_error
+
+
+def best_ik(refine: Callable[[np.ndarray], tuple[np.ndarray, float, float]],
+            seeds: Sequence[np.ndarray]) -> tuple[np.ndarray, float, float]:
+    """The best of ``refine`` from each seed in turn (position error plus a tenth of the
+    rotation error), stopping at the first that reaches 1 mm and 0.01 rad."""
+    best = None
+    for seed in seeds:
+        solution = refine(seed)
+        if best is None or solution[1] + 0.1 * solution[2] < best[1] + 0.1 * best[2]:
+            best = solution
+        if best[1] < 1e-3 and best[2] < 1e-2:
+            break
+    return best

@@ -9,7 +9,6 @@ own (DIRECT, no physics), so solving never disturbs a simulation.
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import sys
 
@@ -19,17 +18,10 @@ import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
 from core.panda import ARM_JOINTS, FINGER_OPEN_M, HAND_LINK, Q_MAX, Q_MIN
-from core.transforms import (
-    make_pose,
-    quat_from_rotation,
-    quat_wxyz_from_xyzw,
-    quat_xyzw_from_wxyz,
-    rotvec_from_rotation,
-)
+from core.panda_kinematics import best_ik, refine_ik
+from core.transforms import make_pose, quat_from_rotation, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz
 
 PANDA_URDF = "franka_panda/panda.urdf"
-IK_DAMPING = 0.02  # damped least squares: keeps steps sane near singularities
-DAMPING_6 = IK_DAMPING**2 * np.eye(6)
 
 
 @contextlib.contextmanager
@@ -122,33 +114,8 @@ class PandaKinematics:
             self.robot, HAND_LINK, pos, orn, lowerLimits=lower, upperLimits=upper, jointRanges=ranges,
             restPoses=rest, maxNumIterations=60, residualThreshold=1e-4, physicsClientId=self._client_id)[:7]),
             Q_MIN, Q_MAX)
-        best = None
         seeds = (guess, q_now, self.home_joints) if other_seeds else (guess,)
-        for seed in seeds:
-            solution = self._refine(T_world_ee, seed, iterations)
-            if best is None or solution[1] + 0.1 * solution[2] < best[1] + 0.1 * best[2]:
-                best = solution
-            if best[1] < 1e-3 and best[2] < 1e-2:
-                break
-        return best
-
-    def _refine(self, T_world_ee: np.ndarray, q: np.ndarray, iterations: int) -> tuple[np.ndarray, float, float]:
-        """Damped least-squares steps from q."""
-        fingers = [FINGER_OPEN_M, FINGER_OPEN_M]  # they do not move the hand link
-        for it in range(iterations + 1):
-            reached = self.forward(q)
-            error = np.concatenate([T_world_ee[:3, 3] - reached[:3, 3],
-                                    rotvec_from_rotation(T_world_ee[:3, :3] @ reached[:3, :3].T)])
-            # np.linalg.norm of a vector is sqrt(x.dot(x)); without its dispatch, the same floats
-            position, rotation = error[:3], error[3:]
-            position_error, rotation_error = math.sqrt(position.dot(position)), math.sqrt(rotation.dot(rotation))
-            if (position_error < 2e-4 and rotation_error < 2e-3) or it == iterations:
-                break
-            linear, angular = pb.calculateJacobian(self.robot, HAND_LINK, [0, 0, 0], list(q) + fingers,
-                                                   [0.0] * 9, [0.0] * 9, physicsClientId=self._client_id)
-            J = np.vstack([np.asarray(linear)[:, :7], np.asarray(angular)[:, :7]])
-            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + DAMPING_6, error), Q_MIN, Q_MAX)
-        return q, position_error, rotation_error
+        return best_ik(lambda q: refine_ik(self.forward, self.point_jacobian, T_world_ee, q, iterations), seeds)
 
     def close(self) -> None:
         if self.p is not None:

@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from app.bench.browsers import headless_chromium, open_dashboard  # noqa: E402
-from app.bench.pipeline import free_loopback_port  # noqa: E402
+from app.runtime.transport import free_loopback_port
 from study.store import StudyStore  # noqa: E402
 
 #: state seen before the shot -> (file, states accepted just after it, only in the trial that

@@ -24,14 +24,13 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from app.bench.pipeline import free_loopback_port
 from app.nodes.dashboard_node import NODE_NAME, DashboardNodeConfig, run_dashboard_node
 from app.policies import make_policy
 from app.recording.mcap_io import RecordingReader, SessionMcapWriter
 from app.recording.replay import run_replay
 from app.recording.trial_events import trial_start_detail, trial_stream
 from app.runtime.messages import Array, CameraCloud, Codec, Header, RobotState, TrialEvent, topics
-from app.runtime.transport import TransportConfig
+from app.runtime.transport import TransportConfig, free_loopback_port
 from core.camera import frame_to_points
 from sim_handover.trial.lockstep import LockstepSafety
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner

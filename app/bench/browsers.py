@@ -28,13 +28,13 @@ from typing import Iterator
 import numpy as np
 import psutil
 
-from app.bench.pipeline import free_loopback_port
 from app.bench.stages import bench_pipeline_stages
 from app.runtime.graph import node_argv
 from app.runtime.heartbeat import HeartbeatMonitor
 from app.runtime.priority import enter_idle_session, idle_session
 from app.runtime.realtime import wait_alive
 from app.runtime.supervisor import SupervisorConfig
+from app.runtime.transport import free_loopback_port
 
 #: The issue's bound on p99(with browsers) / p99(without).
 P99_RATIO_LIMIT = 1.10

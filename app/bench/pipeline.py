@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
-import socket
 import threading
 import time
 
@@ -29,18 +28,12 @@ import numpy as np
 
 from app.nodes.perception_node import run_perception_node
 from app.runtime.messages import Array, CameraCloud, Codec, Decoder, Header, PerceptionTrack, topics
-from app.runtime.transport import TransportConfig, open_session
+from app.runtime.transport import TransportConfig, free_loopback_port, open_session
 from perception.cloud import HAND_LABEL, OBJECT_LABEL
 from perception.pipeline import PerceptionConfig
 
 BACKGROUND_LABEL = 0
 REMOTE_SIZE_M = (0.18, 0.05, 0.02)  # a TV remote
-
-
-def free_loopback_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _box_surface(rng: np.random.Generator, size, n: int) -> np.ndarray:

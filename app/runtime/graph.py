@@ -119,7 +119,7 @@ def run_live_session(*, host: str, port: int, policy: str, seed: int, db: Path |
                      gui: bool = False, mcap: Path | None = None,
                      supervisor: SupervisorConfig = SupervisorConfig()) -> int:
     """Blocks until Ctrl-C (0) or a node keeps failing (1)."""
-    from app.bench.pipeline import free_loopback_port
+    from app.runtime.transport import free_loopback_port
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     zenoh_port = free_loopback_port()

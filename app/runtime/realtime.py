@@ -18,13 +18,12 @@ import uuid
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
-from app.bench.pipeline import free_loopback_port
 from app.nodes.sim_node import SimNode, SimNodeConfig
 from app.policies import PRIVILEGED_POLICIES
 from app.runtime.graph import pipeline_specs
 from app.runtime.heartbeat import HeartbeatMonitor
 from app.runtime.supervisor import Supervisor, SupervisorConfig
-from app.runtime.transport import TransportConfig, open_session
+from app.runtime.transport import TransportConfig, free_loopback_port, open_session
 from core.interface import Policy
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult
 

@@ -23,6 +23,7 @@ import dataclasses
 import ipaddress
 import json
 import re
+import socket
 from typing import Literal
 
 import zenoh
@@ -108,3 +109,10 @@ def declare_liveliness(session: zenoh.Session, namespace: str, node_name: str) -
     """Announce the node at ``handover/<namespace>/node/<node_name>`` for as long as the
     token or the session lives; a supervisor sees it vanish when the process dies."""
     return session.liveliness().declare_token(topics.node_key(namespace, node_name))
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (the OS picks it), for a session of its own."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

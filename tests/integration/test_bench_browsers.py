@@ -16,10 +16,9 @@ from app.bench.browsers import (
     listening_endpoint,
     watched_by_streams,
 )
-from app.bench.pipeline import free_loopback_port
 from app.bench.stages import bench_pipeline_stages
 from app.runtime.priority import autogroup_nice
-from app.runtime.transport import TransportConfig, open_session
+from app.runtime.transport import TransportConfig, free_loopback_port, open_session
 
 
 def test_listening_endpoint_is_where_the_peers_joined():

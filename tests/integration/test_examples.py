@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from app.bench.pipeline import free_loopback_port
+from app.runtime.transport import free_loopback_port
 from core.outcomes import OUTCOMES
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -8,10 +8,9 @@ import time
 
 import pytest
 
-from app.bench.pipeline import free_loopback_port
 from app.runtime.heartbeat import HeartbeatMonitor, HeartbeatPublisher, node_status
 from app.runtime.messages import Codec, Decoder, Header, Heartbeat, topics
-from app.runtime.transport import TransportConfig, declare_liveliness, open_session
+from app.runtime.transport import TransportConfig, declare_liveliness, free_loopback_port, open_session
 
 NS = "pytest-heartbeat"
 TIMEOUT_S = 10.0

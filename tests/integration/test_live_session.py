@@ -12,7 +12,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from app.bench.pipeline import free_loopback_port
+from app.runtime.transport import free_loopback_port
 from study.store import StudyStore
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -19,7 +19,7 @@ import zenoh
 from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
-from app.bench.pipeline import free_loopback_port, synthetic_cloud
+from app.bench.pipeline import synthetic_cloud
 from app.nodes.mcap_node import McapNode
 from app.recording import mcap_viewer
 from app.recording.mcap_io import (
@@ -47,7 +47,7 @@ from app.runtime.messages import (
     TrialEvent,
     topics,
 )
-from app.runtime.transport import TransportConfig, open_session
+from app.runtime.transport import TransportConfig, free_loopback_port, open_session
 
 ROOT = Path(__file__).resolve().parents[2]
 

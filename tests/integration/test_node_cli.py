@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.bench.pipeline import free_loopback_port, synthetic_cloud
+from app.bench.pipeline import synthetic_cloud
 from app.runtime.messages import Codec, Decoder, PerceptionTrack, topics
-from app.runtime.transport import TransportConfig, open_session
+from app.runtime.transport import TransportConfig, free_loopback_port, open_session
 
 ROOT = Path(__file__).resolve().parents[2]
 

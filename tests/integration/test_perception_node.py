@@ -10,10 +10,10 @@ import time
 import numpy as np
 import pytest
 
-from app.bench.pipeline import bench_transport_perception, free_loopback_port, synthetic_cloud
+from app.bench.pipeline import bench_transport_perception, synthetic_cloud
 from app.nodes.perception_node import PerceptionNode, perception_step, run_perception_node
 from app.runtime.messages import Array, Codec, Decoder, Header, PerceptionTrack, RobotState, topics
-from app.runtime.transport import TransportConfig, open_session
+from app.runtime.transport import TransportConfig, free_loopback_port, open_session
 from perception.pipeline import Perception, PerceptionConfig
 
 NS = "pytest-perception"

@@ -211,7 +211,7 @@ def test_stream_contract_errors_name_the_field():
 # --- over Zenoh ---------------------------------------------------------------------------
 
 def _free_port() -> int:
-    from app.bench.pipeline import free_loopback_port
+    from app.runtime.transport import free_loopback_port
 
     return free_loopback_port()
 

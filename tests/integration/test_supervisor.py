@@ -17,10 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from app.bench.pipeline import free_loopback_port
 from app.runtime.heartbeat import HeartbeatMonitor
 from app.runtime.supervisor import NodeSpec, Supervisor, SupervisorConfig, describe_exit, hang_reason, restart_delay
-from app.runtime.transport import TransportConfig, open_session
+from app.runtime.transport import TransportConfig, free_loopback_port, open_session
 
 NS = "pytest-supervisor"
 CHILD = str(Path(__file__).resolve().parent / "heartbeat_child.py")

@@ -1,5 +1,6 @@
 """``handover ablation``: several policies on the very same trials, one table (the paper's
-Tables 1-2 style), written as Markdown with the command that produced it.
+Tables 1-2 style), written as the Ablation JSON with the command, seed, software and machine
+that produced it; `handover results` renders it into docs/results.md.
 
 A row is ``label=policy`` (any name ``handover trials --policy`` takes). The default rows are
 the baselines and the committed checkpoints, with the snapshots a training run leaves

@@ -82,9 +82,8 @@ class SupervisorConfig:
     # threads each node's numeric libraries may run (torch's and Open3D's OpenMP, OpenBLAS,
     # MKL): batch-1 inference is no faster on two (the shipped actor takes about 1 ms a call
     # either way, `handover bench policy --policy-threads N`), and with two the pipeline's
-    # capture-to-command p99 was
-    # twice as long (README), likely as OpenMP's workers spin a while after each call on the
-    # core the next node in the chain wakes on
+    # capture-to-command p99 doubles (`handover bench pipeline`), likely as OpenMP's workers
+    # spin a while after each call on the core the next node in the chain wakes on
     node_math_threads: int = 1
 
     def __post_init__(self):

@@ -242,9 +242,10 @@ def results_markdown(results: Results) -> str:
 
 def readme_block(results: Results) -> str:
     """What README.md holds between its headline markers (links relative to the repository root)."""
-    headline = headline_lines(results, "")
-    body = headline or ["No paper-suite trial runs under results/ yet."]
-    return "\n".join([BEGIN_MARKER, *body, "", f"More: [docs/results.md]({RESULTS_DOC}).", END_MARKER])
+    docs = [d for d in results.trials if is_paper_suite(d.doc)]
+    body = trials_table(docs, "") if docs else ["No paper-suite trial runs under results/ yet."]
+    more = f"Commands, seeds, software and machines, the ablation and the benchmarks: [docs/results.md]({RESULTS_DOC})."
+    return "\n".join([BEGIN_MARKER, *body, "", more, END_MARKER])
 
 
 def replace_block(text: str, block: str) -> str | None:

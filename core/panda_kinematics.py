@@ -55,6 +55,7 @@ def _origin(xyz, rpy) -> np.ndarray:
 
 
 ORIGINS = tuple(_origin(xyz, rpy) for xyz, rpy in JOINT_ORIGINS)
+_NEXT, _AFTER = [1, 2, 0], [2, 0, 1]  # the components a cross product pairs
 
 
 class PandaModel:
@@ -106,7 +107,33 @@ class PandaModel:
         p = T_hand[:3, :3] @ np.asarray(point_in_hand, dtype=float) + T_hand[:3, 3]
         axes = np.array([frames[i][:3, 2] for i in range(N_ARM)])  # joint i turns link i about its z
         arms = p - np.array([frames[i][:3, 3] for i in range(N_ARM)])
-        return np.vstack([np.cross(axes, arms).T, axes.T])
+        # axes x arms written out: np.cross's axis handling costs more than the products here
+        linear = axes[:, _NEXT] * arms[:, _AFTER] - axes[:, _AFTER] * arms[:, _NEXT]
+        return np.vstack([linear.T, axes.T])
+
+    def point_jacobians(self, qs, point_in_hand=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """(N, 6, 7): :meth:`point_jacobian` at each of N joint vectors, down the chain once for
+        all of them (the safety stage checks a planned motion's TCP speed at many samples)."""
+        qs = np.asarray(qs, dtype=float)
+        if qs.ndim != 2 or qs.shape[1] != N_ARM:
+            raise ValueError(f"expected (N, {N_ARM}) arm joint positions, got shape {qs.shape}")
+        n = len(qs)
+        T = np.broadcast_to(np.eye(4), (n, 4, 4))
+        rz = np.zeros((n, 4, 4))
+        rz[:, 2, 2] = rz[:, 3, 3] = 1.0
+        axes, origins = [], []
+        for i, origin in enumerate(ORIGINS):
+            T = T @ origin
+            if i < N_ARM:
+                c, s = np.cos(qs[:, i]), np.sin(qs[:, i])
+                rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1] = c, -s, s, c
+                T = T @ rz
+                axes.append(T[:, :3, 2])
+                origins.append(T[:, :3, 3])
+        p = T[:, :3, :3] @ np.asarray(point_in_hand, dtype=float) + T[:, :3, 3]
+        axes, arms = np.stack(axes, axis=1), p[:, None, :] - np.stack(origins, axis=1)
+        linear = axes[..., _NEXT] * arms[..., _AFTER] - axes[..., _AFTER] * arms[..., _NEXT]
+        return np.concatenate([linear.transpose(0, 2, 1), axes.transpose(0, 2, 1)], axis=1)
 
     def solve_ik(self, T_world_ee: np.ndarray, q_now, iterations: int = 8,
                  other_seeds: bool = True) -> tuple[np.ndarray, float, float]:

@@ -39,6 +39,9 @@ class ArmKinematics(Protocol):
     def point_jacobian(self, q: np.ndarray, point_in_hand) -> np.ndarray:
         """6x7 Jacobian (linear; angular) of a point fixed in the hand link's frame."""
 
+    def point_jacobians(self, qs: np.ndarray, point_in_hand) -> np.ndarray:
+        """(N, 6, 7): the point's Jacobian at each of N joint vectors."""
+
 
 class PandaRobotModel:
     def __init__(self, kinematics: ArmKinematics):
@@ -53,3 +56,8 @@ class PandaRobotModel:
     def tcp_velocity(self, q, dq) -> np.ndarray:
         linear = self.kinematics.point_jacobian(q, TCP_IN_HAND)[:3]
         return linear @ np.asarray(dq, dtype=float)
+
+    def tcp_velocities(self, qs, dqs) -> np.ndarray:
+        """(N, 3): the TCP's velocity at each of N joint positions and velocities."""
+        jacobians = self.kinematics.point_jacobians(qs, TCP_IN_HAND)
+        return np.array([J[:3] @ np.asarray(dq, dtype=float) for J, dq in zip(jacobians, dqs)])

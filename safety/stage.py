@@ -63,6 +63,9 @@ class RobotModel(Protocol):
     def tcp_velocity(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """(3,) linear velocity of the hand (TCP) at joints q moving with dq."""
 
+    def tcp_velocities(self, qs: np.ndarray, dqs: np.ndarray) -> np.ndarray:
+        """(N, 3): :meth:`tcp_velocity` at each of N joint positions and velocities."""
+
 
 @dataclasses.dataclass(frozen=True)
 class PersonView:
@@ -148,8 +151,8 @@ class SafetyStage:
         """A new trial: its robot starts with the gripper open (holds and stops keep it so)."""
         self.gripper_closed = False
 
-    def _tcp_speed(self, q: np.ndarray, dq: np.ndarray) -> float:
-        return float(np.linalg.norm(self.robot.tcp_velocity(q, dq)))
+    def _tcp_speeds(self, qs: np.ndarray, dqs: np.ndarray) -> np.ndarray:
+        return np.array([float(np.linalg.norm(v)) for v in self.robot.tcp_velocities(qs, dqs)])
 
     def _hold(self, q_now: np.ndarray, reason: str, protective: bool = False, **extra) -> JointDecision:
         c, p = self.config, self.config.profile
@@ -250,7 +253,7 @@ class SafetyStage:
             return JointDecision(None, float(duration), close, protective_stop=False, **scales, **shared)
         if self.robot is not None:
             try:
-                traj = plan_with_cartesian_cap(q0, dq0, ddq0, q, self._tcp_speed, PANDA_LIMITS, p,
+                traj = plan_with_cartesian_cap(q0, dq0, ddq0, q, self._tcp_speeds, PANDA_LIMITS, p,
                                                sep.scale, c.margins, samples=c.cap_samples,
                                                minimum_duration_s=float(duration))
             except TrajectoryError as e:

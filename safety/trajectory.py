@@ -219,13 +219,14 @@ def scale_for_jacobian_norm(max_jacobian_norm: float, limits: PandaLimits = PAND
 
 
 def plan_with_cartesian_cap(q0, dq0, ddq0, q_target,
-                            ee_speed: Callable[[np.ndarray, np.ndarray], float],
+                            ee_speeds: Callable[[np.ndarray, np.ndarray], np.ndarray],
                             limits: PandaLimits = PANDA_LIMITS,
                             profile: HRISpeedProfile = DEFAULT_PROFILE, scale: float = 1.0,
                             margins: JointMargins = DEFAULT_MARGINS,
                             samples: int = 100, iterations: int = 6,
                             minimum_duration_s: float | None = None) -> JointTrajectory:
-    """Plan, measure the peak TCP speed ``ee_speed(q, dq)`` at ``samples`` points, and lower
+    """Plan, measure the peak TCP speed ``ee_speeds(qs, dqs)`` (N samples -> N speeds) at
+    ``samples`` points, and lower
     the velocity scale until the peak is under the profile's cap (5 % safety factor per
     retry). Sampling is a check, not a proof; combine with :func:`scale_for_jacobian_norm`
     where a guaranteed bound is needed. Raises :class:`TrajectoryError` if it cannot."""
@@ -234,7 +235,8 @@ def plan_with_cartesian_cap(q0, dq0, ddq0, q_target,
     for _ in range(iterations):
         traj = plan_joint_trajectory(q0, dq0, ddq0, q_target, limits, profile, s, margins, minimum_duration_s)
         ts = np.linspace(0.0, traj.duration, samples)
-        peak = max(float(ee_speed(*traj.sample(t)[:2])) for t in ts)
+        qs, dqs, _ = traj.sample_many(ts)
+        peak = float(max(ee_speeds(qs, dqs)))
         if peak <= cap:
             return traj
         s = min(s, s * cap / peak * 0.95)

@@ -92,6 +92,10 @@ class PandaKinematics:
                                                [0.0] * 9, [0.0] * 9, physicsClientId=self._client_id)
         return np.vstack([np.asarray(linear)[:, :len(ARM_JOINTS)], np.asarray(angular)[:, :len(ARM_JOINTS)]])
 
+    def point_jacobians(self, qs, point_in_hand=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """(N, 6, 7): :meth:`point_jacobian` at each of N joint vectors."""
+        return np.array([self.point_jacobian(q, point_in_hand) for q in qs])
+
     def solve_ik(self, T_world_ee: np.ndarray, q_now, iterations: int = 8,
                  other_seeds: bool = True) -> tuple[np.ndarray, float, float]:
         """Joint positions reaching the hand pose from ``q_now``, with the residual position

@@ -128,3 +128,11 @@ def test_ik_of_an_unreachable_pose_stays_within_the_limits_and_says_how_far_it_i
 def test_a_joint_vector_of_the_wrong_length_is_refused(model):
     with pytest.raises(ValueError):
         model.forward(np.zeros(9))
+
+
+def test_the_batched_jacobians_are_the_jacobians_one_by_one():
+    model = PandaModel(HOME_JOINTS)
+    qs = np.random.default_rng(3).uniform(Q_MIN, Q_MAX, (25, 7))
+    batched = model.point_jacobians(qs, (0.0, 0.0, 0.105))
+    one_by_one = np.array([model.point_jacobian(q, (0.0, 0.0, 0.105)) for q in qs])
+    np.testing.assert_allclose(batched, one_by_one, rtol=0, atol=1e-12)

@@ -105,7 +105,8 @@ def test_cartesian_cap():
     def ee_speed(q, dq):
         return jn * float(np.linalg.norm(dq))
 
-    traj = plan_with_cartesian_cap(READY, REST, REST, READY + 0.5, ee_speed)
+    traj = plan_with_cartesian_cap(READY, REST, REST, READY + 0.5,
+                                   lambda qs, dqs: np.array([ee_speed(q, dq) for q, dq in zip(qs, dqs)]))
     ts = np.linspace(0, traj.duration, 500)
     assert max(ee_speed(*traj.sample(t)[:2]) for t in ts) <= P.cartesian_speed_cap_mps * 1.01
     s = scale_for_jacobian_norm(jn)

@@ -135,6 +135,9 @@ def test_pose_delta_round_trip(t, rx, ry, rz):
 @FEW
 @given(poses())
 def test_delta_pose_round_trip_from_pose(T):
+    # within about 1e-6 of ry = +-pi/2 the xyz angles are singular: folding the roll into rx
+    # there loses a rotation of the order of that distance
+    assume(abs(T[0, 2]) < 1.0 - 1e-6)
     np.testing.assert_allclose(pose_from_delta(delta_from_pose(T)), T, atol=1e-7)
 
 

@@ -6,9 +6,7 @@ from __future__ import annotations
 import functools
 import os
 import platform
-import shlex
 import subprocess
-import sys
 from importlib import metadata
 from pathlib import Path
 
@@ -63,10 +61,3 @@ def machine_description() -> str:
     except OSError:
         model = None
     return f"{model or platform.processor() or platform.machine()}, {os.cpu_count()} cores"
-
-
-def command_line(argv: list[str] | None = None) -> str:
-    """The command that is running, as a shell would take it back (``sys.argv`` by default): the
-    program's file name without its folder, then the arguments exactly as given."""
-    argv = sys.argv if argv is None else argv
-    return shlex.join([Path(argv[0]).name, *argv[1:]]) if argv else ""

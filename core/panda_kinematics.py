@@ -71,7 +71,9 @@ class PandaModel:
         self._last: tuple[bytes | None, list[np.ndarray]] = (None, [])
 
     def _chain(self, q) -> list[np.ndarray]:
-        """World 4x4 frames of links 0..8 at arm joints q (PyBullet's link indices)."""
+        """World 4x4 frames of links 0..8 at arm joints q (PyBullet's link indices). One vector at a
+        time with scalar cos and sin: IK walks it every step, and the batched walk of
+        :meth:`point_jacobians` costs more than twice as much for a single vector."""
         q = np.asarray(q, dtype=float)
         key = q.tobytes()
         last_key, frames = self._last

@@ -9,8 +9,9 @@ import time
 
 import numpy as np
 
-from app.version import command_line, machine_description, software_version
+from app.version import machine_description, software_version
 from core.camera import frame_to_points
+from core.provenance import command_line
 from core.suite import HOUSEHOLD_OBJECTS, MOVING_SETTINGS, SETTINGS
 from sim_handover.camera import RaycastCamera
 from sim_handover.expert import ExpertPlanner

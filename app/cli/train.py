@@ -9,9 +9,10 @@ import tyro
 
 from app.cli.common import write_json
 from app.policies import POLICY_NAMES, gate_config
-from app.version import command_line, machine_description, software_version, source_commit
+from app.version import machine_description, software_version, source_commit
 from core.config import as_dict, load_config, toml_text
 from core.errors import ConfigError, InputError, UsageError
+from core.provenance import command_line
 
 
 def train(config: Path, resume: bool = False, out: Path | None = None, progress: bool = True) -> None:

@@ -196,7 +196,7 @@ def ablation(rows: tuple[str, ...] = (), objects: str = "all", settings: str = "
         progress: show the progress bars.
     """
     from app.eval.ablation import DEFAULT_ROWS, STATIC_NOTE, ablation_document, ablation_table, parse_rows, row_summary
-    from app.version import command_line
+    from core.provenance import command_line
     from sim_handover.trial.batch import expand_trials, trials_document
     from sim_handover.trial.runner import TrialConfig
 

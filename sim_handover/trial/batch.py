@@ -7,7 +7,6 @@ import contextlib
 import dataclasses
 import multiprocessing as mp
 import os
-import shlex
 import sys
 import traceback
 from collections import defaultdict
@@ -18,6 +17,7 @@ from tqdm import tqdm
 
 from core.interface import Policy
 from core.outcomes import summarize
+from core.provenance import command_line
 from sim_handover.motions import TrialSpec
 from sim_handover.objects import resolve_object
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult, TrialRunner
@@ -129,7 +129,7 @@ def trials_document(results: list[TrialResult | dict], policy: str, checkpoint: 
     ``command``: the command line that ran them (default: this process's, program file name
     without its folder), so that a committed result says how to reproduce it."""
     if command is None:
-        command = shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else ""
+        command = command_line()
     trials = [trial_record(r) for r in results]
     return {"schema": TRIALS_SCHEMA, "policy": policy, "checkpoint": _repository_relative(checkpoint), "version": version, "seed": seed,
             "mode": mode, "config": config, "machine": machine, "command": command, "trials": trials,

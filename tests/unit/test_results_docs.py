@@ -202,7 +202,7 @@ def test_unreadable_documents_and_broken_markers_raise(tree):
 def test_the_writers_record_command_seed_version_and_machine(monkeypatch):
     from app.bench.benches import BENCH_SCHEMA as WRITTEN_BENCH_SCHEMA
     from app.bench.benches import _bench_document
-    from app.version import command_line
+    from core.provenance import command_line
     from sim_handover.trial.batch import TRIALS_SCHEMA as WRITTEN_TRIALS_SCHEMA
     from sim_handover.trial.batch import trials_document
 

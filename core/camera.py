@@ -83,8 +83,19 @@ class CameraConfig:
     # Threads for Open3D's BVH build and ray cast. 1 keeps a trial on one core, so that
     # trials run in parallel processes do not oversubscribe the CPU; 0 = Open3D's choice.
     raycast_threads: int = 1
+    # The simulated camera's transport faults, applied by the simulator in every mode (a real
+    # camera brings its own): this fraction of frames never arrives; each arriving frame comes
+    # latency_s after its capture, plus a uniformly drawn jitter of up to latency_jitter_s, and
+    # frames stay in capture order.
+    drop_fraction: float = 0.0
+    latency_s: float = 0.0
+    latency_jitter_s: float = 0.0
 
     def __post_init__(self):
+        if not 0.0 <= self.drop_fraction < 1.0:
+            raise ValueError(f"drop_fraction must be in [0, 1), got {self.drop_fraction}")
+        if self.latency_s < 0 or self.latency_jitter_s < 0:
+            raise ValueError(f"latency_s and latency_jitter_s must be >= 0, got {self.latency_s}, {self.latency_jitter_s}")
         if self.width <= 0 or self.height <= 0:
             raise ValueError("width and height must be positive")
         if not 0.0 < self.depth_min_m < self.depth_max_m:
@@ -97,6 +108,11 @@ class CameraConfig:
         up = np.asarray(self.up, dtype=float)
         if np.linalg.norm(np.cross(forward, up)) <= 1e-9 * np.linalg.norm(forward) * np.linalg.norm(up):
             raise ValueError("look_at must differ from position and not lie along up")
+
+    @property
+    def faulty(self) -> bool:
+        """Some frames are dropped or late."""
+        return self.drop_fraction > 0 or self.latency_s > 0 or self.latency_jitter_s > 0
 
     def intrinsics(self) -> np.ndarray:
         """3x3 pinhole matrix K (float64)."""

@@ -37,6 +37,9 @@ class GraspConfig:
     antipodal_cos: float = 0.94  # opposite normals within ~20 degrees: inside the friction cone
     object_clearance_m: float = 0.003
     hand_clearance_m: float = 0.025
+    # a fingertip pinch's clearance: two fingertips are all of the hand near a small object,
+    # and at 25 mm no grasp of a 2-5 cm object stays clear of them
+    fingertip_clearance_m: float = 0.010
     standoff_m: float = 0.08  # the expert's approach line, kept clear of the hand
     max_grasps: int = 400
     pad_support_m: float = 0.005  # the object must extend this far along each pad's width
@@ -129,14 +132,15 @@ def _pads_supported(grasps: np.ndarray, widths: np.ndarray, scene, config: Grasp
     return ok
 
 
-def away_from_hand(grasps: np.ndarray, hand_points_obj: np.ndarray, config: GraspConfig = GraspConfig()) -> np.ndarray:
-    """The grasps whose gripper and wrist keep ``hand_clearance_m`` from the person's hand at the
+def away_from_hand(grasps: np.ndarray, hand_points_obj: np.ndarray, clearance_m: float,
+                   config: GraspConfig = GraspConfig()) -> np.ndarray:
+    """The grasps whose gripper and wrist keep ``clearance_m`` from the person's hand at the
     grasp and all along the final approach line from the standoff."""
     keep = np.ones(len(grasps), dtype=bool)
     for back in np.linspace(0.0, config.standoff_m, 3):
         if keep.any():
             shifted = grasps[keep] @ make_pose((0, 0, -back))
-            keep[keep] = ~gripper_collides(shifted, hand_points_obj, config.hand_clearance_m)
+            keep[keep] = ~gripper_collides(shifted, hand_points_obj, clearance_m)
     return grasps[keep]
 
 

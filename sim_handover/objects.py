@@ -286,12 +286,16 @@ def load_object_spec(path: Path | str) -> ObjectModel:
 
 
 def resolve_object(name: str) -> ObjectModel:
-    """Library name, ``pool_NNN``, or a path to a TOML object spec."""
+    """Library name, ``pool_NNN``, ``proc-<family>-<seed>``, or a path to a TOML object spec."""
     if name in _HOUSEHOLD:
         return household_object(name)
     if name.startswith("pool_"):
         return pool_object(name)
+    if name.startswith("proc-"):
+        from sim_handover.procedural import procedural_object  # it builds on this module: import it late
+
+        return procedural_object(name)
     if name.endswith(".toml"):
         return load_object_spec(name)
     raise KeyError(f"unknown object {name!r}; library objects: {', '.join(HOUSEHOLD_OBJECTS)}, "
-                   "pool_NNN (random_urdfs), or a .toml object spec")
+                   "pool_NNN (random_urdfs), proc-<family>-<seed> (procedural), or a .toml object spec")

@@ -85,6 +85,9 @@ class WorldConfig:
     # holding the object to 2-4x its rated acceleration
     hand_opening_s: float = 0.2
     hand_retract_speed_mps: float = 0.25
+    # a moving person slows to a stop over this long once the robot touches the object, as
+    # people do within a few tenths of a second (0: the person keeps moving)
+    giver_yield_s: float = 0.3
 
     def __post_init__(self):
         if self.hand_opening_s < 0:
@@ -94,7 +97,7 @@ class WorldConfig:
                              f"got {self.gripper_contact_force_n}")
         if self.gripper_force_ramp_s < 0:
             raise ValueError(f"gripper_force_ramp_s must be at least 0, got {self.gripper_force_ramp_s}")
-        for name in ("hold_stiffness_n_per_m", "hold_damping_ns_per_m", "hold_rotational_stiffness_nm_per_rad",
+        for name in ("giver_yield_s", "hold_stiffness_n_per_m", "hold_damping_ns_per_m", "hold_rotational_stiffness_nm_per_rad",
                      "hold_rotational_damping_nms_per_rad", "hold_torque_nm", "grip_force_n"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be at least 0, got {getattr(self, name)}")
@@ -166,7 +169,13 @@ class HandoverWorld:
         # held object and the hand holding it
         self.T_obj_hand = grip.T_obj_hand(obj.extents)
         R_hand = R_world_hand(hold)
-        self.R_world_obj = R_hand @ self.T_obj_hand[:3, :3].T
+        self.R_world_obj_start = R_hand @ self.T_obj_hand[:3, :3].T
+        self.R_world_obj = self.R_world_obj_start  # where the person holds it turned now
+        # the person's own time along their path: the trial's until the robot touches the
+        # object, then slowing to a stop over giver_yield_s
+        self.giver_time = 0.0
+        self.touched_at: float | None = None
+        self.giver_still_at: float | None = None  # when a yielding person came to rest
         self.object = self._create_body(list(obj.parts), mass=obj.mass_kg, rgba=(0.2, 0.5, 0.9, 1),
                                         friction=obj.friction)
         self.hand_parts = hand_parts_for(obj, grip)
@@ -260,8 +269,8 @@ class HandoverWorld:
     # --- poses ----------------------------------------------------------------------------
 
     def T_world_obj_held(self, t: float) -> np.ndarray:
-        """Where the person's hand keeps the object at time t (before release)."""
-        return make_pose(self.motion.position(t), self.R_world_obj)
+        """Where the person's hand keeps the object at time t of their path (before release)."""
+        return make_pose(self.motion.position(t), self.motion.rotation(t) @ self.R_world_obj_start)
 
     def T_world_obj(self) -> np.ndarray:
         return pose_from_pb(*self.p.getBasePositionAndOrientation(self.object))
@@ -394,8 +403,13 @@ class HandoverWorld:
         cid = self._client_id
         t_next = self.time + self.dt
         if not self.released:
-            # the held orientation is fixed, so per step only the two positions change
-            position = self.motion.position(t_next)
+            self.giver_time += self.dt * self._giver_pace(t_next)
+            position = self.motion.position(self.giver_time)
+            if self.motion.rotates:
+                self.R_world_obj = self.motion.rotation(self.giver_time) @ self.R_world_obj_start
+                T_world_hand = make_pose(position, self.R_world_obj) @ self.T_obj_hand
+                self._hand_orn_xyzw = pb_from_pose(T_world_hand)[1]
+                self._hand_offset_world = T_world_hand[:3, 3] - position
             self._hold(position, moving=True, strength=1.0)
             pb.resetBasePositionAndOrientation(self.hand, position + self._hand_offset_world, self._hand_orn_xyzw,
                                                physicsClientId=cid)
@@ -436,18 +450,32 @@ class HandoverWorld:
                 self.follower.reflex(q)
                 self.reflexes += 1
         contacts = self.contact_state()
+        if self.touched_at is None and (any(contacts.finger_contacts) or contacts.robot_pushes_object):
+            self.touched_at = self.time
         if self.gripper_closed and self._grip_building_since is None and self._grip_may_build(contacts):
             self._grip_building_since = self.time
         self._apply_release_rule(contacts)
         return contacts
 
+    def _giver_pace(self, t: float) -> float:
+        """How fast the person moves along their path at time t: 1 until the robot touches the
+        object, then a half-cosine down to 0 over giver_yield_s (no jolt at either end)."""
+        yield_s = self.config.giver_yield_s
+        if self.touched_at is None or yield_s <= 0:
+            return 1.0
+        s = (t - self.touched_at) / yield_s
+        if s < 1.0:
+            return 0.5 * (1.0 + np.cos(np.pi * s))
+        if self.giver_still_at is None:
+            self.giver_still_at = self.touched_at + yield_s
+        return 0.0
+
     def _apply_release_rule(self, c: ContactState) -> None:
         if self.released:
             return
-        if c.robot_pushes_object:
-            self._release()
-            return
-        if all(c.finger_region_contacts):
+        # HandoverSim's rule: both fingers inside the region between them, or another robot
+        # part pushing the object, held for release_hold_s (its code times the push too)
+        if all(c.finger_region_contacts) or c.robot_pushes_object:
             self._release_timer += self.dt
             if self._release_timer >= self.config.release_hold_s - 1e-9:
                 self._release()

@@ -6,6 +6,7 @@ The simulator is imported inside each command, so that starting a robot-side nod
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import json
 import sys
@@ -27,6 +28,7 @@ if TYPE_CHECKING:
 
 def trials(
     policy: str,
+    suite: str | None = None,
     objects: str = "all",
     settings: str = "all",
     repeats: int = 1,
@@ -46,12 +48,17 @@ def trials(
 
     Args:
         policy: expert, servo, gaddpg (the shipped checkpoint) or a gaddpg checkpoint path (*.pt).
-        objects: 'all', or comma-separated library names / pool_NNN (random_urdfs pool).
-        settings: 'all', or comma-separated: left, middle, right, left_to_right, right_to_left.
+        suite: a named suite with its own objects, settings, repeats, seed and camera: paper,
+            generalization, faults or validation (sim_handover/suites.py); replaces --objects,
+            --settings, --repeats and --seed.
+        objects: 'all' (the paper's ten), comma-separated library names / pool_NNN (random_urdfs
+            pool) / proc-<family>-<seed>, or procedural:N (N generated objects, training seeds).
+        settings: 'all' (the paper's five: left, middle, right, left_to_right, right_to_left),
+            comma-separated names / gen-<family>-<seed>, or random:N (N generated motions).
         repeats: trials per object and setting.
         seed: batch seed; each trial's seed derives from it, the object, setting and repeat.
         object_spec: TOML file of a user object (mesh or URDF); replaces --objects.
-        trial_spec: TOML file of a user motion (timed waypoints); replaces --settings.
+        trial_spec: a user motion: TOML (timed waypoints) or CSV (motion capture); replaces --settings.
         mode: lockstep (in-process, simulated time), or realtime: through the live pipeline
             (perception, policy and safety nodes over Zenoh), in wall-clock time.
         workers: parallel trial processes.
@@ -62,9 +69,9 @@ def trials(
         config: TOML overriding the trial configuration ([world], [camera], [judge], ...).
         progress: show the progress bar.
     """
-    from sim_handover.motions import load_trial_spec
+    from sim_handover.mocap import load_motion_spec
     from sim_handover.objects import load_object_spec
-    from sim_handover.trial.batch import expand_trials, format_table, trials_document
+    from sim_handover.trial.batch import expand_trials, format_table, refused_objects, trials_document
     from sim_handover.trial.runner import TrialConfig
 
     if seed < 0 or repeats < 1 or workers < 1:
@@ -77,12 +84,22 @@ def trials(
     if participant is not None and db is None:
         raise UsageError("--participant needs --db")
     trial_config = load_config(TrialConfig, config)
-    spec = load_trial_spec(trial_spec, trial_config.motion) if trial_spec else None
+    spec = load_motion_spec(trial_spec, trial_config.motion) if trial_spec else None
     if object_spec:
         load_object_spec(object_spec)  # fail early, with the file's own message
-    object_names = [str(object_spec)] if object_spec else choose(objects, HOUSEHOLD_OBJECTS, "object")
-    setting_names = [spec.name] if spec else choose(settings, SETTINGS, "setting")
-    keys = expand_trials(object_names, setting_names, repeats, seed)
+    if suite is not None:
+        named = _named_suite(suite, objects, settings, repeats, seed, object_spec, trial_spec)
+        trial_config = dataclasses.replace(trial_config, camera=dataclasses.replace(trial_config.camera, **dict(named.camera)))
+        object_names, setting_names, repeats, seed = list(named.objects), list(named.settings), named.repeats, named.seed
+    else:
+        object_names = [str(object_spec)] if object_spec else choose(objects, HOUSEHOLD_OBJECTS, "object")
+        setting_names = [spec.name] if spec else choose(settings, SETTINGS, "setting")
+    refused = refused_objects(object_names, trial_config, workers, progress)
+    for name, reason in refused.items():
+        print(f"refused {name}: {reason}", file=sys.stderr)
+    keys = expand_trials([o for o in object_names if o not in refused], setting_names, repeats, seed)
+    if not keys:
+        raise InputError("no object left to offer: " + "; ".join(refused.values()))
     with contextlib.ExitStack() as stack:
         record = None
         if db is not None:
@@ -99,13 +116,26 @@ def trials(
         else:
             results = lockstep_trials(keys, policy, trial_config, spec, video, workers, progress, record)
     doc = trials_document(results, policy=policy, checkpoint=checkpoint_of(policy), version=software_version(), seed=seed,
-                          mode=mode, config=as_dict(trial_config), machine=machine_description())
+                          mode=mode, config=as_dict(trial_config), machine=machine_description(), suite=suite,
+                          refused=refused)
     print(format_table(doc))
     errors = [t for t in doc["trials"] if t["outcome"] == "error"]
     for t in errors[:3]:
         print(f"\nerror in {t['object']}/{t['setting']}/r{t['repeat']}:\n{t['error']}", file=sys.stderr)
     if out:
         write_json(out, doc)
+
+
+def _named_suite(name: str, objects: str, settings: str, repeats: int, seed: int, object_spec, trial_spec):
+    from sim_handover.suites import suite
+
+    if (objects, settings, repeats, seed) != ("all", "all", 1, 0) or object_spec or trial_spec:
+        raise UsageError("--suite brings its own objects, settings, repeats and seed: "
+                         "no --objects, --settings, --repeats, --seed, --object-spec or --trial-spec")
+    try:
+        return suite(name)
+    except KeyError as e:
+        raise UsageError(e.args[0]) from None
 
 
 def _record_trial(store, session_id: int, result) -> None:
@@ -286,7 +316,7 @@ def trace(policy: str, object: str | None = None, setting: str | None = None, re
     Args:
         policy: as for `handover trials`.
         object: one trial's object: a library name, pool_NNN, or the TOML file of a user object.
-        setting: one trial's setting: left, middle, right, left_to_right or right_to_left.
+        setting: one trial's setting: left, middle, right, left_to_right, right_to_left or gen-<family>-<seed>.
         repeat: one trial's repeat index (with --seed: the same trial as `handover trials`).
         seed: batch seed of the one trial.
         trials: a Trials JSON (`handover trials --out`) whose trials to trace, in place of --object
@@ -343,8 +373,8 @@ def _one_trial_key(object: str | None, setting: str | None, repeat: int, seed: i
         raise UsageError("give --object and --setting (one trial), or --trials FILE")
     if seed < 0 or repeat < 0:
         raise UsageError(f"--seed and --repeat must be >= 0 (got {seed}, {repeat})")
-    if setting not in SETTINGS:
-        raise UsageError(f"unknown setting {setting!r}; choose one of: {', '.join(SETTINGS)}")
+    if setting == "all" or len(choose(setting, SETTINGS, "setting")) != 1:
+        raise UsageError(f"trace: one setting per trial, not {setting!r} (or --trials FILE)")
     if object.endswith(".toml"):
         load_object_spec(Path(object))
     elif object == "all" or len(choose(object, HOUSEHOLD_OBJECTS, "object")) != 1:
@@ -373,7 +403,7 @@ def _trials_to_trace(path: Path, outcome: str, trial_config: TrialConfig) -> lis
                          "differ); pass the --config they ran with")
     if not keys:
         raise UsageError(f"--trials {path}: no {outcome} trials to trace")
-    motions = sorted({k.setting for k in keys} - set(SETTINGS))
+    motions = sorted({k.setting for k in keys} - set(SETTINGS) - {k.setting for k in keys if k.setting.startswith("gen-")})
     if motions:
         raise UsageError(f"--trials {path}: trials of a user motion ({', '.join(motions)}) cannot be traced yet")
     return keys

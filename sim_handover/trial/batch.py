@@ -18,9 +18,10 @@ from tqdm import tqdm
 from core.interface import Policy
 from core.outcomes import summarize
 from core.provenance import command_line
+from sim_handover.mocap import MocapSpec
 from sim_handover.motions import TrialSpec
 from sim_handover.objects import resolve_object
-from sim_handover.trial.runner import TrialConfig, TrialKey, TrialResult, TrialRunner
+from sim_handover.trial.runner import NotOfferable, TrialConfig, TrialKey, TrialResult, TrialRunner, offerable_grips
 from sim_handover.trial.video import ClipRecorder
 
 TRIALS_SCHEMA = "handover.trials/1"
@@ -37,7 +38,7 @@ class BatchJob:
     key: TrialKey
     make_policy: Callable[[], Policy]
     config: TrialConfig
-    trial_spec: TrialSpec | None
+    trial_spec: TrialSpec | MocapSpec | None
     video_dir: Path | None
     make_to_joints: Callable[[], Callable] | None = None  # the safety stage, fresh for each trial
 
@@ -101,6 +102,24 @@ def run_batch(jobs: list[BatchJob], workers: int = 1, progress: bool = True,
     return results
 
 
+def _refusal(job: tuple[str, TrialConfig]) -> str | None:
+    """Why the person cannot offer the object (None: they can); its grasp sets get cached."""
+    name, config = job
+    try:
+        offerable_grips(resolve_object(name), config)
+    except NotOfferable as e:
+        return str(e)
+    return None
+
+
+def refused_objects(objects: list[str], config: TrialConfig, workers: int = 1, progress: bool = True) -> dict[str, str]:
+    """The objects no one can offer, with the reason, checked once before a batch (in
+    ``workers`` processes: the first check of an object samples its grasp sets)."""
+    jobs = [(name, config) for name in dict.fromkeys(objects)]
+    reasons = in_workers(_refusal, jobs, workers, progress, desc="objects")
+    return {name: reason for (name, _), reason in zip(jobs, reasons) if reason is not None}
+
+
 def error_trial(key: TrialKey, message: str) -> dict:
     return {"object": key.object, "setting": key.setting, "repeat": key.repeat, "seed": key.trial_seed,
             "outcome": "error", "failures": [], "time_to_handover_s": None, "grasp_attempts": 0,
@@ -123,17 +142,20 @@ def _repository_relative(path: str | None) -> str | None:
 
 def trials_document(results: list[TrialResult | dict], policy: str, checkpoint: str | None, version: str,
                     seed: int, mode: str, config: dict, machine: str | None = None,
-                    command: str | None = None) -> dict:
+                    command: str | None = None, suite: str | None = None,
+                    refused: dict[str, str] | None = None) -> dict:
     """``machine``: what ran the trials (CPU model, cores); outcomes of the same trials can differ
     across CPU types, since the policy's actions differ by float rounding and trials amplify it.
     ``command``: the command line that ran them (default: this process's, program file name
-    without its folder), so that a committed result says how to reproduce it."""
+    without its folder), so that a committed result says how to reproduce it. ``suite``: the
+    named suite the trials are (sim_handover/suites.py); ``refused``: objects left out because
+    no one can offer them, with the reason."""
     if command is None:
         command = command_line()
     trials = [trial_record(r) for r in results]
     return {"schema": TRIALS_SCHEMA, "policy": policy, "checkpoint": _repository_relative(checkpoint), "version": version, "seed": seed,
-            "mode": mode, "config": config, "machine": machine, "command": command, "trials": trials,
-            "summary": summarize(trials)}
+            "mode": mode, "config": config, "machine": machine, "command": command, "suite": suite,
+            "refused": refused or {}, "trials": trials, "summary": summarize(trials)}
 
 
 def format_table(doc: dict) -> str:

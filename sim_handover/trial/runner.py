@@ -8,6 +8,7 @@ wall-clock time, with joint commands arriving from the safety node.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hashlib
 import os
@@ -27,7 +28,9 @@ from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps, with
 from sim_handover.hand import Grip, candidate_grips, hand_parts_for, sample_hold
 from sim_handover.joint_meter import JointMeter
 from sim_handover.judge import JudgeConfig, OutcomeJudge
-from sim_handover.motions import MotionConfig, TrialSpec, setting_motion
+from sim_handover.mocap import MocapSpec
+from sim_handover.motion_families import resolve_motion
+from sim_handover.motions import MotionConfig, TrialSpec
 from sim_handover.objects import ObjectModel, resolve_object
 from sim_handover.shapes import body_mesh
 from sim_handover.world import HandoverWorld, WorldConfig
@@ -110,20 +113,59 @@ def _cached(name: str, compute: Callable[[], np.ndarray]) -> np.ndarray:
     return _IN_MEMORY[path].copy()
 
 
-def grasp_set(model: ObjectModel, grip: Grip, config: GraspConfig) -> np.ndarray:
-    """The object's antipodal grasps that keep clear of the hand holding it with ``grip``,
-    cached on disk (by geometry, grip and config) and in memory."""
+def _hand_digest(hand_parts: list, T_obj_hand: np.ndarray, clearance_m: float) -> str:
+    """The hand's shape and its place on the object (mirror-image grips share a shape)."""
+    key = hashlib.sha256(repr(clearance_m).encode())
+    key.update(np.asarray(T_obj_hand, dtype=float).round(9).tobytes())
+    for part in hand_parts:
+        key.update(np.asarray(part.size, dtype=float).round(9).tobytes())
+        key.update(np.asarray(part.pose, dtype=float).round(9).tobytes())
+    return key.hexdigest()[:12]
+
+
+def object_grasps(model: ObjectModel, config: GraspConfig) -> np.ndarray:
+    """The object's antipodal grasps, cached on disk (by geometry and config) and in memory."""
     digest = _geometry_digest(model, config)
     # seeded by the geometry itself: the same shape always gets the same grasps
-    on_object = lambda: sample_grasps(model.mesh, np.random.default_rng(int(digest[:16], 16)), config)  # noqa: E731
+    return _cached(digest[:24], lambda: sample_grasps(model.mesh, np.random.default_rng(int(digest[:16], 16)), config))
+
+
+def grasp_set(model: ObjectModel, grip: Grip, config: GraspConfig) -> np.ndarray:
+    """The object's grasps that keep clear of the hand holding it with ``grip``, cached on disk
+    (by geometry, hand and config) and in memory."""
+    hand, T_obj_hand = hand_parts_for(model, grip), grip.T_obj_hand(model.extents)
+    clearance = config.fingertip_clearance_m if grip.kind == "pinch" else config.hand_clearance_m
 
     def away_from_this_hand() -> np.ndarray:
-        hand_mesh = body_mesh(hand_parts_for(model, grip)).transformed(grip.T_obj_hand(model.extents))
+        hand_mesh = body_mesh(hand).transformed(T_obj_hand)
         hand_points, _ = hand_mesh.sample_surface(1500, np.random.default_rng(0))
-        return away_from_hand(_cached(digest[:24], on_object), hand_points, config)
+        return away_from_hand(object_grasps(model, config), hand_points, clearance, config)
 
-    grip_id = f"{grip.held_axis}{grip.held_sign:+d}{grip.pinch_axis}"
-    return _cached(f"{digest[:24]}_grip{grip_id}", away_from_this_hand)
+    digest = _geometry_digest(model, config)
+    return _cached(f"{digest[:24]}_hand{_hand_digest(hand, T_obj_hand, clearance)}", away_from_this_hand)
+
+
+class NotOfferable(ValueError):
+    """No way of holding the object leaves the robot enough grasps; the message says why."""
+
+
+def offerable_grips(model: ObjectModel, config: TrialConfig) -> list[Grip]:
+    """The grips a person would offer ``model`` with: those that leave the robot at least
+    ``min_free_grasps`` grasps, or else the one that leaves the most. Raises NotOfferable
+    when every grip covers all of them (or the object has no grasp at all)."""
+    free = {g: len(grasp_set(model, g, config.grasps)) for g in candidate_grips(model.extents)}
+    grips = [g for g, n in free.items() if n >= config.min_free_grasps]
+    if grips:
+        return grips
+    best = max(free, key=free.get)
+    if free[best] > 0:
+        return [best]
+    extents = " x ".join(f"{e * 100:.1f}" for e in model.extents)
+    if not len(object_grasps(model, config.grasps)):
+        reason = "the gripper finds no grasp on it (nothing 3-72 mm thick between parallel faces)"
+    else:
+        reason = f"every way of holding it ({', '.join(g.label for g in free)}) covers all its grasps"
+    raise NotOfferable(f"object {model.name!r} ({extents} cm) cannot be offered: {reason}")
 
 
 @dataclasses.dataclass
@@ -180,23 +222,16 @@ class TrialResult:
         }
 
 
-def build_world(key: TrialKey, config: TrialConfig, trial_spec: TrialSpec | None = None,
+def build_world(key: TrialKey, config: TrialConfig, trial_spec: TrialSpec | MocapSpec | None = None,
                 model: ObjectModel | None = None) -> tuple[HandoverWorld, np.random.Generator]:
     """The seeded scene of a trial: which object, how it is held, how the person moves."""
     rng = np.random.default_rng(key.trial_seed)
     model = model or resolve_object(key.object)
     # people offer an object so that it can be taken: only grips that leave grasps free
-    # (for a small object, whichever grip leaves the most)
-    free = {g: len(grasp_set(model, g, config.grasps)) for g in candidate_grips(model.extents)}
-    grips = [g for g, n in free.items() if n >= config.min_free_grasps]
-    if not grips:
-        best = max(free, key=free.get)
-        if free[best] == 0:
-            raise ValueError(f"object {model.name!r}: every way of holding it covers all its grasps")
-        grips = [best]
+    grips = offerable_grips(model, config)
     grip = grips[int(rng.integers(len(grips)))]
     hold = sample_hold(rng)
-    motion = trial_spec.motion(rng) if trial_spec is not None else setting_motion(key.setting, config.motion, rng)
+    motion = trial_spec.motion(rng) if trial_spec is not None else resolve_motion(key.setting, config.motion, rng)
     return HandoverWorld(config.world, model, grip, hold, motion), rng
 
 
@@ -240,7 +275,7 @@ class TrialRunner:
     """
 
     def __init__(self, key: TrialKey, policy: Policy | None, config: TrialConfig = TrialConfig(),
-                 trial_spec: TrialSpec | None = None, model: ObjectModel | None = None,
+                 trial_spec: TrialSpec | MocapSpec | None = None, model: ObjectModel | None = None,
                  to_joints: Callable[[ArmCommand, "TrialRunner"], JointCommand] | None = None,
                  camera_on: bool | None = None):
         self.key, self.policy, self.config = key, policy, config
@@ -252,6 +287,9 @@ class TrialRunner:
             camera_on = policy.needs_camera if config.camera_on is None else config.camera_on
         self.camera = RaycastCamera(config.camera) if camera_on else None
         self.camera_rng = np.random.default_rng(self.rng.integers(1 << 63))
+        # drawn apart from the scene's and the sensor's draws, so that faults leave those alone
+        self.fault_rng = np.random.default_rng([key.trial_seed, 1])
+        self.in_transit: collections.deque = collections.deque()  # (arrival time, frame), faulty cameras only
         self.substeps = int(round(config.policy_dt_s * config.world.physics_hz))
         self.horizon = int(np.ceil(config.judge.timeout_s / config.policy_dt_s))
         self.executive = GraspExecutive(config.executive, config.policy_dt_s, config.judge.goal_position_m)
@@ -427,8 +465,16 @@ class TrialRunner:
             self.events.append({"t_s": float(w.release_time), "kind": "release"})
             self._release_logged = True
         if self.camera is not None and w.time >= self.next_frame_time - 1e-9:
-            self.frames.append(self.camera.render(w.scene_meshes(), self.camera_rng, capture_time=w.time))
+            if not c.camera.faulty:
+                self.frames.append(self.camera.render(w.scene_meshes(), self.camera_rng, capture_time=w.time))
+            elif self.fault_rng.random() >= c.camera.drop_fraction:
+                arrival = w.time + c.camera.latency_s + self.fault_rng.uniform(0.0, c.camera.latency_jitter_s)
+                if self.in_transit:
+                    arrival = max(arrival, self.in_transit[-1][0])
+                self.in_transit.append((arrival, self.camera.render(w.scene_meshes(), self.camera_rng, capture_time=w.time)))
             self.next_frame_time += 1.0 / c.camera.fps
+        while self.in_transit and self.in_transit[0][0] <= w.time + 1e-9:
+            self.frames.append(self.in_transit.popleft()[1])
         if self._physics_steps % c.metrics_every == 0:
             ee = contacts.ee_position
             if w.time > self._last_ee_time:
@@ -465,8 +511,10 @@ class TrialRunner:
         """The trial's events in time order, closed by the outcome."""
         w, j = self.world, self.judge
         events = list(self.events)
-        if w.motion.moving and w.motion.times[-1] <= w.time:
-            events.append({"t_s": float(w.motion.times[-1]), "kind": "human_motion_stop"})
+        stops = [t for t in (w.motion.times[-1] if w.giver_time >= w.motion.times[-1] else None, w.giver_still_at)
+                 if t is not None]
+        if w.motion.moving and stops:
+            events.append({"t_s": float(min(stops)), "kind": "human_motion_stop"})
         end = j.success_time if j.outcome == "success" else j.failure_times.get(j.outcome, w.time)
         events.append({"t_s": float(end), "kind": "success" if j.outcome == "success" else "failure",
                        "detail": {"outcome": j.outcome}})
@@ -486,7 +534,7 @@ class TrialRunner:
             grasp_attempts=self.attempts,
             min_hand_distance_m=float(max(self.min_hand_distance, 0.0)) if np.isfinite(self.min_hand_distance) else 1.0,
             max_ee_speed_mps=self.max_ee_speed, protective_stops=self.protective_stops, sim_time_s=self.world.time,
-            grip=f"axis{self.world.grip.held_axis}{'+' if self.world.grip.held_sign > 0 else '-'}",
+            grip=self.world.grip.label,
             events=self.timeline(), close_reasons=list(self.close_reasons),
             final_close_grasp_error_m=self.final_close_grasp_error_m,
             **(self._joint_figures(self.rated_limits) if self.rated_limits is not None else {}),

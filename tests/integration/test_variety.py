@@ -1,0 +1,122 @@
+"""Variety in the world: the ways people hold things (small objects in a fingertip pinch, flat
+ones on the palm), a giver who yields once the robot's fingers touch, the camera's transport
+faults, and objects no one can offer refused once before a batch."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from core.transforms import transform_points
+from sim_handover.expert import ExpertPlanner
+from sim_handover.grasps import away_from_hand
+from sim_handover.hand import candidate_grips, hand_parts_for
+from sim_handover.objects import _box, _centred, household_object
+from sim_handover.procedural import procedural_object
+from sim_handover.shapes import body_mesh
+from sim_handover.trial.batch import refused_objects
+from sim_handover.trial.lockstep import LockstepSafety
+from sim_handover.trial.runner import (
+    NotOfferable,
+    TrialConfig,
+    TrialKey,
+    TrialRunner,
+    grasp_set,
+    object_grasps,
+    offerable_grips,
+)
+
+CONFIG = TrialConfig()
+
+
+def small_box(size_m: float):
+    return _centred(f"cube_{size_m}", [_box(size_m, size_m, size_m)], 0.02, 0.8, "test")
+
+
+@pytest.mark.parametrize("size_m", [0.02, 0.03])
+def test_a_small_object_is_held_in_a_fingertip_pinch_that_leaves_grasps(size_m):
+    grips = offerable_grips(small_box(size_m), CONFIG)
+    assert grips and all(g.kind == "pinch" for g in grips)
+
+
+def test_a_flat_object_may_lie_on_the_palm_under_its_near_half():
+    plate = household_object("plate")
+    palm = [g for g in candidate_grips(plate.extents) if g.kind == "palm"]
+    assert palm and set(palm) <= set(offerable_grips(plate, CONFIG))
+    grip = palm[0]
+    hand = transform_points(grip.T_obj_hand(plate.extents), body_mesh(hand_parts_for(plate, grip)).vertices)
+    up, along = grip.pinch_axis, grip.held_axis
+    assert hand[:, up].max() <= -plate.extents[up] / 2 + 1e-6  # all of the hand below the object
+    under = hand[np.abs(hand[:, along] * grip.held_sign) <= plate.extents[along] / 2]
+    assert (under[:, along] * grip.held_sign).min() >= -1e-6  # the far half is free
+
+
+def test_mirror_image_grips_keep_grasp_sets_of_their_own(tmp_path, monkeypatch):
+    monkeypatch.setattr("sim_handover.trial.runner.GRASP_CACHE_DIR", tmp_path)
+    monkeypatch.setattr("sim_handover.trial.runner._IN_MEMORY", {})
+    shape = procedural_object("proc-l_shape-2000001")  # both ends of each axis take the same hand
+    for grip in candidate_grips(shape.extents):
+        hand = body_mesh(hand_parts_for(shape, grip)).transformed(grip.T_obj_hand(shape.extents))
+        points, _ = hand.sample_surface(1500, np.random.default_rng(0))
+        direct = away_from_hand(object_grasps(shape, CONFIG.grasps), points, CONFIG.grasps.hand_clearance_m,
+                                CONFIG.grasps)
+        np.testing.assert_array_equal(grasp_set(shape, grip, CONFIG.grasps), direct)
+
+
+def test_an_object_without_grasps_is_refused_once_with_the_reason(monkeypatch):
+    thick = _centred("block", [_box(0.2, 0.15, 0.12)], 0.5, 0.8, "test")  # nothing under 72 mm
+    with pytest.raises(NotOfferable, match="block.*no grasp"):
+        offerable_grips(thick, CONFIG)
+    monkeypatch.setattr("sim_handover.trial.batch.resolve_object",
+                        lambda name: thick if name == "block" else household_object(name))
+    assert list(refused_objects(["block", "mug", "block"], CONFIG, progress=False)) == ["block"]
+
+
+def test_frames_are_dropped_and_late_as_the_camera_config_says():
+    camera = dataclasses.replace(CONFIG.camera, drop_fraction=0.5, latency_s=0.1, latency_jitter_s=0.03)
+    runner = TrialRunner(TrialKey("mug", "middle", 0, 0), None, dataclasses.replace(CONFIG, camera=camera),
+                         camera_on=True)
+    try:
+        arrived = []
+        while runner.time_s < 2.0:
+            runner.physics_step()
+            arrived += [(runner.time_s, f.capture_time) for f in runner.take_frames()]
+    finally:
+        runner.close()
+    captures = [c for _, c in arrived]
+    assert captures == sorted(captures)  # in capture order
+    assert all(now - capture >= 0.1 - 1e-9 and now - capture <= 0.13 + 1 / 240 + 1e-9 for now, capture in arrived)
+    assert 6 <= len(arrived) <= 24  # about half of the 28 frames captured before 1.9 s
+
+
+def test_a_camera_without_faults_delivers_every_frame_at_once():
+    runner = TrialRunner(TrialKey("mug", "middle", 0, 0), None, CONFIG, camera_on=True)
+    try:
+        lags = []
+        while runner.time_s < 1.0:
+            runner.physics_step()
+            lags += [runner.time_s - f.capture_time for f in runner.take_frames()]
+    finally:
+        runner.close()
+    assert len(lags) == 16 and max(lags) < 1e-9  # 15 fps from the first step through 1 s
+
+
+def test_a_wandering_giver_slows_to_a_stop_once_the_robot_touches_the_object():
+    runner = TrialRunner(TrialKey("mug", "gen-wander-4", 0, 0), ExpertPlanner(), CONFIG, to_joints=LockstepSafety())
+    world = runner.world
+    path = []
+    try:
+        while runner.step():
+            path.append((world.time, world.motion.position(world.giver_time)))
+        result = runner.result()
+    finally:
+        runner.close()
+    assert world.motion.times[-1] > CONFIG.judge.timeout_s  # the path itself never stops
+    assert result.outcome == "success"
+    assert world.giver_still_at == pytest.approx(world.touched_at + world.config.giver_yield_s, abs=1e-9)
+    still = [p for t, p in path if world.giver_still_at <= t <= (world.release_time or np.inf)]
+    assert len(still) >= 1 and np.ptp(still, axis=0).max() < 1e-12  # held still until the release
+    stops = [e["t_s"] for e in result.events if e["kind"] == "human_motion_stop"]
+    assert stops == [pytest.approx(world.giver_still_at)]

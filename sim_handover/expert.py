@@ -12,6 +12,17 @@ beyond ``approach_blend`` alignment tolerances, the grasp itself within ``on_lin
 slows from the full step to ``final_approach_m`` inside the standoff. A learner imitates a
 smooth expert; a mode switch (standoff first, then the line) would give nearby states
 contradictory labels exactly where the learner has to be precise.
+
+On a moving object each step is two motions: following the object (its predicted displacement
+over the step, from the simulator's true velocity, uncapped but for the action bound) and the
+capped approach relative to the object, from where following puts the hand. Capping the hand's
+absolute motion instead, the hand closed in on an object moving 3-4 cm per step by only the
+remainder of the 3 cm final-approach cap, and fell behind. Both parts are continuous in the
+hand's pose and the object's velocity. The expert closes on the approach line from slightly
+behind the grasp (``close_ahead_m``, plus how far the object comes against the approach in a
+step): the fingers need longer than the hand for the last millimetres, and a step spent
+waiting at the grasp is one in which a moving object runs into the palm (a push makes the
+person let go of an object the fingers do not hold).
 """
 
 from __future__ import annotations
@@ -37,6 +48,11 @@ class ExpertConfig:
     approach_blend: float = 2.5  # beyond this many: aim at the full standoff; in between, blend
     close_tolerance_m: float = 0.004  # handles and rims leave little room
     close_tolerance_rad: float = np.deg2rad(6.0)
+    # on the line (within the close tolerances), close already this far behind the grasp: the
+    # fingers take longer to reach the object than the hand takes for the last millimetres (the
+    # executive follows the grasp while they close), and a step spent waiting at the grasp is
+    # a step in which a moving object can run into the palm
+    close_ahead_m: float = 0.008
     switch_ratio: float = 0.75  # switch grasps only when the new one is this much nearer
     min_approach_dot_x: float = -0.1  # never approach pointing back at the robot
     max_approach_dot_z: float = 0.5  # nor steeply from below
@@ -101,26 +117,38 @@ class ExpertPlanner:
 
     def plan(self, T_world_ee, T_world_obj, object_velocity, grasps_obj, reachable, remaining_steps: int) -> Action:
         c = self.config
-        grasp = self.choose_grasp(T_world_ee, self._object_after_step(T_world_obj, object_velocity), grasps_obj,
-                                  reachable)
+        T_obj_next = self._object_after_step(T_world_obj, object_velocity)
+        grasp = self.choose_grasp(T_world_ee, T_obj_next, grasps_obj, reachable)
         if grasp is None:
             return Action(np.zeros(6), close=False, T_ee_goal=None)
         T_ee_goal = invert(T_world_ee) @ grasp
-        e = invert(grasp) @ T_world_ee  # the hand in the grasp frame
+        # follow the object: the hand carried along by the object's displacement over the step;
+        # the approach (and its caps) is relative to the object, from there
+        carried = T_world_ee.copy()
+        carried[:3, 3] += T_obj_next[:3, 3] - T_world_obj[:3, 3]
+        e = invert(grasp) @ carried  # the hand in the grasp frame, relative to the moving object
         distance = np.linalg.norm(e[:3, 3])
         rot = rotation_angle(e[:3, :3])
-        if distance < c.close_tolerance_m and rot < c.close_tolerance_rad:
-            return Action(np.zeros(6), close=True, T_ee_goal=T_ee_goal, close_reason="at_grasp")
+        behind = -e[2, 3]  # how far the hand is behind the grasp along its approach
+        # an object moving against the approach comes into the fingers by itself
+        coming = max(0.0, -float(np.asarray(object_velocity) @ grasp[:3, 2])) * c.policy_dt_s
+        if (np.linalg.norm(e[:2, 3]) < c.close_tolerance_m and rot < c.close_tolerance_rad
+                and -c.close_tolerance_m < behind < max(c.close_ahead_m + coming, c.close_tolerance_m)):
+            # on the line and (nearly) there: close, and let the hand finish its last millimetres
+            # while the fingers close
+            final = limit_delta(invert(T_world_ee) @ grasp, c.max_translation_m, c.max_rotation_rad)
+            return Action(delta_from_pose(final), close=True, T_ee_goal=T_ee_goal, close_reason="at_grasp")
         off_line = max(np.linalg.norm(e[:2, 3]) / c.align_tolerance_m, rot / c.align_tolerance_rad)
         back = c.standoff_m * np.clip((off_line - c.on_line) / (c.approach_blend - c.on_line), 0.0, 1.0)
         inside = np.clip((distance - c.standoff_m) / c.standoff_m, 0.0, 1.0)  # 0 within the standoff
         step = c.final_approach_m + inside * (c.max_translation_m - c.final_approach_m)
         standoff = grasp @ make_pose((0, 0, -c.standoff_m))
-        to_standoff = np.linalg.norm(invert(T_world_ee)[:3, :3] @ (standoff[:3, 3] - T_world_ee[:3, 3]))
+        to_standoff = np.linalg.norm(invert(carried)[:3, :3] @ (standoff[:3, 3] - carried[:3, 3]))
         steps_via_standoff = np.ceil(to_standoff / c.max_translation_m) + np.ceil(c.standoff_m / c.final_approach_m)
         if remaining_steps < steps_via_standoff:  # no time for the approach line: straight for the grasp
             back, step = 0.0, c.max_translation_m
-        delta = limit_delta(invert(T_world_ee) @ grasp @ make_pose((0, 0, -back)), step, c.max_rotation_rad)
+        approach = limit_delta(invert(carried) @ grasp @ make_pose((0, 0, -back)), step, c.max_rotation_rad)
+        delta = limit_delta(invert(T_world_ee) @ carried @ approach, c.max_translation_m, c.max_rotation_rad)
         return Action(delta_from_pose(delta), close=False, T_ee_goal=T_ee_goal)
 
     def act(self, obs: Observation) -> Action:

@@ -10,6 +10,7 @@ import dataclasses
 import functools
 import json
 import sys
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
@@ -94,7 +95,9 @@ def trials(
     else:
         object_names = [str(object_spec)] if object_spec else choose(objects, HOUSEHOLD_OBJECTS, "object")
         setting_names = [spec.name] if spec else choose(settings, SETTINGS, "setting")
+    started = time.perf_counter()
     refused = refused_objects(object_names, trial_config, workers, progress)
+    timing_s = {"objects": time.perf_counter() - started}
     for name, reason in refused.items():
         print(f"refused {name}: {reason}", file=sys.stderr)
     keys = expand_trials([o for o in object_names if o not in refused], setting_names, repeats, seed)
@@ -111,13 +114,15 @@ def trials(
                                              config=as_dict(trial_config), participant_id=participant_id)
             stack.callback(store.end_session, session_id)
             record = functools.partial(_record_trial, store, session_id)
+        started = time.perf_counter()
         if mode == "realtime":
             results = _realtime_trials(keys, policy, trial_config, config, progress, record)
         else:
             results = lockstep_trials(keys, policy, trial_config, spec, video, workers, progress, record)
+        timing_s["trials"] = time.perf_counter() - started
     doc = trials_document(results, policy=policy, checkpoint=checkpoint_of(policy), version=software_version(), seed=seed,
                           mode=mode, config=as_dict(trial_config), machine=machine_description(), suite=suite,
-                          refused=refused)
+                          refused=refused, timing_s=timing_s)
     print(format_table(doc))
     errors = [t for t in doc["trials"] if t["outcome"] == "error"]
     for t in errors[:3]:

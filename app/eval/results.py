@@ -169,12 +169,43 @@ TRIALS_NOTE = ("Outcome rates are fractions of all trials; a trial can carry mor
                "Grasp attempts: the mean over all trials.")
 
 
-def headline_lines(results: Results, prefix: str) -> list[str]:
-    """The headline table (each policy on the paper suite) with its provenance; empty without such runs."""
-    docs = [d for d in results.trials if is_paper_suite(d.doc)]
-    if not docs:
+SUITE_ORDER = ("paper", "generalization", "faults", "validation")  # sim_handover/suites.py, read here without it
+SUITE_NOTES = {
+    "paper": "Every library object in every setting, 3 repeats (`--suite paper`, or `--objects all --settings all`).",
+    "generalization": "The held-out generated objects x one held-out generated motion of each family "
+                      "(`--suite generalization`): shapes and motions no training run draws.",
+    "faults": "The paper suite with 20% of the camera's frames dropped and the rest 100 ms late (`--suite faults`).",
+    "validation": "Generated objects and motions from the validation seeds (`--suite validation`).",
+}
+
+
+def suite_of(doc: dict) -> str | None:
+    """The named suite a Trials JSON ran (older documents name none: the paper suite by its trials)."""
+    return doc.get("suite") or ("paper" if is_paper_suite(doc) else None)
+
+
+def by_suite(results: Results) -> dict[str, list[ResultDoc]]:
+    groups = {name: [d for d in results.trials if suite_of(d.doc) == name] for name in SUITE_ORDER}
+    return {name: docs for name, docs in groups.items() if docs}
+
+
+def headline_table(results: Results, prefix: str) -> list[str]:
+    """Each policy's success on each named suite, every cell linked to its Trials JSON; empty
+    without suite runs."""
+    suites = by_suite(results)
+    if not suites:
         return []
-    return [*trials_table(docs, prefix), "", TRIALS_NOTE, "", *provenance_table(docs, prefix)]
+    policies = list(dict.fromkeys((d.doc.get("policy"), d.doc.get("checkpoint")) for docs in suites.values()
+                                  for d in docs))
+    rows = []
+    for policy, checkpoint in policies:
+        cells = []
+        for docs in suites.values():
+            mine = [d for d in docs if (d.doc.get("policy"), d.doc.get("checkpoint")) == (policy, checkpoint)]
+            cells.append(" ".join(f"[{pct(d.doc['summary']['success_rate'])}]({prefix}{d.path}) of {d.doc['summary']['n']}"
+                                  for d in mine) or "n/a")
+        rows.append([_code(policy), _code(repo_path(checkpoint)), *cells])
+    return _table(["policy", "checkpoint", *suites], rows)
 
 
 # --- ablation and benches ---------------------------------------------------------------------
@@ -215,18 +246,21 @@ INTRO = ("Every figure on this page is read from a result document committed und
          "`handover results` writes this page and `handover results --check` reports where it and the documents "
          "disagree. Each table is followed by the command line, seed, software version and machine its "
          "documents record.")
-HEADLINE_NOTE = ("Each policy on every library object in every setting (`--objects all --settings all`), "
-                 "lock-step with the safety layer unless the mode says otherwise.")
+HEADLINE_NOTE = ("Success on each named suite (sim_handover/suites.py), lock-step with the safety layer unless "
+                 "a suite's table says otherwise; each cell links the Trials JSON it comes from.")
 
 
 def results_markdown(results: Results) -> str:
     """docs/results.md."""
     prefix = "../"
     lines = ["# Results", "", GENERATED, "", INTRO, ""]
-    headline = headline_lines(results, prefix)
+    headline = headline_table(results, prefix)
     if headline:
-        lines += ["## Headline: the paper suite", "", HEADLINE_NOTE, "", *headline, ""]
-    others = [d for d in results.trials if not is_paper_suite(d.doc)]
+        lines += ["## Headline: the named suites", "", HEADLINE_NOTE, "", *headline, ""]
+    for name, docs in by_suite(results).items():
+        lines += [f"## Suite: {name}", "", SUITE_NOTES[name], "", *trials_table(docs, prefix), "", TRIALS_NOTE, "",
+                  *provenance_table(docs, prefix), ""]
+    others = [d for d in results.trials if suite_of(d.doc) is None]
     if others:
         lines += ["## Other trial runs", "", *trials_table(others, prefix), "", TRIALS_NOTE, "",
                   *provenance_table(others, prefix), ""]
@@ -242,9 +276,8 @@ def results_markdown(results: Results) -> str:
 
 def readme_block(results: Results) -> str:
     """What README.md holds between its headline markers (links relative to the repository root)."""
-    docs = [d for d in results.trials if is_paper_suite(d.doc)]
-    body = trials_table(docs, "") if docs else ["No paper-suite trial runs under results/ yet."]
-    more = f"Commands, seeds, software and machines, the ablation and the benchmarks: [docs/results.md]({RESULTS_DOC})."
+    body = headline_table(results, "") or ["No suite trial runs under results/ yet."]
+    more = f"Every suite's full table, commands, seeds, software and machines, the ablation and the benchmarks: [docs/results.md]({RESULTS_DOC})."
     return "\n".join([BEGIN_MARKER, *body, "", more, END_MARKER])
 
 

@@ -143,19 +143,20 @@ def _repository_relative(path: str | None) -> str | None:
 def trials_document(results: list[TrialResult | dict], policy: str, checkpoint: str | None, version: str,
                     seed: int, mode: str, config: dict, machine: str | None = None,
                     command: str | None = None, suite: str | None = None,
-                    refused: dict[str, str] | None = None) -> dict:
+                    refused: dict[str, str] | None = None, timing_s: dict[str, float] | None = None) -> dict:
     """``machine``: what ran the trials (CPU model, cores); outcomes of the same trials can differ
     across CPU types, since the policy's actions differ by float rounding and trials amplify it.
     ``command``: the command line that ran them (default: this process's, program file name
     without its folder), so that a committed result says how to reproduce it. ``suite``: the
     named suite the trials are (sim_handover/suites.py); ``refused``: objects left out because
-    no one can offer them, with the reason."""
+    no one can offer them, with the reason; ``timing_s``: wall seconds spent checking the objects
+    (building them and sampling their grasp sets, unless cached) and running the trials."""
     if command is None:
         command = command_line()
     trials = [trial_record(r) for r in results]
     return {"schema": TRIALS_SCHEMA, "policy": policy, "checkpoint": _repository_relative(checkpoint), "version": version, "seed": seed,
             "mode": mode, "config": config, "machine": machine, "command": command, "suite": suite,
-            "refused": refused or {}, "trials": trials, "summary": summarize(trials)}
+            "refused": refused or {}, "timing_s": timing_s, "trials": trials, "summary": summarize(trials)}
 
 
 def format_table(doc: dict) -> str:

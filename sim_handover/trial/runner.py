@@ -511,8 +511,9 @@ class TrialRunner:
         """The trial's events in time order, closed by the outcome."""
         w, j = self.world, self.judge
         events = list(self.events)
-        stops = [t for t in (w.motion.times[-1] if w.giver_time >= w.motion.times[-1] else None, w.giver_still_at)
-                 if t is not None]
+        # the person stops at the path's end, once they have yielded to the robot, or on letting go
+        path_end = w.motion.times[-1] if w.giver_time >= w.motion.times[-1] else None
+        stops = [t for t in (path_end, w.giver_still_at, w.release_time) if t is not None]
         if w.motion.moving and stops:
             events.append({"t_s": float(min(stops)), "kind": "human_motion_stop"})
         end = j.success_time if j.outcome == "success" else j.failure_times.get(j.outcome, w.time)

@@ -106,17 +106,55 @@ def test_a_camera_without_faults_delivers_every_frame_at_once():
 def test_a_wandering_giver_slows_to_a_stop_once_the_robot_touches_the_object():
     runner = TrialRunner(TrialKey("mug", "gen-wander-4", 0, 0), ExpertPlanner(), CONFIG, to_joints=LockstepSafety())
     world = runner.world
-    path = []
     try:
         while runner.step():
-            path.append((world.time, world.motion.position(world.giver_time)))
+            pass
         result = runner.result()
     finally:
         runner.close()
     assert world.motion.times[-1] > CONFIG.judge.timeout_s  # the path itself never stops
-    assert result.outcome == "success"
-    assert world.giver_still_at == pytest.approx(world.touched_at + world.config.giver_yield_s, abs=1e-9)
-    still = [p for t, p in path if world.giver_still_at <= t <= (world.release_time or np.inf)]
-    assert len(still) >= 1 and np.ptp(still, axis=0).max() < 1e-12  # held still until the release
+    assert result.outcome == "success" and world.touched_at < world.release_time
+    # on the person's own clock: the trial's until the touch, then half a yield more (a half-cosine
+    # pace from 1 down to 0 over giver_yield_s), or less when they let go sooner
+    yield_s = world.config.giver_yield_s
+    assert world.touched_at <= world.giver_time <= world.touched_at + yield_s / 2 + world.dt
+    if world.release_time >= world.touched_at + yield_s:
+        assert world.giver_still_at == pytest.approx(world.touched_at + yield_s)
     stops = [e["t_s"] for e in result.events if e["kind"] == "human_motion_stop"]
-    assert stops == [pytest.approx(world.giver_still_at)]
+    assert stops == [pytest.approx(min(world.release_time, world.giver_still_at or np.inf))]
+
+
+def test_the_command_line_takes_generated_objects_and_motions_and_refuses_what_cannot_be_offered(tmp_path, capsys):
+    from app.cli.main import main
+
+    block = tmp_path / "block.toml"  # a 20 x 15 x 12 cm block: thicker than the gripper opens, every way
+    (tmp_path / "block.obj").write_text("".join(f"v {x} {y} {z}\n" for x in (0, 0.2) for y in (0, 0.15) for z in (0, 0.12)))
+    block.write_text('name = "block"\nmesh = "block.obj"\nmass_kg = 0.5\nfriction = 0.8\n')
+    with pytest.raises(SystemExit) as stopped:
+        main(["trials", "--policy", "expert", "--object-spec", str(block), "--no-progress"])
+    err = capsys.readouterr().err
+    assert stopped.value.code == 2 and "Traceback" not in err
+    assert err.count("cannot be offered") == 2  # the refusal once, then the one-line error that nothing is left
+
+    out = tmp_path / "t.json"
+    main(["trials", "--policy", "expert", "--objects", "procedural:1", "--settings", "gen-jump-3", "--no-progress",
+          "--out", str(out)])
+    doc = __import__("json").loads(out.read_text())
+    assert [(t["object"], t["setting"]) for t in doc["trials"]] == [("proc-box-0", "gen-jump-3")]
+    assert doc["refused"] == {} and set(doc["timing_s"]) == {"objects", "trials"}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--suite", "nope"], "unknown suite 'nope'"),
+    (["--suite", "paper", "--objects", "mug"], "--suite brings its own"),
+    (["--objects", "procedural:x"], "procedural:N"),
+    (["--settings", "random:0"], "random:N"),
+    (["--settings", "gen-dance-1"], "unknown setting"),
+])
+def test_bad_suite_and_generated_names_are_one_line_errors(argv, message, capsys):
+    from app.cli.main import main
+
+    with pytest.raises(SystemExit) as stopped:
+        main(["trials", "--policy", "expert", "--no-progress", *argv])
+    err = capsys.readouterr().err
+    assert stopped.value.code == 2 and message in err and "Traceback" not in err

@@ -97,3 +97,66 @@ def test_nearest_grasps_are_the_candidates_nearest_the_hand_where_the_object_wil
     np.testing.assert_allclose(nearest[0][:3, 3], (GRASP @ make_pose((0, 0, 0.01)))[:3, 3] + shift, atol=1e-12)
     assert all(min(point_matching_distances(g, nearest)) > 1e-6 for g in grasps[3:])  # filtered out
     assert len(ExpertPlanner().nearest_grasps(obs, 1)) == 1
+
+
+def follow(velocity, start_offset=(0.0, 0.0, -0.2), steps: int = 30):
+    """The expert on a single grasp of an object moving at a constant ``velocity`` (world), with
+    a hand that goes exactly where each action says: the hand's distance to the grasp (where the
+    object is now) before every step, and the steps' actions, up to its close."""
+    dt = ExpertConfig().policy_dt_s
+    expert = ExpertPlanner()
+    T_obj, hand = np.eye(4), GRASP @ make_pose(start_offset)
+    distances, actions = [], []
+    for i in range(steps):
+        distances.append(float(np.linalg.norm((invert(T_obj @ GRASP) @ hand)[:3, 3])))
+        action = expert.plan(hand, T_obj, velocity, GRASP[None], lambda T: True, 80 - i)
+        actions.append(action)
+        if action.close:
+            break
+        hand = hand @ make_pose(action.delta[:3], rotation_from_euler_xyz(*action.delta[3:]))
+        T_obj = T_obj.copy()
+        T_obj[:3, 3] += np.asarray(velocity) * dt
+    return distances, actions
+
+
+@pytest.mark.parametrize("velocity", [(0.0, 0.3, 0.0), (0.0, -0.3, 0.0), (0.0, 0.0, 0.3), (0.3, 0.0, 0.0),
+                                      (-0.3, 0.0, 0.0), (0.0, 0.21, -0.21)])
+def test_keeps_up_with_an_object_moving_at_0_3_mps(velocity):
+    """Across, along (away from the robot and toward it) or diagonal to the approach: the hand
+    follows the object and closes in on its grasp by the capped approach on top, so the distance
+    shrinks every step; capping the hand's absolute motion instead, it fell behind by the
+    object's 4.5 cm per step minus the 3 cm of the final approach."""
+    c = ExpertConfig()
+    distances, actions = follow(np.array(velocity))
+    assert actions[-1].close, distances
+    assert np.all(np.diff(distances) < 0), np.round(distances, 3)
+    for a in actions:  # GA-DDPG's action bounds
+        assert np.abs(a.delta[:3]).max() <= c.max_translation_m + 1e-9
+        assert rotation_angle(rotation_from_euler_xyz(*a.delta[3:])) <= c.max_rotation_rad + 1e-9
+
+
+def test_following_keeps_the_action_continuous_in_the_object_velocity():
+    """The follow term is the object's displacement over the step: a small change of the object's
+    velocity changes the action by no more than that change times the step (while the cap on the
+    action's largest axis is not reached)."""
+    hand = hand_at((0.01, 0.0, -0.05))
+    dt = ExpertConfig().policy_dt_s
+    v = np.array([0.0, 0.1, 0.0])
+    a = ExpertPlanner().plan(hand, np.eye(4), v, GRASP[None], lambda T: True, 30).delta
+    b = ExpertPlanner().plan(hand, np.eye(4), v + [0.0, 0.01, 0.0], GRASP[None], lambda T: True, 30).delta
+    assert np.linalg.norm(a[:3] - b[:3]) <= 0.01 * dt * 1.5
+
+
+def test_closes_a_little_early_when_the_object_comes_toward_the_fingers():
+    """On the line a centimetre or two behind the grasp: an object moving against the approach
+    comes into the fingers while they close, so the expert closes; a still object, not yet."""
+    hand = hand_at((0.0, 0.0, -0.02))
+    toward = -0.2 * GRASP[:3, 2]  # the object moves against the approach direction at 0.2 m/s
+    moving = ExpertPlanner().plan(hand, np.eye(4), toward, GRASP[None], lambda T: True, 30)
+    assert moving.close and moving.close_reason == "at_grasp"
+    # and it aims where the grasp will be after the step: 3 cm nearer, a centimetre behind the hand
+    np.testing.assert_allclose(moving.delta[:3], [0.0, 0.0, -0.01], atol=1e-9)
+    assert not plan(hand).close
+    assert plan(hand_at((0.0, 0.0, -0.006))).close  # within close_ahead_m of a still grasp
+    away = ExpertPlanner().plan(hand, np.eye(4), -toward, GRASP[None], lambda T: True, 30)
+    assert not away.close

@@ -98,11 +98,11 @@ def _pct(cell: str) -> float:
     return float(cell.rstrip("%")) / 100
 
 
-def test_headline_table_carries_each_paper_suite_run_and_its_provenance(tree):
+def test_the_paper_suite_table_carries_each_run_and_its_provenance(tree):
     assert write_results(tree, check=False) == ["docs/results.md: written",
                                                 "README.md: the results:headline block rewritten from results/"]
     page = (tree / RESULTS_DOC).read_text()
-    headline = _section(page, "Headline")
+    headline = _section(page, "Suite: paper")
     rows = _table_rows(headline, "policy")
     assert [r["source"] for r in rows] == ["[results/trials/expert.json](../results/trials/expert.json)",
                                           "[results/trials/servo.json](../results/trials/servo.json)"]
@@ -147,15 +147,26 @@ def test_ablation_and_bench_tables_carry_the_documents_numbers(tree):
 
 
 def test_readme_block_is_the_headline_table_and_the_rest_of_the_readme_stays(tree):
+    _write(tree / "results/trials/generalization/expert.json",
+           {**_trials_doc("expert", WEAK, objects=("proc-box-2000000",), settings=("gen-jump-2000003",)),
+            "suite": "generalization"})
     write_results(tree, check=False)
     readme = (tree / "README.md").read_text()
     assert readme.startswith("# project\n\n" + BEGIN_MARKER + "\n") and readme.endswith(END_MARKER + "\n\n## Layout\n")
     block = readme.split(BEGIN_MARKER, 1)[1].split(END_MARKER, 1)[0]
     assert "stale" not in block
-    assert [r["source"] for r in _table_rows(block, "policy")] == ["[results/trials/expert.json](results/trials/expert.json)",
-                                                                   "[results/trials/servo.json](results/trials/servo.json)"]
-    page_rows = _table_rows(_section((tree / RESULTS_DOC).read_text(), "Headline"), "policy")
-    assert [r["success"] for r in _table_rows(block, "policy")] == [r["success"] for r in page_rows]
+    rows = _table_rows(block, "policy")
+    assert [r["policy"] for r in rows] == ["`expert`", "`servo`"]
+    page = (tree / RESULTS_DOC).read_text()
+    paper = _table_rows(_section(page, "Suite: paper"), "policy")
+    assert [r["paper"] for r in rows] == [f"[{p['success']}]({p['source'].split('(../')[1]} of {p['trials']}"
+                                         for p in paper]
+    generalization = _table_rows(_section(page, "Suite: generalization"), "policy")
+    assert rows[0]["generalization"].startswith(f"[{generalization[0]['success']}](results/trials/generalization/")
+    assert rows[1]["generalization"] == "n/a"
+    assert _table_rows(_section(page, "Headline"), "policy") == [
+        {**r, "paper": r["paper"].replace("](", "](../"), "generalization": r["generalization"].replace("](", "](../")}
+        for r in rows]
 
 
 def test_check_writes_nothing_and_names_the_documents_a_changed_number_touches(tree):

@@ -29,7 +29,10 @@ class ExecutiveConfig:
     min_close_s: float = 0.3
     max_close_s: float = 1.2
     fingers_still_mps: float = 0.005
-    closing_track_m: float = 0.01  # per-step motion allowed while the fingers close
+    # per-step motion allowed while the fingers close: as fast as the final approach, so that
+    # the hand keeps up with a moving object until the person yields (at 1 cm the object of a
+    # 0.15 m/s sweep ran out of the closing fingers)
+    closing_track_m: float = 0.03
     closing_track_rad: float = 0.08
     empty_grasp_width_m: float = 0.002  # fingers closer than this hold nothing
     back_off_m: float = 0.05

@@ -112,7 +112,8 @@ def test_each_checkpoint_records_its_recipe_commit_and_command(name):
 def test_the_shipped_checkpoint_is_the_shipped_recipe_in_the_world_it_was_trained_in():
     recorded = json.loads((CHECKPOINTS / "gaddpg" / "config.json").read_text())
     assert differing_fields(recorded, TrainConfig()) == [
-        "trial.judge.end_at_hand_contact", "trial.world.compliant_hold", "trial.world.gripper_contact_force_n"]
+        "trial.executive.closing_track_m", "trial.judge.end_at_hand_contact", "trial.world.compliant_hold",
+        "trial.world.gripper_contact_force_n"]
 
 
 def test_the_grasp_evaluator_records_its_recipe():

@@ -38,7 +38,7 @@ SUITES: dict[str, Suite] = {s.name: s for s in (
     Suite("paper", HOUSEHOLD_OBJECTS, SETTINGS, repeats=3, seed=0),
     Suite("generalization", HELD_OUT_OBJECTS, HELD_OUT_MOTIONS[:len(MOTION_FAMILIES)], repeats=1, seed=0),
     Suite("faults", HOUSEHOLD_OBJECTS, SETTINGS, repeats=3, seed=0, camera=FAULTY_CAMERA),
-    Suite("validation", tuple(procedural_names(20, "validation")),
+    Suite("validation", tuple(procedural_names(len(HELD_OUT_OBJECTS), "validation")),
           tuple(generated_motion_names(len(MOTION_FAMILIES), "validation")), repeats=1, seed=1),
 )}
 

@@ -2,7 +2,7 @@
 result documents committed under results/.
 
 Every figure the documents quote comes from a JSON file: a Trials JSON per policy
-(``results/trials/<name>.json``, written by ``handover trials ... --out``), the Ablation JSON
+(``results/trials/<suite>/<policy>.json``, written by ``handover trials --suite ... --out``), the Ablation JSON
 (``results/ablation.json``, ``handover ablation``) and a Bench JSON per bench
 (``results/bench/<name>.json``, ``handover bench ... --out``). A document is recognised by its
 ``schema``, not by its folder. Each table is followed by the provenance of the documents behind

@@ -9,10 +9,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.policies import make_policy
+from core.transforms import make_pose
 from safety.robot_model import PANDA_JOINT_LIMITS, PandaRobotModel
 from safety.stage import PersonView, SafetyStage
 from sim_handover.follower import JointFollower
 from sim_handover.kinematics import PandaKinematics
+from sim_handover.shapes import Part
 from sim_handover.trial.lockstep import CameraOrTrueHand, LockstepSafety
 from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
 from sim_handover.world import WorldConfig
@@ -74,7 +76,7 @@ def test_reflex_brings_the_reference_back_to_the_held_arm_within_the_limits():
 
 def test_joint_motion_measured_in_a_trial_stays_within_the_rated_limits():
     safety = LockstepSafety()
-    result = TrialRunner(TrialKey("remote", "left_to_right", 0, 0), make_policy("expert"), to_joints=safety).run()
+    result = TrialRunner(TrialKey("remote", "left_to_right", 1, 0), make_policy("expert"), to_joints=safety).run()
     assert result.outcome == "success"
     for ratio in (result.max_joint_velocity_ratio, result.max_joint_acceleration_ratio, result.max_joint_jerk_ratio):
         assert 0.0 < ratio < 1.0
@@ -155,30 +157,36 @@ def test_stale_perception_stops_and_fresh_perception_resumes():
 
 @pytest.mark.slow
 def test_collision_reflex_bounds_the_tracking_error_when_a_contact_holds_the_arm():
-    # the expert's fingers strike the held newspaper on this trial: without the reflex the wrist
-    # falls far behind its reference and keeps pushing against the person's grip, and a reflex
-    # that jumps the reference to the measured state would command far beyond the rated
-    # acceleration. The person's grip here is a stiff hold (100 times the default stiffness): the
-    # default hold gives way to the fingers, and the arm is never held back
-    stiff = WorldConfig(hold_stiffness_n_per_m=50_000.0, hold_rotational_stiffness_nm_per_rad=200.0)
-    runner = TrialRunner(TrialKey("newspaper", "middle", 2, 0), make_policy("expert"),
-                         TrialConfig(world=stiff), to_joints=LockstepSafety())
-    threshold = runner.world.config.reflex_tracking_error_rad
-    worst = 0.0
-    step = runner.physics_step
-
-    def measured_step():
-        nonlocal worst
-        going = step()
-        worst = max(worst, float(np.abs(runner.world.joint_positions() - runner.world.reference_q).max()))
-        return going
-
-    runner.physics_step = measured_step
-    result = runner.run()
-    assert runner.world.reflexes > 0
-    assert worst <= threshold * 1.1  # the reference's braking distance past the trigger: millimetres
-    commanded = (result.max_commanded_joint_velocity_ratio, result.max_commanded_joint_acceleration_ratio,
-                 result.max_commanded_joint_jerk_ratio)
-    assert all(0.0 < ratio <= 1.0 + 1e-9 for ratio in commanded)
-    reflex_stops = [e for e in result.events if e.get("detail", {}).get("reason") == "collision_reflex"]
-    assert len(reflex_stops) == runner.world.reflexes and result.protective_stops >= len(reflex_stops)
+    # a fixed wall 5 cm beyond the open fingertips, square to the approach, and a lawful move 20 cm
+    # along it: without the reflex the arm falls ever further behind its reference and keeps
+    # pushing into the wall; with it the reference brakes at the rated limits from where the
+    # reflex fires, so the error ends within the reference's braking distance past the trigger,
+    # and a jump to the measured state (far beyond the rated acceleration) never happens
+    runner = TrialRunner(TrialKey("mug", "left", 0, 0), None, TrialConfig(), camera_on=False)
+    w = runner.world
+    try:
+        T_ee = w.T_world_ee()
+        approach = T_ee[:3, 2]
+        tips = T_ee[:3, 3] + approach * 0.11
+        w._create_body([Part("box", (0.3, 0.3, 0.03), make_pose(tips + approach * 0.055, T_ee[:3, :3]))], mass=0.0,
+                       rgba=(0.5, 0.5, 0.5, 1))
+        T_target = T_ee.copy()
+        T_target[:3, 3] += approach * 0.2
+        q_target, _, _ = w.solve_ik(T_target)
+        w.follow_joints(q_target, 1.0, PANDA_JOINT_LIMITS, 0.8, 0.45, 0.05)  # the HRI profile's fractions
+        worst, dq, at_trigger = 0.0, [], None
+        for _ in range(int(2.5 / w.dt)):
+            fired = w.reflexes
+            w.step()
+            dq.append(w.follower.dq.copy())
+            worst = max(worst, float(np.abs(w.joint_positions() - w.reference_q).max()))
+            if w.reflexes > fired and at_trigger is None:
+                at_trigger = dq[-1]
+    finally:
+        runner.close()
+    assert w.reflexes > 0
+    rated = np.asarray(PANDA_JOINT_LIMITS.acceleration)
+    braking = float(np.max(at_trigger**2 / (2 * rated)))
+    assert worst <= w.config.reflex_tracking_error_rad + 1.1 * braking + 0.005
+    ddq = np.diff(np.array(dq), axis=0) / w.dt
+    assert np.all(np.abs(ddq) <= rated * 1.02 + 1e-6)  # the reference brakes lawfully

@@ -53,8 +53,9 @@ class BodyState:
 
 @dataclasses.dataclass(frozen=True)
 class HoldTarget:
-    """Where the person holds the object at the end of the step, and the path's velocity and
-    acceleration there (the held orientation does not change)."""
+    """Where the person holds the object at the end of the step, the path's velocity and
+    acceleration there, and the orientation they hold it at (on a turning path the rotational
+    spring alone follows the turn: a person's turn is slow beside its stiffness over inertia)."""
 
     position: np.ndarray
     velocity: np.ndarray

@@ -19,7 +19,10 @@ class PrivilegedState:
     """Simulator truth, for the expert planner and for training labels only."""
 
     T_world_obj: np.ndarray
-    object_velocity: np.ndarray  # (3,) m/s
+    # (3,) m/s: the person's mean velocity over the coming policy step along their path (how
+    # far the hand carries the object in it, sudden starts and jumps included), after they
+    # let go the object's own
+    object_velocity: np.ndarray
     grasps_obj: np.ndarray  # (N, 4, 4) feasible grasps in the object frame (hand-proxy filtered)
     reachable: Callable[[np.ndarray], bool]  # IK check of a world hand pose
 

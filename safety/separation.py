@@ -12,8 +12,10 @@ deceleration from ``v_r`` to rest during ``T_s``) and can be fixed in the config
 Speed scaling against the minimum distance ``d`` between robot and hand points:
 - ``d >= S_p + ramp_m``: 1 (full profile speed);
 - ``S_p <= d < S_p + ramp_m``: linear from ``min_scale`` at S_p up to 1;
-- ``d < S_p``: 0, a protective stop, unless in the final approach to the object, where
-  ``final_approach_scale`` is allowed down to ``contact_distance_m`` (predicted contact);
+- ``d < S_p``: slow to the speed ``v`` whose own S_p is ``d`` (no faster than ``min_scale``, so
+  the speed never rises as the hand gets nearer); 0, a protective stop, once even standing
+  still is too near (``d`` at most S_p at ``v_r`` = 0). In the final approach to the object
+  ``final_approach_scale`` is allowed instead, down to ``contact_distance_m`` (predicted contact);
 - ``d < contact_distance_m`` or ``d`` non-finite (NaN): 0, protective stop.
 No hand points (``d`` = +inf) means nothing to separate from: 1.
 """
@@ -80,6 +82,11 @@ def _sp(v_h: float, v_r: float, c: SeparationConfig) -> float:
             + c.intrusion_distance_m + c.sensor_uncertainty_m + c.robot_uncertainty_m)
 
 
+def _metres_per_robot_speed(c: SeparationConfig) -> float:
+    """dS_p / dv_r: the reaction time, and half the stopping time while B follows v_r."""
+    return c.reaction_time_s + (c.stopping_time_s / 2 if c.braking_distance_m is None else 0.0)
+
+
 def protective_distance(v_robot_toward_human: float, cfg: SeparationConfig = DEFAULT_SEPARATION,
                         human_speed_mps: float | None = None) -> float:
     """S_p in metres. ``v_robot_toward_human`` below 0 (moving away) counts as 0."""
@@ -99,7 +106,8 @@ class SeparationDecision:
     scale: float
     protective_stop: bool
     protective_distance_m: float
-    reason: str | None  # None, "slow", "final_approach", "protective_stop", "contact", "no_distance"
+    # None, "slow", "slow_to_separation", "final_approach", "protective_stop", "contact", "no_distance"
+    reason: str | None
 
 
 def separation_decision(min_distance_m: float, v_robot: float,
@@ -115,7 +123,12 @@ def separation_decision(min_distance_m: float, v_robot: float,
     if d < s_p:
         if final_approach:
             return SeparationDecision(cfg.final_approach_scale, False, s_p, "final_approach")
-        return SeparationDecision(0.0, True, s_p, "protective_stop")
+        v_r = max(0.0, float(v_robot))
+        at_rest = protective_distance(0.0, cfg, human_speed_mps)
+        if d <= at_rest:  # (so v_r > 0 below)
+            return SeparationDecision(0.0, True, s_p, "protective_stop")
+        v_allowed = (d - at_rest) / _metres_per_robot_speed(cfg)
+        return SeparationDecision(min(cfg.min_scale, v_allowed / v_r), False, s_p, "slow_to_separation")
     if cfg.ramp_m <= 0 or d >= s_p + cfg.ramp_m:
         return SeparationDecision(1.0, False, s_p, None)
     frac = (d - s_p) / cfg.ramp_m

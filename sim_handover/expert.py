@@ -2,7 +2,9 @@
 
 From any hand pose it picks the nearest reachable grasp of the object's grasp set (by the
 point-matching distance of the gripper keypoints, with hysteresis so it does not flicker
-between near-equal grasps), approaches along the grasp's approach line from a standoff behind
+between near-equal grasps; a moving object's grasps cost more the faster the object moves across
+their approach line, since an object that comes along the approach comes into the fingers and
+one that comes across it runs into the palm), approaches along the grasp's approach line from a standoff behind
 it, and moves within the per-step action bounds. Each step yields the delta-pose action and
 the grasp goal relative to the current hand: the labels for BC, DAgger and the goal heads.
 
@@ -14,7 +16,8 @@ smooth expert; a mode switch (standoff first, then the line) would give nearby s
 contradictory labels exactly where the learner has to be precise.
 
 On a moving object each step is two motions: following the object (its predicted displacement
-over the step, from the simulator's true velocity, uncapped but for the action bound) and the
+over the step, from the person's path: the privileged state's velocity is the path's mean over
+the coming step, so a sudden start or jump is foreseen, uncapped but for the action bound) and the
 capped approach relative to the object, from where following puts the hand. Capping the hand's
 absolute motion instead, the hand closed in on an object moving 3-4 cm per step by only the
 remainder of the 3 cm final-approach cap, and fell behind. Both parts are continuous in the
@@ -54,6 +57,8 @@ class ExpertConfig:
     # a step in which a moving object can run into the palm
     close_ahead_m: float = 0.008
     switch_ratio: float = 0.75  # switch grasps only when the new one is this much nearer
+    # metres of choice cost per metre the object moves across a grasp's approach line in a step
+    across_motion_weight: float = 1.0
     min_approach_dot_x: float = -0.1  # never approach pointing back at the robot
     max_approach_dot_z: float = 0.5  # nor steeply from below
     policy_dt_s: float = 0.15
@@ -82,16 +87,25 @@ class ExpertPlanner:
         """The grasp and its standoff pose both have IK solutions."""
         return reachable(grasp_world) and reachable(grasp_world @ make_pose((0, 0, -self.config.standoff_m)))
 
-    def choose_grasp(self, T_world_ee, T_world_obj, grasps_obj, reachable) -> np.ndarray | None:
+    def _cost(self, T_world_ee, grasps_world, object_velocity) -> np.ndarray:
+        """How far each grasp is from the hand (point matching), plus how far the object moves
+        across its approach line in a step: a moving object is best met along its motion."""
+        v = np.asarray(object_velocity, dtype=float)
+        z = grasps_world[:, :3, 2]
+        across = v[None, :] - (z @ v)[:, None] * z
+        return (point_matching_distances(T_world_ee, grasps_world)
+                + self.config.across_motion_weight * np.linalg.norm(across, axis=1) * self.config.policy_dt_s)
+
+    def choose_grasp(self, T_world_ee, T_world_obj, grasps_obj, reachable, object_velocity=np.zeros(3)) -> np.ndarray | None:
         """World grasp pose to aim for, or None when no grasp is reachable."""
         cand_obj, cand_world = self._candidates(T_world_obj, grasps_obj)
         if len(cand_obj) == 0:
             return None
-        dist = point_matching_distances(T_world_ee, cand_world)
+        dist = self._cost(T_world_ee, cand_world, object_velocity)
         order = np.argsort(dist)
         if self._goal_obj is not None:
             current_world = T_world_obj @ self._goal_obj
-            d_current = point_matching_distances(T_world_ee, current_world[None])[0]
+            d_current = self._cost(T_world_ee, current_world[None], object_velocity)[0]
             if d_current * self.config.switch_ratio <= dist[order[0]] and self._reachable(current_world, reachable):
                 return current_world
         for i in order[: self.config.reach_checks]:
@@ -118,7 +132,7 @@ class ExpertPlanner:
     def plan(self, T_world_ee, T_world_obj, object_velocity, grasps_obj, reachable, remaining_steps: int) -> Action:
         c = self.config
         T_obj_next = self._object_after_step(T_world_obj, object_velocity)
-        grasp = self.choose_grasp(T_world_ee, T_obj_next, grasps_obj, reachable)
+        grasp = self.choose_grasp(T_world_ee, T_obj_next, grasps_obj, reachable, object_velocity)
         if grasp is None:
             return Action(np.zeros(6), close=False, T_ee_goal=None)
         T_ee_goal = invert(T_world_ee) @ grasp

@@ -2,7 +2,9 @@
 
 A grasp is a Panda hand pose in the object frame (z = approach, fingers close along y) whose
 finger pads meet two opposite surface points. Grasps whose gripper or wrist volume would hit
-the object outside the pads, or come near the person's hand, are dropped.
+the object outside the pads, or come near the person's hand, are dropped; near the hand that
+includes the slab the fingers sweep as they close from their full opening, where a person's
+fingertip beside the object would be caught.
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ FINGER_BOXES = [
     (np.array([-0.011, FINGER_OPEN_HALF_M, FINGER_Z[0]]), np.array([0.011, FINGER_OPEN_HALF_M + 0.027, FINGER_Z[1]])),
     (np.array([-0.011, -FINGER_OPEN_HALF_M - 0.027, FINGER_Z[0]]), np.array([0.011, -FINGER_OPEN_HALF_M, FINGER_Z[1]])),
 ]
+# what the fingers sweep closing from their full opening onto the object between them
+CLOSING_BOX = (np.array([-0.011, -FINGER_OPEN_HALF_M, FINGER_Z[0]]), np.array([0.011, FINGER_OPEN_HALF_M, FINGER_Z[1]]))
 WRIST_RADIUS_M = 0.065  # link 7 and the flange behind the palm
 WRIST_LENGTH_M = 0.20
 
@@ -57,8 +61,10 @@ def _inside_wrist(points_h: np.ndarray, margin: float) -> np.ndarray:
     return (radial < WRIST_RADIUS_M + margin) & (points_h[..., 2] < -0.03 + margin) & (points_h[..., 2] > -WRIST_LENGTH_M)
 
 
-def gripper_collides(T_obj_grasps: np.ndarray, points_obj: np.ndarray, margin: float, include_fingers: bool = True) -> np.ndarray:
-    """(N,) bool: any point falls inside the palm, wrist or (opened) finger volumes."""
+def gripper_collides(T_obj_grasps: np.ndarray, points_obj: np.ndarray, margin: float, include_fingers: bool = True,
+                     include_closing: bool = False) -> np.ndarray:
+    """(N,) bool: any point falls inside the palm, wrist or (opened) finger volumes, or, with
+    ``include_closing``, between the open fingers (the points then must not be the object's)."""
     T_inv = np.linalg.inv(T_obj_grasps).astype(np.float32)
     points_obj = points_obj.astype(np.float32)
     out = np.zeros(len(T_obj_grasps), dtype=bool)
@@ -69,6 +75,8 @@ def gripper_collides(T_obj_grasps: np.ndarray, points_obj: np.ndarray, margin: f
         if include_fingers:
             for box in FINGER_BOXES:
                 hit |= _inside_box(points_h, box, margin)
+        if include_closing:
+            hit |= _inside_box(points_h, CLOSING_BOX, margin)
         out[start:start + 256] = hit.any(axis=1)
     return out
 
@@ -135,12 +143,13 @@ def _pads_supported(grasps: np.ndarray, widths: np.ndarray, scene, config: Grasp
 def away_from_hand(grasps: np.ndarray, hand_points_obj: np.ndarray, clearance_m: float,
                    config: GraspConfig = GraspConfig()) -> np.ndarray:
     """The grasps whose gripper and wrist keep ``clearance_m`` from the person's hand at the
-    grasp and all along the final approach line from the standoff."""
+    grasp and all along the final approach line from the standoff, and whose closing fingers
+    sweep no closer to it than that."""
     keep = np.ones(len(grasps), dtype=bool)
     for back in np.linspace(0.0, config.standoff_m, 3):
         if keep.any():
             shifted = grasps[keep] @ make_pose((0, 0, -back))
-            keep[keep] = ~gripper_collides(shifted, hand_points_obj, clearance_m)
+            keep[keep] = ~gripper_collides(shifted, hand_points_obj, clearance_m, include_closing=back == 0.0)
     return grasps[keep]
 
 

@@ -272,6 +272,14 @@ class HandoverWorld:
         """Where the person's hand keeps the object at time t of their path (before release)."""
         return make_pose(self.motion.position(t), self.motion.rotation(t) @ self.R_world_obj_start)
 
+    def path_velocity(self, horizon_s: float) -> np.ndarray | None:
+        """The person's mean velocity along their path over the next ``horizon_s`` at their
+        pace now (m/s, world frame); None once they let go."""
+        if self.released:
+            return None
+        ahead = self.giver_time + horizon_s * self._giver_pace(self.time)
+        return (self.motion.position(ahead) - self.motion.position(self.giver_time)) / horizon_s
+
     def T_world_obj(self) -> np.ndarray:
         return pose_from_pb(*self.p.getBasePositionAndOrientation(self.object))
 

@@ -189,6 +189,20 @@ def by_suite(results: Results) -> dict[str, list[ResultDoc]]:
     return {name: docs for name, docs in groups.items() if docs}
 
 
+def _refused_note(doc: dict) -> str:
+    n = len(doc.get("refused") or {})
+    return f", {n} object{'s' if n != 1 else ''} refused" if n else ""
+
+
+def refused_lines(docs: list[ResultDoc]) -> list[str]:
+    """The objects a suite's runs refused before their trials (no grip leaves a grasp), with why."""
+    refused = {name: reason for d in docs for name, reason in (d.doc.get("refused") or {}).items()}
+    if not refused:
+        return []
+    return ["Refused before the trials, so outside the trial counts above:", "",
+            *(f"- `{name}`: {reason}" for name, reason in sorted(refused.items())), ""]
+
+
 def headline_table(results: Results, prefix: str) -> list[str]:
     """Each policy's success on each named suite, every cell linked to its Trials JSON; empty
     without suite runs."""
@@ -203,7 +217,7 @@ def headline_table(results: Results, prefix: str) -> list[str]:
         for docs in suites.values():
             mine = [d for d in docs if (d.doc.get("policy"), d.doc.get("checkpoint")) == (policy, checkpoint)]
             cells.append(" ".join(f"[{pct(d.doc['summary']['success_rate'])}]({prefix}{d.path}) of {d.doc['summary']['n']}"
-                                  for d in mine) or "n/a")
+                                  + _refused_note(d.doc) for d in mine) or "n/a")
         rows.append([_code(policy), _code(repo_path(checkpoint)), *cells])
     return _table(["policy", "checkpoint", *suites], rows)
 
@@ -259,7 +273,7 @@ def results_markdown(results: Results) -> str:
         lines += ["## Headline: the named suites", "", HEADLINE_NOTE, "", *headline, ""]
     for name, docs in by_suite(results).items():
         lines += [f"## Suite: {name}", "", SUITE_NOTES[name], "", *trials_table(docs, prefix), "", TRIALS_NOTE, "",
-                  *provenance_table(docs, prefix), ""]
+                  *refused_lines(docs), *provenance_table(docs, prefix), ""]
     others = [d for d in results.trials if suite_of(d.doc) is None]
     if others:
         lines += ["## Other trial runs", "", *trials_table(others, prefix), "", TRIALS_NOTE, "",

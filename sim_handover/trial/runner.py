@@ -37,6 +37,7 @@ from sim_handover.world import HandoverWorld, WorldConfig
 
 GRASP_CACHE_DIR = Path.home() / ".cache" / "handover" / "grasps"
 GRASP_SAMPLER_VERSION = 2  # bump when sim_handover/grasps.py changes what it samples
+HAND_FILTER_VERSION = 2  # bump when sim_handover/grasps.py's away_from_hand changes what it keeps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,7 +116,7 @@ def _cached(name: str, compute: Callable[[], np.ndarray]) -> np.ndarray:
 
 def _hand_digest(hand_parts: list, T_obj_hand: np.ndarray, clearance_m: float) -> str:
     """The hand's shape and its place on the object (mirror-image grips share a shape)."""
-    key = hashlib.sha256(repr(clearance_m).encode())
+    key = hashlib.sha256(f"{HAND_FILTER_VERSION} {clearance_m!r}".encode())
     key.update(np.asarray(T_obj_hand, dtype=float).round(9).tobytes())
     for part in hand_parts:
         key.update(np.asarray(part.size, dtype=float).round(9).tobytes())
@@ -164,7 +165,8 @@ def offerable_grips(model: ObjectModel, config: TrialConfig) -> list[Grip]:
     if not len(object_grasps(model, config.grasps)):
         reason = "the gripper finds no grasp on it (nothing 3-72 mm thick between parallel faces)"
     else:
-        reason = f"every way of holding it ({', '.join(g.label for g in free)}) covers all its grasps"
+        reason = (f"every way of holding it ({', '.join(g.label for g in free)}) puts the hand within reach of "
+                  "the gripper on all its grasps (open, or closing from its 8 cm opening)")
     raise NotOfferable(f"object {model.name!r} ({extents} cm) cannot be offered: {reason}")
 
 
@@ -395,7 +397,9 @@ class TrialRunner:
 
     def observation(self) -> Observation:
         w = self.world
-        velocity = np.array(w.p.getBaseVelocity(w.object)[0])
+        velocity = w.path_velocity(self.config.policy_dt_s)
+        if velocity is None:
+            velocity = np.array(w.p.getBaseVelocity(w.object)[0])
         frames, self.frames = self.frames, []
         return Observation(
             time_s=w.time, step=self.step_index, remaining_steps=max(self.horizon - self.step_index, 0),

@@ -112,7 +112,7 @@ def move(phase, goal=None):
 
 def test_separation_slows_then_stops_when_the_robot_closes_in(kinematics):
     scales = []
-    for d in np.arange(1.0, 0.10, -0.02):  # closing in, until the first stop
+    for d in np.arange(1.0, 0.02, -0.02):  # closing in, until the first stop
         stage, T, person = _toward(kinematics, float(d))
         decision = stage.step(move("retreat"), T, HOME, person)
         if decision.protective_stop:
@@ -120,11 +120,12 @@ def test_separation_slows_then_stops_when_the_robot_closes_in(kinematics):
         assert decision.q_target is not None
         scales.append(decision.separation_scale)
     assert scales[0] == 1.0 and all(a >= b for a, b in zip(scales, scales[1:]))  # never faster nearer
-    assert 0 < scales[-1] < 1.0  # slowed before the stop
-    stage, T, person = _toward(kinematics, 0.10)
+    assert 0 < scales[-1] < stage.config.separation.min_scale  # slowed below S_p before the stop
+    # a still hand (v_h = 0): stopped once within S_p at rest, C + Z_d + Z_r = 6 cm
+    stage, T, person = _toward(kinematics, 0.07)
     stop = stage.step(move("retreat"), T, HOME, person)
     assert stop.protective_stop and stop.halt and stop.reason == "protective_stop"
-    assert stop.hand_distance_m < 0.1
+    assert stop.hand_distance_m < 0.06
 
 
 def test_the_final_approach_goes_on_slowed_until_contact_is_predicted(kinematics):

@@ -13,7 +13,7 @@ from core.transforms import transform_points
 from sim_handover.expert import ExpertPlanner
 from sim_handover.grasps import away_from_hand
 from sim_handover.hand import candidate_grips, hand_parts_for
-from sim_handover.objects import _box, _centred, household_object
+from sim_handover.objects import _box, _centred, _cyl, household_object
 from sim_handover.procedural import procedural_object
 from sim_handover.shapes import body_mesh
 from sim_handover.trial.batch import refused_objects
@@ -31,14 +31,29 @@ from sim_handover.trial.runner import (
 CONFIG = TrialConfig()
 
 
-def small_box(size_m: float):
-    return _centred(f"cube_{size_m}", [_box(size_m, size_m, size_m)], 0.02, 0.8, "test")
+def small(name: str, part):
+    return _centred(name, [part], 0.02, 0.8, "test")
 
 
-@pytest.mark.parametrize("size_m", [0.02, 0.03])
-def test_a_small_object_is_held_in_a_fingertip_pinch_that_leaves_grasps(size_m):
-    grips = offerable_grips(small_box(size_m), CONFIG)
+@pytest.mark.parametrize("model", [small("cube", _box(0.045, 0.045, 0.045)), small("pen cap", _cyl(0.01, 0.05)),
+                                   small("gum", _box(0.05, 0.02, 0.004))], ids=lambda m: m.name)
+def test_a_small_object_is_held_in_a_fingertip_pinch_that_leaves_grasps(model):
+    grips = offerable_grips(model, CONFIG)
     assert grips and all(g.kind == "pinch" for g in grips)
+
+
+def test_a_cube_too_small_for_the_fingers_to_close_past_the_fingertips_is_refused():
+    # whichever way the 22 mm pads close on a 3 cm cube, they sweep the fingertips pinching it
+    with pytest.raises(NotOfferable, match="closing from its 8 cm opening"):
+        offerable_grips(small("cube", _box(0.03, 0.03, 0.03)), CONFIG)
+
+
+def test_a_grasp_whose_closing_fingers_would_catch_a_fingertip_is_dropped():
+    grasp = np.eye(4)[None]  # the object frame is the gripper's; its pads meet at z = 0.094
+    beside_the_object = np.array([[0.0, 0.02, 0.094]])  # between the open fingers, off the object
+    beside_the_fingers = np.array([[0.03, 0.02, 0.094]])  # outside the slab they sweep
+    assert len(away_from_hand(grasp, beside_the_object, 0.003, CONFIG.grasps)) == 0
+    assert len(away_from_hand(grasp, beside_the_fingers, 0.003, CONFIG.grasps)) == 1
 
 
 def test_a_flat_object_may_lie_on_the_palm_under_its_near_half():

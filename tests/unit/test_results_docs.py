@@ -123,6 +123,19 @@ def test_the_paper_suite_table_carries_each_run_and_its_provenance(tree):
     assert "pen_only" not in headline and "pen_only.json" in _section(page, "Other trial runs")
 
 
+def test_objects_a_suite_refused_are_named_beside_its_figures(tree):
+    doc = _trials_doc("expert", STRONG, objects=("proc-box-2000003",), settings=("gen-sweep-2000001",))
+    doc.update(suite="generalization", refused={"proc-box-2000001": "every way of holding it covers its grasps"})
+    _write(tree / "results/trials/generalization/expert.json", doc)
+    write_results(tree, check=False)
+    page = (tree / RESULTS_DOC).read_text()
+    assert "- `proc-box-2000001`: every way of holding it covers its grasps" in _section(page, "Suite: generalization")
+    expert = next(r for r in _table_rows(_section(page, "Headline: the named suites"), "policy")
+                  if r["policy"] == "`expert`")
+    assert expert["generalization"].endswith("of 1, 1 object refused")
+    assert "refused" not in expert["paper"]
+
+
 def test_ablation_and_bench_tables_carry_the_documents_numbers(tree):
     write_results(tree, check=False)
     page = (tree / RESULTS_DOC).read_text()

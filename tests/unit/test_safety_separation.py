@@ -47,9 +47,14 @@ def test_golden_speed_scale():
     assert speed_scale(5.0, 0.5, CFG) == 1.0
     assert speed_scale(s_p + 0.075, 0.5, CFG) == pytest.approx(0.5 + 0.5 * 0.5)
     assert speed_scale(s_p, 0.5, CFG) == pytest.approx(0.5)
-    assert speed_scale(s_p - 0.01, 0.5, CFG) == 0.0
-    d = separation_decision(s_p - 0.01, 0.5, CFG)
-    assert d.protective_stop and d.reason == "protective_stop"
+    # below S_p: slowed to the speed whose S_p is d, (0.5375 - 0.5) / (0.1 + 0.15 / 2) = 0.214 m/s
+    slowed = separation_decision(s_p - 0.01, 0.5, CFG)
+    assert slowed.scale == pytest.approx(0.0375 / 0.175 / 0.5) and slowed.reason == "slow_to_separation"
+    assert not slowed.protective_stop
+    assert speed_scale(s_p - 0.001, 0.5, CFG) == 0.5  # never faster than at S_p
+    # ... and stopped where even standing still is too near (S_p at rest: 0.5 m)
+    d = separation_decision(0.499, 0.5, CFG)
+    assert d.scale == 0.0 and d.protective_stop and d.reason == "protective_stop"
     # final approach: slowed, not stopped, until contact distance
     f = separation_decision(0.1, 0.5, CFG, final_approach=True)
     assert f.scale == 0.5 and not f.protective_stop
@@ -81,3 +86,13 @@ def test_min_distance_matches_brute_force():
 def test_approach_speed():
     assert approach_speed([0, 0, 0], [0.5, 0.5, 0], [1, 0, 0]) == pytest.approx(0.5)
     assert approach_speed([0, 0, 0], [-0.5, 0, 0], [1, 0, 0]) == 0.0
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.one_of(st.none(), st.floats(0.0, 2.0)))
+def test_a_slowed_robot_keeps_the_separation_of_its_slowed_speed(d, v, v_h):
+    decision = separation_decision(d, v, CFG, human_speed_mps=v_h)
+    if decision.reason == "slow_to_separation":
+        assert protective_distance(decision.scale * v, CFG, v_h) <= d + 1e-9
+    if decision.protective_stop:
+        assert d <= protective_distance(0.0, CFG, v_h) or d < CFG.contact_distance_m

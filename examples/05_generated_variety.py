@@ -23,7 +23,7 @@ from sim_handover.motion_families import resolve_motion
 from sim_handover.motions import MotionConfig, motion_peaks
 from sim_handover.procedural import procedural_object
 from sim_handover.trial.lockstep import LockstepSafety
-from sim_handover.trial.runner import TrialConfig, TrialKey, TrialRunner
+from sim_handover.trial.runner import NotOfferable, TrialConfig, TrialKey, TrialRunner, offerable_grips
 
 MOCAP = Path(__file__).resolve().parent / "motions" / "mocap_wave.csv"
 
@@ -52,6 +52,11 @@ def main(object: str = "proc-cup-12", motion: str = "gen-sweep-4", policy: str =
     print(f"motion {motion}: moves {path.times[0]:.1f}-{path.times[-1]:.1f} s, peak {speed:.2f} m/s, "
           f"{acceleration:.1f} m/s^2, turning at up to {np.degrees(turn):.0f} deg/s")
     config = TrialConfig()
+    try:
+        offerable_grips(model, config)
+    except NotOfferable as refusal:  # too small for the gripper to take from a person's fingers
+        print(f"refused: {refusal}")
+        return
     make = lambda: make_policy(policy, expert=config.expert)  # noqa: E731
     report(policy, TrialRunner(TrialKey(object, motion, 0, seed), make(), config, to_joints=LockstepSafety()).run())
 

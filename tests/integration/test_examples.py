@@ -77,11 +77,14 @@ def test_custom_motion_follows_the_written_spec_and_reports_a_bad_one():
 
 @pytest.mark.slow
 def test_generated_variety_describes_and_runs_a_generated_object_and_motion_and_a_recording():
-    out = run_example("05_generated_variety.py", "--object", "proc-box-3", "--motion", "gen-jump-3").stdout
-    assert re.search(r"^object proc-box-3: [\d.]+ x [\d.]+ x [\d.]+ cm", out, re.MULTILINE)
+    out = run_example("05_generated_variety.py", "--object", "proc-tool-3", "--motion", "gen-jump-3").stdout
+    assert re.search(r"^object proc-tool-3: [\d.]+ x [\d.]+ x [\d.]+ cm", out, re.MULTILINE)
     assert re.search(r"^motion gen-jump-3: moves [\d.]+-[\d.]+ s, peak [\d.]+ m/s", out, re.MULTILINE)
     assert "motion mocap_wave: recorded" in out
     assert len(RESULT.findall(out)) == 2 and list(results(out)) == ["expert"]
+    tiny = run_example("05_generated_variety.py", "--object", "proc-box-3").stdout  # 2.5 x 1.0 x 0.5 cm
+    assert re.search(r"^refused: object 'proc-box-3' .* cannot be offered", tiny, re.MULTILINE)
+    assert not RESULT.findall(tiny)
 
 
 @pytest.mark.slow

@@ -139,6 +139,28 @@ def test_a_wandering_giver_slows_to_a_stop_once_the_robot_touches_the_object():
     assert stops == [pytest.approx(min(world.release_time, world.giver_still_at or np.inf))]
 
 
+def test_the_expert_sees_where_the_persons_path_takes_the_object_over_the_coming_step():
+    runner = TrialRunner(TrialKey("mug", "gen-jump-4", 0, 0), None, CONFIG, camera_on=False)
+    world, step_s = runner.world, CONFIG.policy_dt_s
+    try:
+        for _ in range(int(round(0.9 / world.dt))):  # into the path, not yet at a jump's start
+            runner.physics_step()
+        fastest = 0.0
+        while runner.time_s < 4.0:
+            start = world.T_world_obj_held(world.giver_time)[:3, 3]
+            predicted = runner.observation().privileged.object_velocity
+            for _ in range(runner.substeps):
+                runner.physics_step()
+            travelled = world.T_world_obj_held(world.giver_time)[:3, 3] - start
+            np.testing.assert_allclose(predicted * step_s, travelled, atol=1e-9)  # nobody touched: pace 1
+            fastest = max(fastest, float(np.linalg.norm(travelled)) / step_s)
+        assert fastest > 0.3  # a jump's start is foreseen, not seen a step late
+        world._release()
+        assert world.path_velocity(step_s) is None  # let go: the object's own velocity takes over
+    finally:
+        runner.close()
+
+
 def test_the_command_line_takes_generated_objects_and_motions_and_refuses_what_cannot_be_offered(tmp_path, capsys):
     from app.cli.main import main
 

@@ -160,3 +160,27 @@ def test_closes_a_little_early_when_the_object_comes_toward_the_fingers():
     assert plan(hand_at((0.0, 0.0, -0.006))).close  # within close_ahead_m of a still grasp
     away = ExpertPlanner().plan(hand, np.eye(4), -toward, GRASP[None], lambda T: True, 30)
     assert not away.close
+
+
+def test_a_moving_object_is_met_along_its_motion_not_across_it():
+    from core.transforms import point_matching_distances
+
+    along = GRASP  # approached along +x
+    down = np.array([0.0, 0.0, -1.0])  # both grasps' and the hand's x: the same finger assignment
+
+    def facing(z):
+        return np.stack([down, np.cross(z, down), z], axis=1)
+
+    across = make_pose(GRASP[:3, 3], facing(np.array([0.0, 1.0, 0.0])))  # approached along +y
+    grasps = np.stack([along, across])
+    # the hand behind both, turned 50 degrees from +x toward +y: a little nearer the second
+    z = np.array([np.cos(np.deg2rad(50)), np.sin(np.deg2rad(50)), 0.0])
+    hand = make_pose(GRASP[:3, 3] - 0.12 * z, facing(z))
+    assert np.argmin(point_matching_distances(hand, grasps)) == 1
+
+    def approach_of(velocity):
+        return ExpertPlanner().choose_grasp(hand, np.eye(4), grasps, lambda T: True, velocity)[:3, 2]
+
+    np.testing.assert_allclose(approach_of(STILL), across[:3, 2], atol=1e-9)  # still: the nearer one
+    # the object comes toward the robot at 0.3 m/s, along the first grasp's approach line
+    np.testing.assert_allclose(approach_of(np.array([-0.3, 0.0, 0.0])), along[:3, 2], atol=1e-9)

@@ -2,11 +2,12 @@
 
 From any hand pose it picks the nearest reachable grasp of the object's grasp set (by the
 point-matching distance of the gripper keypoints, with hysteresis so it does not flicker
-between near-equal grasps; a moving object's grasps cost more the faster the object moves across
-their approach line, since an object that comes along the approach comes into the fingers and
-one that comes across it runs into the palm), approaches along the grasp's approach line from a standoff behind
-it, and moves within the per-step action bounds. Each step yields the delta-pose action and
-the grasp goal relative to the current hand: the labels for BC, DAgger and the goal heads.
+between near-equal grasps; a moving object's grasps cost more the faster the object moves
+across their approach line, since an object that comes along the approach comes into the
+fingers and one that comes across it runs into the palm), approaches along the grasp's
+approach line from a standoff behind it, and moves within the per-step action bounds. Each
+step yields the delta-pose action and the grasp goal relative to the current hand: the labels
+for BC, DAgger and the goal heads.
 
 The approach is a smooth function of the hand's pose relative to the grasp: it aims at a point
 on the approach line as far behind the grasp as the hand is off that line (the full standoff

@@ -21,12 +21,19 @@ from sim_handover.shapes import TriMesh
 PALM_BOX = (np.array([-0.032, -0.104, -0.03]), np.array([0.032, 0.104, 0.066]))
 FINGER_Z = (0.0584, 0.1124)  # finger pads span this along the approach axis
 FINGER_OPEN_HALF_M = 0.04
-FINGER_BOXES = [
-    (np.array([-0.011, FINGER_OPEN_HALF_M, FINGER_Z[0]]), np.array([0.011, FINGER_OPEN_HALF_M + 0.027, FINGER_Z[1]])),
-    (np.array([-0.011, -FINGER_OPEN_HALF_M - 0.027, FINGER_Z[0]]), np.array([0.011, -FINGER_OPEN_HALF_M, FINGER_Z[1]])),
-]
+FINGER_HALF_WIDTH_M = 0.011  # the pads' half-width across the closing direction
+PANDA_FINGER_THICKNESS_M = 0.027  # each finger, along the closing axis
+
+
+def _between_fingers(y_lo: float, y_hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """The box of the pads' width and length between two offsets along the closing axis."""
+    return (np.array([-FINGER_HALF_WIDTH_M, y_lo, FINGER_Z[0]]), np.array([FINGER_HALF_WIDTH_M, y_hi, FINGER_Z[1]]))
+
+
+FINGER_BOXES = [_between_fingers(FINGER_OPEN_HALF_M, FINGER_OPEN_HALF_M + PANDA_FINGER_THICKNESS_M),
+                _between_fingers(-FINGER_OPEN_HALF_M - PANDA_FINGER_THICKNESS_M, -FINGER_OPEN_HALF_M)]
 # what the fingers sweep closing from their full opening onto the object between them
-CLOSING_BOX = (np.array([-0.011, -FINGER_OPEN_HALF_M, FINGER_Z[0]]), np.array([0.011, FINGER_OPEN_HALF_M, FINGER_Z[1]]))
+CLOSING_BOX = _between_fingers(-FINGER_OPEN_HALF_M, FINGER_OPEN_HALF_M)
 WRIST_RADIUS_M = 0.065  # link 7 and the flange behind the palm
 WRIST_LENGTH_M = 0.20
 

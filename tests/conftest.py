@@ -8,6 +8,7 @@ more than about five seconds: ``pytest -m "not slow"`` is the quick run.
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -24,3 +25,13 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if INTEGRATION in Path(str(item.fspath)).resolve().parents:
             item.add_marker(pytest.mark.integration)
+
+
+@pytest.fixture
+def write_spec():
+    """``write_spec(folder, name, text)``: a spec file holding ``text`` dedented; its path."""
+    def write(folder: Path, name: str, text: str) -> Path:
+        path = folder / name
+        path.write_text(textwrap.dedent(text))
+        return path
+    return write

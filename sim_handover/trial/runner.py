@@ -24,7 +24,7 @@ from core.transforms import point_matching_distances
 from policy.executive import ArmCommand, ExecutiveConfig, GraspExecutive, PolicyStageConfig, RobotSnapshot
 from sim_handover.camera import RaycastCamera
 from sim_handover.expert import ExpertConfig
-from sim_handover.grasps import GraspConfig, away_from_hand, sample_grasps, with_finger_swaps
+from sim_handover.grasps import FINGER_OPEN_HALF_M, GraspConfig, away_from_hand, sample_grasps, with_finger_swaps
 from sim_handover.hand import Grip, candidate_grips, hand_parts_for, sample_hold
 from sim_handover.joint_meter import JointMeter
 from sim_handover.judge import JudgeConfig, OutcomeJudge
@@ -165,8 +165,9 @@ def offerable_grips(model: ObjectModel, config: TrialConfig) -> list[Grip]:
     if not len(object_grasps(model, config.grasps)):
         reason = "the gripper finds no grasp on it (nothing 3-72 mm thick between parallel faces)"
     else:
+        opening_cm = 200 * FINGER_OPEN_HALF_M
         reason = (f"every way of holding it ({', '.join(g.label for g in free)}) puts the hand within reach of "
-                  "the gripper on all its grasps (open, or closing from its 8 cm opening)")
+                  f"the gripper on all its grasps (open, or closing from its {opening_cm:.0f} cm opening)")
     raise NotOfferable(f"object {model.name!r} ({extents} cm) cannot be offered: {reason}")
 
 

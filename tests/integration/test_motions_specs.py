@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -109,12 +108,6 @@ def test_motion_is_seeded():
 # --- trial specs -----------------------------------------------------------------------------
 
 
-def write(tmp_path, name, text):
-    path = tmp_path / name
-    path.write_text(textwrap.dedent(text))
-    return path
-
-
 VALID_SPEC = """\
     name = "wave_in"
     hold_s = 0.5
@@ -128,8 +121,8 @@ VALID_SPEC = """\
 """
 
 
-def test_load_trial_spec_valid(tmp_path):
-    spec = load_trial_spec(write(tmp_path, "wave.toml", VALID_SPEC))
+def test_load_trial_spec_valid(tmp_path, write_spec):
+    spec = load_trial_spec(write_spec(tmp_path, "wave.toml", VALID_SPEC))
     assert spec.name == "wave_in"
     assert spec.waypoints_t == (0.0, 2.0)
     assert spec.waypoints == ((0.62, 0.25, 0.30), (0.55, -0.10, 0.35))
@@ -147,8 +140,8 @@ def test_load_trial_spec_valid(tmp_path):
     np.testing.assert_allclose(m.position(9.0), [0.55, -0.10, 0.35])
 
 
-def test_trial_spec_defaults(tmp_path):
-    spec = load_trial_spec(write(tmp_path, "still.toml", """\
+def test_trial_spec_defaults(tmp_path, write_spec):
+    spec = load_trial_spec(write_spec(tmp_path, "still.toml", """\
         [[waypoints]]
         t = 0.0
         position = [0.6, 0.0, 0.3]
@@ -159,10 +152,10 @@ def test_trial_spec_defaults(tmp_path):
     assert not spec.motion(np.random.default_rng(0)).moving
 
 
-def test_trial_spec_runs_in_build_world(tmp_path):
+def test_trial_spec_runs_in_build_world(tmp_path, write_spec):
     from sim_handover.trial.runner import TrialKey, build_world
 
-    spec = load_trial_spec(write(tmp_path, "wave.toml", VALID_SPEC))
+    spec = load_trial_spec(write_spec(tmp_path, "wave.toml", VALID_SPEC))
     world, _ = build_world(TrialKey("pen", spec.name, 0, 0), TrialConfig(), spec)
     try:
         np.testing.assert_allclose(world.T_world_obj()[:3, 3], [0.62, 0.25, 0.30], atol=1e-6)
@@ -200,9 +193,9 @@ MALFORMED_TRIALS = {
 
 
 @pytest.mark.parametrize("case", sorted(MALFORMED_TRIALS))
-def test_malformed_trial_spec_names_file_and_field(tmp_path, case):
+def test_malformed_trial_spec_names_file_and_field(tmp_path, case, write_spec):
     text, field, expectation = MALFORMED_TRIALS[case]
-    path = write(tmp_path, f"bad_{case}.toml", text)
+    path = write_spec(tmp_path, f"bad_{case}.toml", text)
     with pytest.raises(SpecError) as info:
         load_trial_spec(path)
     msg = str(info.value)
@@ -226,8 +219,8 @@ def test_load_config_defaults_without_file():
     assert load_config(TrialConfig, None) == TrialConfig()
 
 
-def test_load_config_overrides(tmp_path):
-    path = write(tmp_path, "cfg.toml", """\
+def test_load_config_overrides(tmp_path, write_spec):
+    path = write_spec(tmp_path, "cfg.toml", """\
         policy_dt_s = 0.1
         [world]
         physics_hz = 480
@@ -249,10 +242,10 @@ def test_load_config_overrides(tmp_path):
     assert as_dict(cfg)["world"]["physics_hz"] == 480
 
 
-def test_config_override_reaches_the_world(tmp_path):
+def test_config_override_reaches_the_world(tmp_path, write_spec):
     from sim_handover.trial.runner import TrialKey, build_world
 
-    cfg = load_config(TrialConfig, write(tmp_path, "hz.toml", "[world]\nphysics_hz = 480\n"))
+    cfg = load_config(TrialConfig, write_spec(tmp_path, "hz.toml", "[world]\nphysics_hz = 480\n"))
     world, _ = build_world(TrialKey("pen", "middle", 0, 0), cfg)
     try:
         assert world.dt == 1.0 / 480
@@ -262,16 +255,16 @@ def test_config_override_reaches_the_world(tmp_path):
         world.close()
 
 
-def test_the_expert_section_reaches_the_expert_and_the_training_teacher(tmp_path):
+def test_the_expert_section_reaches_the_expert_and_the_training_teacher(tmp_path, write_spec):
     from app.policies import make_policy
     from policy.training.config import TrainConfig
     from policy.training.rollout import RecordingPolicy, RolloutJob
     from sim_handover.trial.runner import TrialKey
 
-    cfg = load_config(TrialConfig, write(tmp_path, "e.toml", "[expert]\napproach_blend = 5.0\n"))
+    cfg = load_config(TrialConfig, write_spec(tmp_path, "e.toml", "[expert]\napproach_blend = 5.0\n"))
     assert make_policy("expert", expert=cfg.expert).config.approach_blend == 5.0
     assert make_policy("expert").config == TrialConfig().expert  # the default planner otherwise
-    train = load_config(TrainConfig, write(tmp_path, "t.toml", "[trial.expert]\non_line = 1.0\n"))
+    train = load_config(TrainConfig, write_spec(tmp_path, "t.toml", "[trial.expert]\non_line = 1.0\n"))
     job = RolloutJob(TrialKey("pen", "middle", 0, 0), "expert", train.policy, train.trial)
     assert RecordingPolicy(job, None).expert.config.on_line == 1.0
 
@@ -299,8 +292,8 @@ def test_differing_fields_names_what_a_record_ran_otherwise():
     assert differing_fields(record | {"bogus": 1}, TrialConfig()) == ["bogus"]
 
 
-def test_load_config_int_for_float_and_optional_bool(tmp_path):
-    cfg = load_config(TrialConfig, write(tmp_path, "c.toml", "camera_on = true\n[judge]\ntimeout_s = 7\n"))
+def test_load_config_int_for_float_and_optional_bool(tmp_path, write_spec):
+    cfg = load_config(TrialConfig, write_spec(tmp_path, "c.toml", "camera_on = true\n[judge]\ntimeout_s = 7\n"))
     assert cfg.judge.timeout_s == 7.0 and isinstance(cfg.judge.timeout_s, float)
     assert cfg.camera_on is True
 
@@ -317,9 +310,9 @@ MALFORMED_CONFIGS = {
 
 
 @pytest.mark.parametrize("case", sorted(MALFORMED_CONFIGS))
-def test_malformed_config_names_dotted_field(tmp_path, case):
+def test_malformed_config_names_dotted_field(tmp_path, case, write_spec):
     text, field, expectation = MALFORMED_CONFIGS[case]
-    path = write(tmp_path, f"bad_{case}.toml", text)
+    path = write_spec(tmp_path, f"bad_{case}.toml", text)
     with pytest.raises(SpecError) as info:
         load_config(TrialConfig, path)
     msg = str(info.value)
@@ -344,15 +337,15 @@ def test_config_consistency_checks_name_the_file(tmp_path):
     assert "odd.toml" in str(info.value) and "whole number" in str(info.value)
 
 
-def test_a_config_extends_another_table_by_table(tmp_path):
+def test_a_config_extends_another_table_by_table(tmp_path, write_spec):
     (tmp_path / "base").mkdir()
-    write(tmp_path / "base", "base.toml", "camera_on = true\n[judge]\ntimeout_s = 7\nsuccess_hold_s = 0.2\n")
-    top = write(tmp_path, "top.toml", 'extends = "base/base.toml"\n[judge]\ntimeout_s = 9\n')
+    write_spec(tmp_path / "base", "base.toml", "camera_on = true\n[judge]\ntimeout_s = 7\nsuccess_hold_s = 0.2\n")
+    top = write_spec(tmp_path, "top.toml", 'extends = "base/base.toml"\n[judge]\ntimeout_s = 9\n')
     cfg = load_config(TrialConfig, top)
     assert cfg.camera_on is True and cfg.judge.timeout_s == 9.0 and cfg.judge.success_hold_s == 0.2  # merged, top wins
-    loop = write(tmp_path, "loop.toml", 'extends = "loop2.toml"\n')
-    write(tmp_path, "loop2.toml", 'extends = "loop.toml"\n')
+    loop = write_spec(tmp_path, "loop.toml", 'extends = "loop2.toml"\n')
+    write_spec(tmp_path, "loop2.toml", 'extends = "loop.toml"\n')
     with pytest.raises(SpecError, match="extends"):
         load_config(TrialConfig, loop)
     with pytest.raises(SpecError, match="existing file"):
-        load_config(TrialConfig, write(tmp_path, "gone.toml", 'extends = "nowhere.toml"\n'))
+        load_config(TrialConfig, write_spec(tmp_path, "gone.toml", 'extends = "nowhere.toml"\n'))

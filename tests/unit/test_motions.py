@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -137,12 +136,6 @@ def test_a_turn_alone_is_a_moving_motion():
     assert back.moving
 
 
-def write(tmp_path, name, text):
-    path = tmp_path / name
-    path.write_text(textwrap.dedent(text))
-    return path
-
-
 TURNING_SPEC = """\
     name = "turn"
     hold_s = 0.5
@@ -157,8 +150,8 @@ TURNING_SPEC = """\
 """
 
 
-def test_trial_spec_rotation_deg_interpolates(tmp_path):
-    spec = load_trial_spec(write(tmp_path, "turn.toml", TURNING_SPEC))
+def test_trial_spec_rotation_deg_interpolates(tmp_path, write_spec):
+    spec = load_trial_spec(write_spec(tmp_path, "turn.toml", TURNING_SPEC))
     assert spec.waypoint_rotations_deg == ((0.0, 0.0, 0.0), (0.0, 40.0, 0.0))
     m = spec.motion(np.random.default_rng(0))
     np.testing.assert_allclose(m.rotation(0.5), np.eye(3), atol=1e-15)
@@ -168,8 +161,9 @@ def test_trial_spec_rotation_deg_interpolates(tmp_path):
     np.testing.assert_allclose(Rotation.from_matrix(m.rotation(5.0)).as_rotvec(degrees=True), [0, 40, 0], atol=1e-9)
 
 
-def test_trial_spec_without_rotation_has_none(tmp_path):
-    spec = load_trial_spec(write(tmp_path, "flat.toml", TURNING_SPEC.replace("    rotation_deg = [0, 40, 0]\n", "")))
+def test_trial_spec_without_rotation_has_none(tmp_path, write_spec):
+    flat = TURNING_SPEC.replace("    rotation_deg = [0, 40, 0]\n", "")
+    spec = load_trial_spec(write_spec(tmp_path, "flat.toml", flat))
     assert spec.waypoint_rotations_deg == ()
     m = spec.motion(np.random.default_rng(0))
     assert m.rotation(1.5) is m.rotation(0.0)
@@ -181,15 +175,15 @@ def test_trial_spec_without_rotation_has_none(tmp_path):
     ("rotation_deg = [0, 181, 0]", "at most 180"),
     ("rotation_deg = [150, 150, 0]", "at most 180"),
 ])
-def test_trial_spec_rotation_deg_is_checked(tmp_path, text, expectation):
-    path = write(tmp_path, "bad.toml", TURNING_SPEC.replace("rotation_deg = [0, 40, 0]", text))
+def test_trial_spec_rotation_deg_is_checked(tmp_path, text, expectation, write_spec):
+    path = write_spec(tmp_path, "bad.toml", TURNING_SPEC.replace("rotation_deg = [0, 40, 0]", text))
     with pytest.raises(SpecError, match=expectation) as info:
         load_trial_spec(path)
     assert info.value.field == "waypoints[1].rotation_deg" and "bad.toml" in str(info.value)
 
 
-def test_trial_spec_first_waypoint_is_the_starting_orientation(tmp_path):
-    path = write(tmp_path, "first.toml", TURNING_SPEC.replace("position = [0.62, 0.20, 0.30]",
+def test_trial_spec_first_waypoint_is_the_starting_orientation(tmp_path, write_spec):
+    path = write_spec(tmp_path, "first.toml", TURNING_SPEC.replace("position = [0.62, 0.20, 0.30]",
                                                               "position = [0.62, 0.20, 0.30]\nrotation_deg = [10, 0, 0]"))
     with pytest.raises(SpecError, match=r"\[0, 0, 0\] at the first waypoint") as info:
         load_trial_spec(path)
@@ -272,8 +266,8 @@ def test_mocap_reads_the_example():
     assert speed <= HUMAN_MAX_SPEED_MPS and accel <= HUMAN_MAX_ACCELERATION_MPS2 and omega <= HUMAN_MAX_ANGULAR_SPEED_RADPS
 
 
-def test_mocap_columns_in_any_order_extra_ignored(tmp_path):
-    path = write(tmp_path, "cols.csv", """\
+def test_mocap_columns_in_any_order_extra_ignored(tmp_path, write_spec):
+    path = write_spec(tmp_path, "cols.csv", """\
         frame,qw,qx,qy,qz,z,y,x,t,note
         1,1,0,0,0,0.3,0.0,0.6,0.0,a
         2,2,0,0,0,0.3,0.1,0.6,1.0,b
@@ -286,9 +280,9 @@ def test_mocap_columns_in_any_order_extra_ignored(tmp_path):
     np.testing.assert_allclose(m.rotation(1.0), np.eye(3), atol=1e-12)  # (2, 0, 0, 0) normalised
 
 
-def test_load_motion_spec_dispatches_on_the_suffix(tmp_path):
+def test_load_motion_spec_dispatches_on_the_suffix(tmp_path, write_spec):
     assert isinstance(load_motion_spec(WAVE_CSV), MocapSpec)
-    assert isinstance(load_motion_spec(write(tmp_path, "turn.toml", TURNING_SPEC)), TrialSpec)
+    assert isinstance(load_motion_spec(write_spec(tmp_path, "turn.toml", TURNING_SPEC)), TrialSpec)
     with pytest.raises(SpecError, match="a .toml trial spec or a .csv"):
         load_motion_spec(tmp_path / "walk.json")
 

@@ -41,6 +41,9 @@ class NetworkConfig:
     trunk: TrunkConfig = TrunkConfig()
     hidden: tuple[int, ...] = (256, 256)
     bounds: ActionBounds = ActionBounds()
+    # where the critic takes the action (policy.networks.Critic): "features", beside its trunk's
+    # state feature (one trunk pass per state), or "points", tiled on SA1's points (the released code)
+    critic_fusion: str = "features"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +73,7 @@ def build_actor(config: GADDPGConfig) -> Actor:
 
 def build_critic(config: GADDPGConfig) -> Critic:
     n = config.network
-    return Critic(config.features.point_channels, n.trunk, n.bounds, n.hidden)
+    return Critic(config.features.point_channels, n.trunk, n.bounds, n.hidden, fusion=n.critic_fusion)
 
 
 def default_device() -> torch.device:

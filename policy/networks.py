@@ -96,39 +96,45 @@ class Actor(nn.Module):
         return action, normalise_goal(self.goal_head(h))
 
 
+FUSIONS = ("features", "points")
+
+
 class CriticOutput(NamedTuple):
     q1: Tensor  # (B, 1)
     q2: Tensor  # (B, 1)
-    goal1: Tensor  # (B, 7) goal predicted by twin 1
-    goal2: Tensor  # (B, 7) goal predicted by twin 2
+    goal: Tensor  # (B, 7) goal predicted from Q1's last hidden layer
 
 
-class _QBranch(nn.Module):
-    def __init__(self, point_channels: int, trunk: TrunkConfig, hidden: Tuple[int, ...]):
+class _QHead(nn.Module):
+    """``[state features, (action), remaining] -> hidden -> 1``, its last hidden layer returned too."""
+
+    def __init__(self, in_dim: int, hidden: Tuple[int, ...]):
         super().__init__()
-        self.trunk = PointNet2Trunk(point_channels, trunk, global_channels=6)
-        self.body = mlp((self.trunk.out_dim + 1, *hidden))
-        self.q_head = nn.Linear(hidden[-1], 1)
-        self.goal_head = nn.Linear(hidden[-1], 7)
+        self.body = mlp((in_dim, *hidden))
+        self.q = nn.Linear(hidden[-1], 1)
 
-    def forward(
-        self, points: Tensor, features: Optional[Tensor], action: Tensor, remaining: Tensor, groups: Groups
-    ) -> Tuple[Tensor, Tensor]:
-        f = self.trunk(points, features, groups, global_features=action)
-        h = self.body(torch.cat([f, _remaining(remaining, f)], dim=-1))
-        return self.q_head(h), normalise_goal(self.goal_head(h))
+    def forward(self, x: Tensor) -> Tuple[Tensor, Tensor]:
+        h = self.body(x)
+        return self.q(h), h
 
 
 class Critic(nn.Module):
-    """Twin Q_phi(s, a), each twin with its own trunk (independent weights).
+    """Twin Q_phi(s, a): two Q heads on one point trunk, as the released GA-DDPG code (its
+    ``value`` PointNet++ shared by both heads), and one goal head on Q1's last hidden layer.
 
-    Early fusion: the action, divided by the bounds (so each channel is in [-1, 1]), is tiled
-    onto every point as 6 extra channels before the trunk: SA1's input is
-    ``[xyz, point_channels, 6 action channels]`` (the trunk adds the action's contribution
-    once per cloud instead of tiling it, ``PointNet2Trunk(global_channels=6)``). Each twin: ``[512, remaining] -> 256 -> 256 -> 1`` plus a 7-d goal
-    head on the last hidden layer.
+    The action, divided by the bounds (each channel in [-1, 1]), enters by ``fusion``:
 
-    forward(points (B,N,3), features (B,N,C), action (B,6), remaining (B,)) -> CriticOutput
+    * ``"features"`` (default): beside the trunk's state feature, at the heads' input
+      ``[feature 256, action 6, remaining 1] -> 256 -> 256 -> 1``. The trunk sees the state
+      only, so one trunk pass serves every action asked of a state: the TD3 update runs the
+      critic trunk once on s (the critic's loss and the actor's -Q) and once on s' (targets).
+    * ``"points"``: tiled onto every point as 6 extra channels of SA1's input, as the released
+      code (the trunk adds the action's contribution once per cloud instead of tiling it,
+      ``PointNet2Trunk(global_channels=6)``); every action then costs its own trunk pass.
+
+    forward(points (B,N,3), features (B,N,C), action (B,6), remaining (B,)) -> CriticOutput;
+    ``encode`` and ``heads`` are its two halves (``encode`` ignores the action under
+    ``"features"`` fusion).
     """
 
     def __init__(
@@ -138,18 +144,55 @@ class Critic(nn.Module):
         bounds: ActionBounds = ActionBounds(),
         hidden: Tuple[int, ...] = (256, 256),
         normalise_action: bool = True,
+        fusion: str = "features",
     ):
         super().__init__()
+        if fusion not in FUSIONS:
+            raise ValueError(f"critic fusion must be one of {FUSIONS}, got {fusion!r}")
         self.bounds = bounds
         self.point_channels = point_channels
         self.normalise_action = normalise_action
+        self.fusion = fusion
         self.trunk_config = trunk
-        self.twin1 = _QBranch(point_channels, trunk, hidden)
-        self.twin2 = _QBranch(point_channels, trunk, hidden)
+        self.trunk = PointNet2Trunk(point_channels, trunk, global_channels=6 if fusion == "points" else 0)
+        head_in = self.trunk.out_dim + 1 + (6 if fusion == "features" else 0)
+        self.twin1 = _QHead(head_in, hidden)
+        self.twin2 = _QHead(head_in, hidden)
+        self.goal_head = nn.Linear(hidden[-1], 7)
         self.register_buffer("action_scale", bounds.scale(), persistent=False)
+
+    @property
+    def state_only_trunk(self) -> bool:
+        """Whether ``encode`` depends on the state only (one trunk pass per state)."""
+        return self.fusion == "features"
 
     def _action_channels(self, action: Tensor) -> Tensor:
         return action / self.action_scale.to(action.dtype) if self.normalise_action else action
+
+    def encode(
+        self, points: Tensor, features: Optional[Tensor], action: Tensor, groups: Optional[Groups] = None
+    ) -> Tensor:
+        """The trunk's feature ``(B, out_dim)`` (of the state and action under ``"points"``)."""
+        groups = sample_groups(points, self.trunk_config) if groups is None else groups
+        tiled = self._action_channels(action) if self.fusion == "points" else None
+        return self.trunk(points, features, groups, global_features=tiled)
+
+    def _head_input(self, encoded: Tensor, action: Tensor, remaining: Tensor) -> Tensor:
+        parts = [encoded, _remaining(remaining, encoded)]
+        if self.fusion == "features":
+            parts.insert(1, self._action_channels(action).to(encoded.dtype))
+        return torch.cat(parts, dim=-1)
+
+    def heads(self, encoded: Tensor, action: Tensor, remaining: Tensor) -> CriticOutput:
+        """Both Q heads and the goal head on ``encode``'s feature."""
+        x = self._head_input(encoded, action, remaining)
+        q1, h1 = self.twin1(x)
+        q2, _ = self.twin2(x)
+        return CriticOutput(q1, q2, normalise_goal(self.goal_head(h1)))
+
+    def head_q1(self, encoded: Tensor, action: Tensor, remaining: Tensor) -> Tensor:
+        """Only Q1 on ``encode``'s feature ``(B, 1)`` (the TD3 actor loss uses Q1)."""
+        return self.twin1(self._head_input(encoded, action, remaining))[0]
 
     def forward(
         self,
@@ -159,11 +202,7 @@ class Critic(nn.Module):
         remaining: Tensor,
         groups: Optional[Groups] = None,
     ) -> CriticOutput:
-        groups = sample_groups(points, self.trunk_config) if groups is None else groups
-        a = self._action_channels(action)
-        q1, g1 = self.twin1(points, features, a, remaining, groups)
-        q2, g2 = self.twin2(points, features, a, remaining, groups)
-        return CriticOutput(q1, q2, g1, g2)
+        return self.heads(self.encode(points, features, action, groups), action, remaining)
 
     def q1(
         self,
@@ -173,6 +212,5 @@ class Critic(nn.Module):
         remaining: Tensor,
         groups: Optional[Groups] = None,
     ) -> Tensor:
-        """Only twin 1 (the TD3 actor loss uses Q1): ``(B, 1)``; half the cost of forward."""
-        groups = sample_groups(points, self.trunk_config) if groups is None else groups
-        return self.twin1(points, features, self._action_channels(action), remaining, groups)[0]
+        """Only Q1 ``(B, 1)``."""
+        return self.head_q1(self.encode(points, features, action, groups), action, remaining)

@@ -305,10 +305,7 @@ class SetAbstraction(nn.Module):
             groups = sample_ball_layer(cfg, xyz.detach())
         new_xyz = gather_points(xyz, groups.centres)
         first = self.mlp[0]
-        w_xyz, w_feat, w_global = first.weight.split([3, self.in_channels, self.global_channels], dim=1)
-        per_point = xyz @ w_xyz.T
-        if features is not None and self.in_channels:
-            per_point = per_point + features @ w_feat.T
+        w_xyz, _, w_global = first.weight.split([3, self.in_channels, self.global_channels], dim=1)
         per_centre = new_xyz @ w_xyz.T  # (B, S, C1), subtracted from every member
         if self.global_channels:
             if global_features is None or global_features.shape != (xyz.shape[0], self.global_channels):
@@ -317,7 +314,13 @@ class SetAbstraction(nn.Module):
             per_centre = per_centre - (global_features @ w_global.T).unsqueeze(1)
         if first.bias is not None:
             per_centre = per_centre - first.bias
-        h = gather_points(per_point, groups.neighbours) - per_centre.unsqueeze(2)  # (B, S, K, C1)
+        inputs = xyz if features is None or not self.in_channels else torch.cat([xyz, features], dim=-1)
+        if inputs.requires_grad:  # a later layer: the per-point term once per point, then gathered
+            per_point = inputs @ first.weight[:, : inputs.shape[-1]].T
+            h = gather_points(per_point, groups.neighbours)
+        else:  # the cloud itself: grouped as it is, so the backward scatters nothing into it
+            h = gather_points(inputs, groups.neighbours) @ first.weight[:, : inputs.shape[-1]].T
+        h = h - per_centre.unsqueeze(2)  # (B, S, K, C1)
         # max over the group via max(dim): its backward scatters to the argmax only,
         # about twice as fast as amax's tie-splitting backward on these tensors
         return new_xyz, self.mlp[1:](h).max(dim=2).values

@@ -134,10 +134,13 @@ class Agent:
                                groups=b[prefix + "groups"])
         return action.float(), goal.float()
 
-    def _critic(self, net: nn.Module, b, action: torch.Tensor, prefix: str = ""):
+    def _encode(self, net: nn.Module, b, action: torch.Tensor, prefix: str = "") -> torch.Tensor:
         with self._autocast():
-            out = net(b[prefix + "points"], b[prefix + "channels"], action, b[prefix + "remaining"],
-                      groups=b[prefix + "groups"])
+            return net.encode(b[prefix + "points"], b[prefix + "channels"], action, groups=b[prefix + "groups"])
+
+    def _heads(self, net: nn.Module, encoded: torch.Tensor, action: torch.Tensor, b, prefix: str = ""):
+        with self._autocast():
+            out = net.heads(encoded, action, b[prefix + "remaining"])
         return [x.float() for x in out]
 
     @staticmethod
@@ -208,26 +211,35 @@ class Agent:
         with torch.no_grad():
             next_action, _ = self._act(self.actor_target, b, "next_")
             next_action = target_policy_smoothing(next_action, self.scale, o.target_noise, o.target_noise_clip)
-            tq1, tq2, _, _ = self._critic(self.critic_target, b, next_action, "next_")
+            encoded_next = self._encode(self.critic_target, b, next_action, "next_")
+            tq1, tq2, _ = self._heads(self.critic_target, encoded_next, next_action, b, "next_")
             y = td3_target(b["reward"].unsqueeze(-1), b["done"].unsqueeze(-1), tq1, tq2, o.gamma)
-        q1, q2, g1, g2 = self._critic(self.critic, b, b["action"])
+        encoded = self._encode(self.critic, b, b["action"])
+        q1, q2, critic_goal = self._heads(self.critic, encoded, b["action"], b)
         lc = critic_loss(q1, q2, y, smooth_l1=o.smooth_l1)
         if o.goal_aux:
-            lc = lc + self._goal_loss(g1, b) + self._goal_loss(g2, b)
+            lc = lc + self._goal_loss(critic_goal, b)
         self._step(self.critic_opt, lc)
-        metrics = {"critic_loss": lc.item(), "q": q1.mean().item(), "target_q": y.mean().item(), "lr": lr}
+        metrics = {"critic_loss": lc.item(), "q": q1.mean().item(), "target_q": y.mean().item(), "lr": lr,
+                   **self._critic_errors(q1, y, critic_goal, b)}
         if self.updates % o.policy_delay == 0:
             action, goal = self._act(self.actor, b)
             q = None
             if use_q:
+                # a state-only trunk's feature of s serves the actor's action as well: it is the one
+                # the critic's loss just used, from the trunk's weights before this update's step
+                encoded_s = (encoded.detach() if self.critic.state_only_trunk
+                             else self._encode(self.critic, b, action))
                 with self._autocast():
-                    q = self.critic.q1(b["points"], b["channels"], action, b["remaining"], groups=b["groups"]).float()
+                    q = self.critic.head_q1(encoded_s, action, b["remaining"]).float()
             goal_loss = self._goal_loss(goal, b)
             la = actor_loss(action, q, b["expert_action"], b["has_expert"], bc_weight=o.bc_weight)
             if o.goal_aux:
                 la = la + goal_loss
             if q is not None:
                 metrics.update(self._action_term_grad_norms(action, q, b))
+            if self.critic.state_only_trunk:  # each action costs the heads only
+                metrics.update(self._expert_q_gap(encoded.detach(), action.detach(), b))
             self._actor_step(la)
             self.critic_opt.zero_grad(set_to_none=True)  # -Q reached the critic's weights: drop it
             with torch.no_grad():
@@ -235,24 +247,44 @@ class Agent:
                                bc_loss=bc_loss(action, b["expert_action"], b["has_expert"]).item(),
                                goal_loss=goal_loss.item())
             _polyak(self.actor_target, self.actor, o.tau)
-            _polyak(self.critic_target.twin1, self.critic.twin1, o.tau)
+            for part in ("trunk", "twin1", "goal_head"):
+                _polyak(getattr(self.critic_target, part), getattr(self.critic, part), o.tau)
         self.updates += 1
         if self.updates % o.twin2_copy_every == 0:
             _polyak(self.critic_target.twin2, self.critic.twin2, 1.0)
         return metrics
 
+    @staticmethod
+    @torch.no_grad()
+    def _critic_errors(q1: torch.Tensor, y: torch.Tensor, goal: torch.Tensor, b) -> dict[str, float]:
+        """Q1's mean absolute TD error, and the critic goal head's translation error on the
+        samples with a goal label (metres)."""
+        errors = {"td_error": (q1 - y).abs().mean().item()}
+        if b["has_goal"].any():
+            errors["critic_goal_error_m"] = (goal[b["has_goal"], 4:] - b["goal"][b["has_goal"], 4:]).norm(dim=-1).mean().item()
+        return errors
+
+    @torch.no_grad()
+    def _expert_q_gap(self, encoded: torch.Tensor, action: torch.Tensor, b) -> dict[str, float]:
+        """Q1 of the expert's action against Q1 of the actor's, on the samples with an expert
+        label: a critic that has learned something prefers the expert's."""
+        labelled = b["has_expert"]
+        if not labelled.any():
+            return {}
+        remaining = b["remaining"][labelled]
+        q_expert = self.critic.head_q1(encoded[labelled], b["expert_action"][labelled], remaining)
+        q_actor = self.critic.head_q1(encoded[labelled], action[labelled], remaining)
+        return {"q_expert": q_expert.mean().item(), "q_actor": q_actor.mean().item()}
+
     def _action_term_grad_norms(self, action: torch.Tensor, q: torch.Tensor, b) -> dict[str, float]:
-        """Gradient norms over the actor's weights of Eq. 4's two action terms, lambda L_BC and
-        (1 - lambda)(-Q). Adam scales the summed gradient, so lambda alone does not say which
-        term steers the actor: these do."""
-        params = [p for p in self.actor.parameters() if p.requires_grad]
+        """Gradient norms with respect to the actor's actions of Eq. 4's two action terms, lambda
+        L_BC and (1 - lambda)(-Q). Adam scales the summed gradient, so lambda alone does not say
+        which term steers the actor: these say which pulls the actions harder. Taken at the
+        actions, not the weights, they cost no backward pass through the actor's trunk."""
         terms = {"actor_bc_grad_norm": self.optim.bc_weight * bc_loss(action, b["expert_action"], b["has_expert"]),
                  "actor_q_grad_norm": (1.0 - self.optim.bc_weight) * -q.mean()}
-        norms = {}
-        for name, term in terms.items():
-            grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
-            norms[name] = float(torch.sqrt(sum((g.float() ** 2).sum() for g in grads if g is not None)))
-        return norms
+        return {name: float(torch.autograd.grad(term, action, retain_graph=True)[0].norm())
+                for name, term in terms.items()}
 
     # ------------------------------------------------------------------ state
 

@@ -23,50 +23,95 @@ import numpy as np
 from core.suite import HOUSEHOLD_OBJECTS, SETTINGS
 from policy.features import FeatureConfig
 from policy.gaddpg import GADDPGConfig
+from sim_handover.motion_families import generated_motion_names, motion_split
 from sim_handover.objects import pool_split
+from sim_handover.procedural import PREFIX as PROCEDURAL_PREFIX
+from sim_handover.procedural import seed_split
 from sim_handover.trial.runner import TrialConfig
 
 PHASES = ("bc", "dagger", "td3", "hindsight")
 
 
+def _in_motion_split(name: str, split: str) -> bool:
+    try:
+        return motion_split(name) == split
+    except (KeyError, ValueError):
+        return False
+
+
+def _is_validation_object(name: str) -> bool:
+    try:
+        return name.startswith(PROCEDURAL_PREFIX) and seed_split(name) == "validation"
+    except (KeyError, ValueError):
+        return False
+
+
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
-    """The training rollouts' scenes: which objects, which of the person's motions, which repeats."""
+    """The training rollouts' scenes: which objects, which of the person's motions, which repeats,
+    which camera."""
 
-    # library object names, pool_NNN names, or the groups "library" (the ten household objects
-    # `handover trials --objects all` judges) and "pool_train" (the procedural pool's training half)
+    # library object names, pool_NNN names, proc-<family>-<seed> names of the training seeds, or
+    # the groups "library" (the ten household objects `handover trials --objects all` judges),
+    # "pool_train" (the procedural pool's training half) and "procedural" (procedural_objects
+    # generated objects of the training seeds, sim_handover/procedural.py)
     objects: tuple[str, ...] = ("library", "pool_train")
-    settings: tuple[str, ...] = SETTINGS  # the person's motions, drawn uniformly
-    # share of the rollouts drawn from the library when both groups are in: the evaluation judges
-    # the library objects, the pool adds variety of shape
+    procedural_objects: int = 0  # with "procedural" in objects: this many, the families in turn
+    # the person's motions: the paper's settings, gen-<family>-<seed> names of the training seeds,
+    # or "generated" (generated_motions motions of the training seeds, sim_handover/motion_families.py)
+    settings: tuple[str, ...] = SETTINGS
+    generated_motions: int = 0  # with "generated" in settings: this many, the families in turn
+    # share of the rollouts on a generated motion when settings holds both kinds; each kind drawn
+    # uniformly within itself
+    generated_motion_fraction: float = 0.5
+    # share of the rollouts under the `faults` suite's camera (a fifth of the frames lost, the
+    # rest 100 ms late), so the policy learns to act on what a faulty camera gives
+    faulty_camera_fraction: float = 0.0
+    # share of the rollouts drawn from the library when it and other objects are in: the
+    # evaluation judges the library objects, the others add variety of shape
     library_fraction: float = 0.75
     pool_objects: int = 200  # this many pool_train objects (a seeded pick); 0: all of them
     # training rollout j of iteration i is trial repeat first_repeat + i * 1000 + j of batch seed
     # `seed`: 1000000 lies above any evaluation's --repeats, so no training rollout is a scene of
     # `handover trials --seed S` (with 0 the first iterations draw some of them)
     first_repeat: int = 1_000_000
-    # [name, weight] pairs: an object's share of the draws within its group (library or pool) is
-    # its weight over the group's sum, unnamed objects weighing 1, so the objects the learner
-    # fails most get more rollouts; empty: uniform draws
+    # [name, weight] pairs: an object's share of the draws within its group (library or the
+    # others) is its weight over the group's sum, unnamed objects weighing 1, so the objects the
+    # learner fails most get more rollouts; empty: uniform draws
     object_weights: tuple[tuple[str, float], ...] = (("mug", 2.0), ("spoon", 2.0), ("pen", 1.5), ("medicine_box", 1.5))
     # the hindsight phase's objects, which no expert sees: library names, pool_NNN (test ones
     # too: fine-tuning on the objects the robot meets) or object spec files (*.toml)
     hindsight_objects: tuple[str, ...] = ()
 
     def __post_init__(self):
-        unknown = [s for s in self.settings if s not in SETTINGS]
+        unknown = [s for s in self.settings if s not in SETTINGS and s != "generated" and not _in_motion_split(s, "train")]
         if unknown or not self.settings:
-            raise ValueError(f"scenes.settings: unknown {unknown or 'empty'}; choose from {', '.join(SETTINGS)}")
+            raise ValueError(f"scenes.settings: {unknown or 'empty'}: choose from {', '.join(SETTINGS)}, "
+                             "'generated' or gen-<family>-<seed> names of the training seeds")
         if not self.objects:
             raise ValueError("scenes.objects: empty")
+        for name, count, group in (("procedural_objects", self.procedural_objects, "procedural" in self.objects),
+                                   ("generated_motions", self.generated_motions, "generated" in self.settings)):
+            if count < 0 or bool(count) != group:
+                raise ValueError(f"scenes.{name} must be > 0 exactly when its group is named "
+                                 f"(objects 'procedural', settings 'generated'), got {count}")
         if self.first_repeat < 0:
             raise ValueError(f"scenes.first_repeat must be >= 0, got {self.first_repeat}")
-        if not 0.0 <= self.library_fraction <= 1.0:
-            raise ValueError(f"scenes.library_fraction must be in [0, 1], got {self.library_fraction}")
+        for name in ("library_fraction", "generated_motion_fraction", "faulty_camera_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"scenes.{name} must be in [0, 1], got {getattr(self, name)}")
         names = [name for name, _ in self.object_weights]
         if len(set(names)) < len(names) or any(not w > 0 for _, w in self.object_weights):
             raise ValueError("scenes.object_weights: each object once, with a weight > 0; "
                              f"got {list(self.object_weights)}")
+
+    def motions(self) -> tuple[list[str], list[str]]:
+        """(paper settings, generated motions) of the scenes."""
+        paper = [s for s in self.settings if s in SETTINGS]
+        generated = [s for s in self.settings if s not in SETTINGS and s != "generated"]
+        if "generated" in self.settings:
+            generated += generated_motion_names(self.generated_motions, "train")
+        return paper, list(dict.fromkeys(generated))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,13 +234,14 @@ class ValidationConfig:
             raise ValueError("validation.seed: 0 is the batch seed of the test trials (`handover trials` "
                              "default); select on other scenes, e.g. 1")
         known = set(HOUSEHOLD_OBJECTS) | set(pool_split("train"))
-        unknown = [o for o in self.objects if o not in known]
+        unknown = [o for o in self.objects if o not in known and not _is_validation_object(o)]
         if unknown or not self.objects:
-            raise ValueError(f"validation.objects: {unknown or 'empty'} not library or pool_train objects "
-                             "(held-out test objects stay unseen)")
-        bad = [s for s in self.settings if s not in SETTINGS]
+            raise ValueError(f"validation.objects: {unknown or 'empty'} not library, pool_train or proc-<family>-<seed> "
+                             "objects of the validation seeds (held-out test objects stay unseen)")
+        bad = [s for s in self.settings if s not in SETTINGS and not _in_motion_split(s, "validation")]
         if bad or not self.settings:
-            raise ValueError(f"validation.settings: unknown {bad or 'empty'}; choose from {', '.join(SETTINGS)}")
+            raise ValueError(f"validation.settings: unknown {bad or 'empty'}; choose from {', '.join(SETTINGS)} "
+                             "or gen-<family>-<seed> motions of the validation seeds")
 
 
 # The shipped policy (policy/gaddpg.py GADDPGConfig and policy/features.py FeatureConfig say what

@@ -45,49 +45,64 @@ from policy.training.replay import ReplayBuffer
 from policy.training.rollout import RolloutJob, RolloutResult, holdable, run_rollout, worker_init
 from policy.training.validation import best_row, due, validate
 from sim_handover.objects import pool_split
+from sim_handover.procedural import PREFIX as PROCEDURAL_PREFIX
+from sim_handover.procedural import procedural_names, seed_split
+from sim_handover.suites import FAULTY_CAMERA
 from sim_handover.trial.runner import TrialKey
 
 STATE_SCHEMA = "handover.train-state/1"
-SEARCHED_SCENES = ("objects", "pool_objects")  # the scene fields that decide the training objects
+SEARCHED_SCENES = ("objects", "pool_objects", "procedural_objects")  # the scene fields that decide the training objects
 MAX_ROLLOUTS_PER_ITERATION = 1000  # trial repeats are numbered scenes.first_repeat + iteration * this + index
 
 
 def scene_objects(scenes: SceneConfig, seed: int) -> tuple[list[str], list[str]]:
-    """(library objects, pool objects) of the training scenes; held-out test objects refused."""
+    """(library objects, other objects) of the training scenes: the pool's and the generated
+    ones beside the library; held-out validation and test objects refused."""
     train_pool = pool_split("train")
-    library, pool = [], []
+    library, pool, generated = [], [], []
     for name in scenes.objects:
         if name == "library":
             library += HOUSEHOLD_OBJECTS
         elif name == "pool_train":
             pool += train_pool
+        elif name == "procedural":
+            generated += procedural_names(scenes.procedural_objects, "train")
         elif name in HOUSEHOLD_OBJECTS:
             library.append(name)
         elif name in train_pool:
             pool.append(name)
         elif name in pool_split("test"):
             raise ValueError(f"scenes.objects: {name} is a held-out test object; train on pool_train objects only")
+        elif name.startswith(PROCEDURAL_PREFIX):
+            split = seed_split(name)
+            if split != "train":
+                raise ValueError(f"scenes.objects: {name} is of the {split} seeds; train on training seeds only")
+            generated.append(name)
         else:
-            raise ValueError(f"scenes.objects: unknown {name!r}; library names, pool_NNN, 'library' or 'pool_train'")
-    library, pool = list(dict.fromkeys(library)), list(dict.fromkeys(pool))
-    unknown = [name for name, _ in scenes.object_weights if name not in library + pool]
-    if unknown:
-        raise ValueError(f"scenes.object_weights: {', '.join(unknown)} not among the training objects "
-                         "of scenes.objects (object_weights = [] draws them uniformly)")
+            raise ValueError(f"scenes.objects: unknown {name!r}; library names, pool_NNN, proc-<family>-<seed>, "
+                             "'library', 'pool_train' or 'procedural'")
+    library, pool, generated = (list(dict.fromkeys(names)) for names in (library, pool, generated))
     if scenes.pool_objects and len(pool) > scenes.pool_objects:
         pick = np.random.default_rng([seed, 7]).choice(len(pool), scenes.pool_objects, replace=False)
         pool = [pool[i] for i in sorted(pick)]
-    return library, pool
+    others = pool + [name for name in generated if name not in pool]
+    unknown = [name for name, _ in scenes.object_weights if name not in library + others]
+    if unknown:
+        raise ValueError(f"scenes.object_weights: {', '.join(unknown)} not among the training objects "
+                         "of scenes.objects (object_weights = [] draws them uniformly)")
+    return library, others
 
 
 def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
                    objects: tuple[list[str], list[str]]) -> list[RolloutJob]:
     """The rollouts of one iteration (seeded by the config's seed and the iteration) on the
-    (library, pool) training objects."""
+    (library, other) training objects."""
     s, e = config.schedule, config.exploration
     phase = s.phase(iteration)
     rng = np.random.default_rng([config.seed, iteration, 0])
     library, pool = objects
+    paper_settings, generated_motions = config.scenes.motions()
+    faulty_trial = dataclasses.replace(config.trial, camera=dataclasses.replace(config.trial.camera, **dict(FAULTY_CAMERA)))
     count = s.demos_per_iteration if phase == "bc" else s.rollouts_per_iteration
     if count > MAX_ROLLOUTS_PER_ITERATION:
         raise ValueError(f"schedule: at most {MAX_ROLLOUTS_PER_ITERATION} rollouts per iteration, got {count}")
@@ -98,22 +113,27 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
         names = library if from_library else pool
         if phase == "hindsight":
             names = list(config.scenes.hindsight_objects)
-        settings = config.scenes.settings
         name = _draw_object(names, weights, rng)
+        settings = paper_settings
+        if generated_motions and (not paper_settings or rng.random() < config.scenes.generated_motion_fraction):
+            settings = generated_motions
         key = TrialKey(name, str(settings[rng.integers(len(settings))]),
                        config.scenes.first_repeat + iteration * MAX_ROLLOUTS_PER_ITERATION + j, config.seed)
+        trial = config.trial
+        if config.scenes.faulty_camera_fraction and rng.random() < config.scenes.faulty_camera_fraction:
+            trial = faulty_trial
         if phase == "bc":
-            jobs.append(RolloutJob(key, "expert", config.policy, config.trial,
+            jobs.append(RolloutJob(key, "expert", config.policy, trial,
                                    dart=(e.dart_probability, e.dart_translation_m, e.dart_rotation_rad),
                                    safety_layer=config.safety_layer))
         elif phase == "hindsight":  # the td3 phase's final exploration noise, and no expert
-            jobs.append(RolloutJob(key, "hindsight", config.policy, config.trial, actor_path=str(actor_path),
+            jobs.append(RolloutJob(key, "hindsight", config.policy, trial, actor_path=str(actor_path),
                                    noise=e.noise(1.0), safety_layer=config.safety_layer))
         else:
             noise = (0.0, 0.0)
             if phase == "td3":
                 noise = e.noise(s.td3_index(iteration) / max(s.td3_iterations - 1, 1))
-            jobs.append(RolloutJob(key, "learner", config.policy, config.trial, actor_path=str(actor_path),
+            jobs.append(RolloutJob(key, "learner", config.policy, trial, actor_path=str(actor_path),
                                    noise=noise, expert_steps=int(rng.integers(0, e.expert_init_max_steps + 1)),
                                    safety_layer=config.safety_layer))
     return jobs

@@ -16,7 +16,9 @@ def read_metrics(path: Path) -> list[dict]:
 PANELS = (("losses", ("bc_loss", "heldout_bc_loss", "goal_loss", "critic_loss"), True),
           ("success (bc rollouts: the DART expert)", ("success", "validation_success"), False),
           ("goal error (m)", ("goal_error_m",), False),
-          ("actor gradient norm per term (td3)", ("actor_bc_grad_norm", "actor_q_grad_norm"), True))
+          ("actor gradient norm per term (td3)", ("actor_bc_grad_norm", "actor_q_grad_norm"), True),
+          ("critic (td3)", ("td_error", "critic_goal_error_m"), True),
+          ("Q1 of the expert's and the actor's actions (td3)", ("q_expert", "q_actor"), False))
 
 
 def panels_with_data(rows: list[dict]) -> list[tuple]:

@@ -25,21 +25,22 @@ def test_the_checkpoint_is_timed_at_its_own_input_size_with_the_hand(tmp_path):
     path = tmp_path / "policy.pt"
     save_policy(path, build_actor(config).eval(), config)
 
-    doc = bench_policy(trunk=tiny.network.trunk, calls=4, updates=1, batch=4, checkpoint=path, bc_updates=3)
+    doc = bench_policy(trunk=tiny.network.trunk, calls=4, updates=3, batch=4, checkpoint=path)
 
     assert doc["policy_actor_inference_ms"]["points"] == POINTS
     assert doc["policy_actor_inference_ms"]["n"] == 4
     timed = doc["policy_actor_inference_checkpoint_ms"]
     assert (timed["points"], timed["hand_points"], timed["n"]) == (80, 16, 4)
     assert 0 < timed["min"] <= timed["median"] <= timed["max"]
-    assert doc["policy_train_update_ms"]["n"] == 1
-    bc = doc["policy_bc_update_ms"]  # the trainer's update, at the checkpoint's input size
+    bc, td3 = doc["policy_bc_update_ms"], doc["td3_update"]  # the trainer's updates, at the checkpoint's input size
     assert (bc["n"], bc["points"], bc["batch"]) == (3, 80, 4) and bc["computed_groups_median_ms"] > 0
+    assert (td3["n"], td3["points"], td3["batch"], td3["unit"]) == (3, 80, 4, "ms")  # a policy-delay cycle each
+    assert min(td3["critic_only_median_ms"], td3["with_actor_median_ms"], td3["points_fusion_median_ms"]) > 0
     assert torch.get_num_threads() == threads  # the bench's 2 threads were only its own
 
 
 @pytest.mark.slow
 def test_without_a_checkpoint_only_the_fixed_size_figures_are_reported():
     tiny = load_config(TrainConfig, TINY).policy
-    doc = bench_policy(trunk=tiny.network.trunk, calls=2, updates=1, batch=2, bc_updates=1)
-    assert set(doc) == {"policy_actor_inference_ms", "policy_train_update_ms", "policy_bc_update_ms"}
+    doc = bench_policy(trunk=tiny.network.trunk, calls=2, updates=1, batch=2)
+    assert set(doc) == {"policy_actor_inference_ms", "td3_update", "policy_bc_update_ms"}

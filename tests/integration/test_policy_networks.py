@@ -173,11 +173,11 @@ def test_actor_and_critic_shapes(trunk):
     action, goal = actor(pts, feats, remaining)
     assert action.shape == (B, 6) and goal.shape == (B, 7)
     out = critic(pts, feats, action, remaining)
-    assert out.q1.shape == (B, 1) and out.q2.shape == (B, 1)
-    assert out.goal1.shape == (B, 7) and out.goal2.shape == (B, 7)
+    assert out.q1.shape == (B, 1) and out.q2.shape == (B, 1) and out.goal.shape == (B, 7)
     assert critic.q1(pts, feats, action, remaining).shape == (B, 1)
-    sa1_in = critic.twin1.trunk.sa1.mlp[0].in_features
-    assert sa1_in == 3 + 1 + 6 and actor.trunk.sa1.mlp[0].in_features == 3 + 1
+    assert critic.trunk.sa1.mlp[0].in_features == 3 + 1 == actor.trunk.sa1.mlp[0].in_features
+    assert critic.twin1.body[0].in_features == critic.trunk.out_dim + 6 + 1  # the action beside the feature
+    assert Critic(trunk=trunk, fusion="points").trunk.sa1.mlp[0].in_features == 3 + 1 + 6
 
 
 def test_actor_action_within_bounds_and_unit_goal_quaternion():
@@ -195,22 +195,41 @@ def test_actor_action_within_bounds_and_unit_goal_quaternion():
             torch.testing.assert_close(goal[:, :4].norm(dim=-1), torch.ones(3))
 
 
-def test_critic_twins_differ_and_have_independent_trunks():
+def test_critic_twin_heads_have_their_own_weights_on_one_trunk():
     torch.manual_seed(0)
     critic = Critic(trunk=TrunkConfig()).eval()
     ids1 = {id(p) for p in critic.twin1.parameters()}
     ids2 = {id(p) for p in critic.twin2.parameters()}
-    assert not ids1 & ids2
+    trunk = {id(p) for p in critic.trunk.parameters()}
+    assert ids1 and ids2 and not ids1 & ids2 and not (ids1 | ids2) & trunk
     pts, feats = _cloud(batch=3, n=256)
     with torch.no_grad():
         out = critic(pts, feats, torch.zeros(3, 6), torch.ones(3))
     assert not torch.allclose(out.q1, out.q2)
-    assert not torch.allclose(out.goal1, out.goal2)
 
 
-def test_critic_depends_on_action():
+def test_a_state_only_critic_trunk_serves_every_action_of_a_state_with_one_pass():
     torch.manual_seed(0)
     critic = Critic(trunk=TrunkConfig()).eval()
+    pts, feats = _cloud(batch=3, n=256)
+    a, b = torch.zeros(3, 6), ActionBounds().scale().expand(3, 6) * 0.5
+    with torch.no_grad():
+        encoded = critic.encode(pts, feats, a)
+        torch.testing.assert_close(critic.encode(pts, feats, b), encoded, rtol=0, atol=0)
+        for action in (a, b):
+            for x, y in zip(critic.heads(encoded, action, torch.ones(3)), critic(pts, feats, action, torch.ones(3))):
+                torch.testing.assert_close(x, y, rtol=0, atol=0)
+            torch.testing.assert_close(critic.head_q1(encoded, action, torch.ones(3)),
+                                       critic.q1(pts, feats, action, torch.ones(3)), rtol=0, atol=0)
+    assert critic.state_only_trunk and not Critic(trunk=TrunkConfig(), fusion="points").state_only_trunk
+    with pytest.raises(ValueError, match="fusion"):
+        Critic(fusion="late")
+
+
+@pytest.mark.parametrize("fusion", ["features", "points"])
+def test_critic_depends_on_action(fusion):
+    torch.manual_seed(0)
+    critic = Critic(trunk=TrunkConfig(), fusion=fusion).eval()
     pts, feats = _cloud(batch=2, n=256)
     with torch.no_grad():
         q_a = critic.q1(pts, feats, torch.zeros(2, 6), torch.ones(2))
@@ -258,16 +277,36 @@ def test_set_abstraction_equals_grouping_then_mlp():
         torch.testing.assert_close(out, sa.mlp(grouped).amax(dim=2), rtol=1e-4, atol=1e-5)
 
 
+def test_a_layer_groups_a_cloud_as_it_is_and_a_learned_input_by_its_per_point_term_alike():
+    # the cloud (no gradient) is grouped before the first layer, a learned input (SA2's) is
+    # multiplied once per point and then gathered: the same values and weight gradients
+    torch.manual_seed(0)
+    pts, _ = _cloud(batch=2, n=512)
+    feats = torch.randn(2, 512, 5)
+    sa = SetAbstraction(5, TrunkConfig().sa1, "batch").train()
+    groups = sample_ball_layer(sa.cfg, pts)
+    results = []
+    for learned in (False, True):
+        sa.zero_grad()
+        inputs = feats.clone().requires_grad_(learned)
+        _, out = sa(pts, inputs, groups)
+        out.square().sum().backward()
+        results.append((out.detach(), [p.grad.clone() for p in sa.parameters()]))
+    torch.testing.assert_close(results[0][0], results[1][0], rtol=1e-5, atol=1e-6)
+    for a, b in zip(results[0][1], results[1][1]):  # sums over every grouped row, in another order
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-4 * float(a.abs().max()))
+
+
 def test_critic_action_channels_equal_tiling_them_onto_every_point():
     torch.manual_seed(0)
-    critic = Critic(trunk=dataclasses.replace(TrunkConfig(), norm="none"))
-    explicit = PointNet2Trunk(1 + 6, critic.twin1.trunk.config)
-    explicit.load_state_dict(critic.twin1.trunk.state_dict())
+    critic = Critic(trunk=dataclasses.replace(TrunkConfig(), norm="none"), fusion="points")
+    explicit = PointNet2Trunk(1 + 6, critic.trunk.config)
+    explicit.load_state_dict(critic.trunk.state_dict())
     pts, feats = _cloud(batch=3, n=256)
     action = (torch.rand(3, 6) * 2 - 1) * ActionBounds().scale()
     tiled = torch.cat([feats, (action / ActionBounds().scale()).unsqueeze(1).expand(-1, 256, -1)], dim=-1)
     torch.testing.assert_close(
-        critic.twin1.trunk(pts, feats, global_features=action / ActionBounds().scale()), explicit(pts, tiled),
+        critic.encode(pts, feats, action), explicit(pts, tiled),
         rtol=1e-4, atol=1e-5,
     )
 
@@ -292,7 +331,7 @@ def test_shared_groups_give_the_same_outputs_and_wrong_ones_are_refused():
             actor(pts, feats, remaining, sample_groups(pts, TrunkConfig.paper()))
 
 
-@pytest.mark.parametrize("head", ["action", "actor_goal", "q1", "q2", "goal1", "goal2"])
+@pytest.mark.parametrize("head", ["action", "actor_goal", "q1", "q2", "goal"])
 def test_every_head_sends_gradient_to_its_trunk(head):
     torch.manual_seed(0)
     actor, critic = Actor(trunk=TrunkConfig()), Critic(trunk=TrunkConfig())
@@ -303,8 +342,7 @@ def test_every_head_sends_gradient_to_its_trunk(head):
         out, trunk = (action if head == "action" else goal), actor.trunk
     else:
         c = critic(pts, feats, torch.rand(4, 6) * 0.01, remaining)
-        out = getattr(c, head)
-        trunk = critic.twin1.trunk if head in ("q1", "goal1") else critic.twin2.trunk
+        out, trunk = getattr(c, head), critic.trunk
     out.square().sum().backward()
     for layer in (trunk.sa1.mlp[0], trunk.sa2.mlp[0], trunk.sa3.mlp[0], trunk.fc[0]):
         g = layer.weight.grad

@@ -14,14 +14,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core.config import load_config
+from core.suite import SETTINGS
 from core.transforms import make_pose, rotation_from_euler_xyz, transform_points
 from policy.features import FeatureConfig, policy_input
 from policy.gaddpg import build_actor, load_policy, network_inputs
 from policy.training.agent import Agent
-from policy.training.config import SceneConfig, TrainConfig
+from policy.training.config import SceneConfig, TrainConfig, ValidationConfig
 from policy.training.loop import iteration_jobs, scene_objects, train
 from policy.training.losses import bc_loss
 from policy.training.replay import GOAL_CANDIDATES, ReplayBuffer
+from sim_handover.motion_families import generated_motion_names
+from sim_handover.procedural import procedural_names
 
 TINY = Path(__file__).resolve().parents[2] / "configs" / "train" / "smoke.toml"
 
@@ -262,6 +265,21 @@ def test_the_goal_set_loss_takes_the_nearest_pose_of_the_set_in_both_updates():
     assert far_goal[1]["critic_loss"] > expert[1]["critic_loss"] + 1.0
 
 
+def test_the_critic_fits_a_fixed_batch_by_its_own_metrics():
+    # td_error and the critic goal head's error fall as the critic fits one batch; the Q of the
+    # expert's and of the actor's actions is logged on every actor step
+    config = _tiny()
+    config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, policy_delay=1, lr_decay=1.0))
+    torch.manual_seed(0)
+    agent = Agent(config.policy, config.optim, torch.device("cpu"))
+    batch = _synthetic_steps(config, 24)
+    rows = [agent.td3_update(batch, use_q=False) for _ in range(40)]
+    for k in ("td_error", "critic_goal_error_m", "q_expert", "q_actor"):
+        assert all(np.isfinite(r[k]) for r in rows), k
+    assert np.mean([r["td_error"] for r in rows[-5:]]) < 0.5 * np.mean([r["td_error"] for r in rows[:5]])
+    assert rows[-1]["critic_goal_error_m"] < 0.5 * rows[0]["critic_goal_error_m"]
+
+
 def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss():
     config = _tiny()
     config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, bc_weight=0.7, policy_delay=1))
@@ -269,18 +287,16 @@ def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss():
     batch = _synthetic_steps(config, 24)
     before = copy.deepcopy(agent)
     metrics = agent.td3_update(batch, use_q=True)
-    # the same norms by hand: the actor as it was before the update, and the critic as the
-    # update's actor step saw it (after its critic step)
+    # the same norms by hand: the actor as it was before the update; Q1's head as the update's
+    # actor step saw it (after its critic step) on the state feature its critic step computed
     b = before.tensors(batch, with_next=False)
-    before.critic.load_state_dict(agent.critic.state_dict())
     before._train_mode(freeze_trunks=False)
     action, _ = before._act(before.actor, b)
-    q = before.critic.q1(b["points"], b["channels"], action, b["remaining"], groups=b["groups"])
+    encoded = before.critic.encode(b["points"], b["channels"], b["action"], groups=b["groups"]).detach()
+    q = agent.critic.head_q1(encoded, action, b["remaining"])
     for name, term in (("actor_bc_grad_norm", 0.7 * bc_loss(action, b["expert_action"], b["has_expert"])),
                        ("actor_q_grad_norm", 0.3 * -q.mean())):
-        before.actor.zero_grad()
-        term.backward(retain_graph=True)
-        norm = torch.sqrt(sum((p.grad ** 2).sum() for p in before.actor.parameters() if p.grad is not None))
+        norm = torch.autograd.grad(term, action, retain_graph=True)[0].norm()
         assert metrics[name] == pytest.approx(norm.item(), rel=1e-4) and metrics[name] > 0
     warm_up = Agent(config.policy, config.optim, torch.device("cpu")).td3_update(batch, use_q=False)
     assert "actor_q_grad_norm" not in warm_up and "actor_loss" in warm_up  # no Q term while the critic warms up
@@ -470,12 +486,11 @@ def test_validation_is_due_every_so_many_iterations_after_bc_and_at_the_end():
 
 @pytest.mark.parametrize("field, value, message", [
     ("seed", 0, "batch seed of the test trials"),
-    ("objects", None, "not library or pool_train"),  # a held-out test object
+    ("objects", None, "not library, pool_train"),  # a held-out test object
     ("settings", ("sideways",), "unknown"),
     ("every", -1, "every must be >= 0"),
 ])
 def test_validation_config_refuses_the_test_trials_and_unknown_scenes(field, value, message):
-    from policy.training.config import ValidationConfig
     from sim_handover.objects import pool_split
 
     if field == "objects":
@@ -534,7 +549,8 @@ def test_training_figure_leaves_out_panels_without_data(tmp_path):
     dagger_only = [{"iteration": 0, "phase": "bc", "bc_loss": 0.1, "success": 0.7, "goal_error_m": None},
                    {"iteration": 1, "phase": "dagger", "bc_loss": 0.09, "success": 0.6, "goal_error_m": 0.05}]
     assert [p[0] for p in panels_with_data(dagger_only)] == [p[0] for p in PANELS[:3]]
-    with_td3 = dagger_only + [{"iteration": 2, "phase": "td3", "bc_loss": 0.09, "actor_q_grad_norm": 1.5}]
+    with_td3 = dagger_only + [{"iteration": 2, "phase": "td3", "bc_loss": 0.09, "actor_q_grad_norm": 1.5,
+                               "td_error": 0.2, "q_expert": 0.4}]
     assert panels_with_data(with_td3) == list(PANELS)
     assert panels_with_data([]) == [PANELS[0]]  # an empty run still draws its (empty) losses
     metrics = tmp_path / "metrics.jsonl"
@@ -612,3 +628,29 @@ def test_object_weights_refuse_repeats_and_weights_that_are_not_positive(weights
 def test_object_weights_refuse_an_object_the_scenes_do_not_train_on():
     with pytest.raises(ValueError, match="pool_559 not among the training objects"):
         scene_objects(SceneConfig(objects=("library",), object_weights=(("pool_559", 2.0),)), 0)
+
+
+def test_generated_objects_and_motions_and_a_faulty_camera_take_their_shares_of_the_draws():
+    config = _uniform(objects=("library", "procedural"), procedural_objects=24, settings=(*SETTINGS, "generated"),
+                      generated_motions=20, generated_motion_fraction=0.4, faulty_camera_fraction=0.25)
+    _, generated = objects = scene_objects(config.scenes, config.seed)
+    assert generated == procedural_names(24, "train")
+    jobs = [j for it in range(16, 40) for j in iteration_jobs(config, it, None, objects)]
+    faulty = [j for j in jobs if j.trial.camera != config.trial.camera]
+    for share, expected in ((sum(j.key.object in generated for j in jobs) / len(jobs), 0.5),
+                            (sum(j.key.setting not in SETTINGS for j in jobs) / len(jobs), 0.4),
+                            (len(faulty) / len(jobs), 0.25)):
+        assert abs(share - expected) < 3 * np.sqrt(expected * (1 - expected) / len(jobs))
+    assert {j.key.setting for j in jobs} - set(SETTINGS) <= set(generated_motion_names(20, "train"))
+    assert {(j.trial.camera.drop_fraction, j.trial.camera.latency_s) for j in faulty} == {(0.2, 0.1)}
+
+
+def test_the_scenes_refuse_generated_objects_and_motions_of_held_out_seeds():
+    with pytest.raises(ValueError, match="proc-box-2000000 is of the test seeds"):
+        scene_objects(SceneConfig(objects=("library", "proc-box-2000000")), 0)
+    with pytest.raises(ValueError, match="gen-wander-1000005"):
+        SceneConfig(settings=("left", "gen-wander-1000005"))
+    with pytest.raises(ValueError, match="procedural_objects must be > 0"):
+        SceneConfig(objects=("library", "procedural"))
+    with pytest.raises(ValueError, match="validation seeds"):
+        ValidationConfig(objects=("proc-box-2000000",))

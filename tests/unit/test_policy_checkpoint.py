@@ -49,7 +49,7 @@ def _outputs(actor, critic, inputs) -> dict:
     with torch.no_grad():
         a, g = actor(pts, feats, remaining)
         c = critic(pts, feats, action, remaining)
-    return {"action": a, "goal": g, "q1": c.q1, "q2": c.q2, "goal1": c.goal1, "goal2": c.goal2}
+    return {"action": a, "goal": g, "q1": c.q1, "q2": c.q2, "critic_goal": c.goal}
 
 
 def _write_golden() -> None:

@@ -41,9 +41,9 @@ class NetworkConfig:
     trunk: TrunkConfig = TrunkConfig()
     hidden: tuple[int, ...] = (256, 256)
     bounds: ActionBounds = ActionBounds()
-    # where the critic takes the action (policy.networks.Critic): "features", beside its trunk's
-    # state feature (one trunk pass per state), or "points", tiled on SA1's points (the released code)
-    critic_fusion: str = "features"
+    # where the critic takes the action (policy.networks.Critic): "points", tiled on SA1's points
+    # (the released code), or "features", beside its trunk's state feature (one trunk pass per state)
+    critic_fusion: str = "points"
 
 
 @dataclasses.dataclass(frozen=True)

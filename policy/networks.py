@@ -124,17 +124,18 @@ class Critic(nn.Module):
 
     The action, divided by the bounds (each channel in [-1, 1]), enters by ``fusion``:
 
-    * ``"features"`` (default): beside the trunk's state feature, at the heads' input
+    * ``"points"`` (default): tiled onto every point as 6 extra channels of SA1's input, as the
+      released code (the trunk adds the action's contribution once per cloud instead of tiling
+      it, ``PointNet2Trunk(global_channels=6)``); every action costs its own trunk pass. Heads
+      ``[feature 256, remaining 1] -> 256 -> 256 -> 1``.
+    * ``"features"``: beside the trunk's state feature, at the heads' input
       ``[feature 256, action 6, remaining 1] -> 256 -> 256 -> 1``. The trunk sees the state
       only, so one trunk pass serves every action asked of a state: the TD3 update runs the
       critic trunk once on s (the critic's loss and the actor's -Q) and once on s' (targets).
-    * ``"points"``: tiled onto every point as 6 extra channels of SA1's input, as the released
-      code (the trunk adds the action's contribution once per cloud instead of tiling it,
-      ``PointNet2Trunk(global_channels=6)``); every action then costs its own trunk pass.
 
     forward(points (B,N,3), features (B,N,C), action (B,6), remaining (B,)) -> CriticOutput;
     ``encode`` and ``heads`` are its two halves (``encode`` ignores the action under
-    ``"features"`` fusion).
+    ``"features"`` fusion, ``heads`` under ``"points"``).
     """
 
     def __init__(
@@ -144,7 +145,7 @@ class Critic(nn.Module):
         bounds: ActionBounds = ActionBounds(),
         hidden: Tuple[int, ...] = (256, 256),
         normalise_action: bool = True,
-        fusion: str = "features",
+        fusion: str = "points",
     ):
         super().__init__()
         if fusion not in FUSIONS:

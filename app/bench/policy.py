@@ -5,8 +5,8 @@ policy runs it (``policy/fused_actor.FusedActor``: BatchNorm folded; the plain `
 module beside it, timed on the same clouds, for the ratio); the trainer's TD3 update
 (``Agent.td3_update``: target actor and critic on s', both Q heads and the goal head on s, and
 on its delayed schedule the actor step through Q1 with the BC and goal losses and the target
-updates) per update over whole policy-delay cycles, beside the same update with the action
-tiled on the critic's points; and the trainer's BC / DAgger update
+updates) per update over whole policy-delay cycles, beside the same update with the critic's
+other fusion of the action; and the trainer's BC / DAgger update
 (``Agent.bc_update``) on the same replay batches, with the indices the buffer stored and,
 on the same batches, recomputed.
 """
@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from policy.fused_actor import FusedActor
-from policy.networks import Actor
+from policy.networks import FUSIONS, Actor
 from policy.pointnet import TrunkConfig
 from policy.training.config import OptimConfig
 from policy.training.replay import GOAL_CANDIDATES, ReplayBuffer
@@ -147,9 +147,9 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
         batches, group_keys = replay_batches(policy_config, batch, updates + 1, seed)
         bc = time_bc_updates(policy_config, batches, group_keys)
         td3 = time_td3_updates(policy_config, batches)
-        points_fusion = dataclasses.replace(policy_config, network=dataclasses.replace(
-            policy_config.network, critic_fusion="points"))
-        td3_points = time_td3_updates(points_fusion, batches[: max(2, len(batches) // 2)])
+        other_fusion = next(f for f in FUSIONS if f != policy_config.network.critic_fusion)
+        td3_other = time_td3_updates(dataclasses.replace(policy_config, network=dataclasses.replace(
+            policy_config.network, critic_fusion=other_fusion)), batches[: max(2, len(batches) // 2)])
     finally:
         torch.set_num_threads(previous_threads)
     sizes = {"trunk": f"sa1 nsample {trunk.sa1.nsample} mlp {trunk.sa1.mlp}, sa2 nsample {trunk.sa2.nsample} "
@@ -167,12 +167,12 @@ def bench_policy(trunk: Optional[TrunkConfig] = None, calls: int = 300, updates:
             policy_delay=OptimConfig().policy_delay,
             critic_only_median_ms=float(np.median(td3["critic"])),
             with_actor_median_ms=float(np.median(td3["actor"])),
-            points_fusion_median_ms=float(np.median(td3_points["cycle"])),
+            **{f"{other_fusion}_fusion_median_ms": float(np.median(td3_other["cycle"]))},
             note="the trainer's TD3 update (Agent.td3_update, Q term on) on replay batches with stored indices, "
                  "per update over each policy-delay cycle: target actor and critic on s', both Q heads and the goal "
                  "head on s, and on the delayed schedule the actor step through Q1 (BC + goal) and the targets; "
                  "critic_only / with_actor: the single updates without and with the actor step; "
-                 "points_fusion: the same with the action tiled on the critic's points (the released code)"),
+                 "<other>_fusion: the same with the critic's other fusion of the action (policy.networks.Critic)"),
         "policy_bc_update_ms": stats(
             bc["stored"], "ms", **update_sizes, computed_groups_median_ms=float(np.median(bc["computed"])),
             note="the trainer's BC / DAgger update (Agent.bc_update) on replay batches with the indices the buffer "

@@ -40,6 +40,22 @@ def _polyak(target: nn.Module, source: nn.Module, tau: float) -> None:
         t.copy_(s)
 
 
+@contextlib.contextmanager
+def _running_statistics_kept(module: nn.Module):
+    """Train-mode passes of ``module`` normalise by their batch and leave its BatchNorm running
+    statistics as they were (momentum 0 for the while, the batch count put back)."""
+    norms = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    kept = [(m.momentum, m.num_batches_tracked.clone()) for m in norms]
+    for m in norms:
+        m.momentum = 0.0
+    try:
+        yield
+    finally:
+        for m, (momentum, count) in zip(norms, kept):
+            m.momentum = momentum
+            m.num_batches_tracked.copy_(count)
+
+
 class Agent:
     def __init__(self, policy: GADDPGConfig, optim: OptimConfig, device: torch.device):
         self.policy, self.optim, self.device = policy, optim, device
@@ -200,10 +216,11 @@ class Agent:
                     trunk.eval()
                 trunk.requires_grad_(not freeze_trunks)
 
-    def td3_update(self, batch: dict[str, np.ndarray], use_q: bool = True,
-                   freeze_trunks: bool = False) -> dict[str, float]:
+    def td3_update(self, batch: dict[str, np.ndarray], use_q: bool = True, freeze_trunks: bool = False,
+                   report_q: bool = False) -> dict[str, float]:
         """One critic update; every ``policy_delay`` updates an actor update (``-Q`` only when
-        ``use_q``: while the critic warms up the actor keeps to BC) and the target updates."""
+        ``use_q``: while the critic warms up the actor keeps to BC) and the target updates. With
+        ``report_q`` an actor update also reports Q1 of the expert's and of the actor's actions."""
         o = self.optim
         lr = self._set_lr()
         b = self.tensors(batch, with_next=True)
@@ -238,8 +255,9 @@ class Agent:
                 la = la + goal_loss
             if q is not None:
                 metrics.update(self._action_term_grad_norms(action, q, b))
-            if self.critic.state_only_trunk:  # each action costs the heads only
-                metrics.update(self._expert_q_gap(encoded.detach(), action.detach(), b))
+            if report_q:
+                metrics.update(self._expert_q_gap(encoded.detach() if self.critic.state_only_trunk else None,
+                                                  action.detach(), b))
             self._actor_step(la)
             self.critic_opt.zero_grad(set_to_none=True)  # -Q reached the critic's weights: drop it
             with torch.no_grad():
@@ -265,16 +283,22 @@ class Agent:
         return errors
 
     @torch.no_grad()
-    def _expert_q_gap(self, encoded: torch.Tensor, action: torch.Tensor, b) -> dict[str, float]:
+    def _expert_q_gap(self, encoded: torch.Tensor | None, action: torch.Tensor, b) -> dict[str, float]:
         """Q1 of the expert's action against Q1 of the actor's, on the samples with an expert
-        label: a critic that has learned something prefers the expert's."""
+        label: a critic that has learned something prefers the expert's. ``encoded``: the
+        critic trunk's feature of the states when it serves every action (else each action
+        takes a trunk pass, on the batch's statistics, leaving the running ones as they were)."""
         labelled = b["has_expert"]
         if not labelled.any():
             return {}
-        remaining = b["remaining"][labelled]
-        q_expert = self.critic.head_q1(encoded[labelled], b["expert_action"][labelled], remaining)
-        q_actor = self.critic.head_q1(encoded[labelled], action[labelled], remaining)
-        return {"q_expert": q_expert.mean().item(), "q_actor": q_actor.mean().item()}
+        q = {}
+        for name, a in (("q_expert", b["expert_action"]), ("q_actor", action)):
+            if encoded is None:
+                with _running_statistics_kept(self.critic):
+                    q[name] = self.critic.q1(b["points"], b["channels"], a, b["remaining"], groups=b["groups"])
+            else:
+                q[name] = self.critic.head_q1(encoded, a, b["remaining"])
+        return {name: value[labelled].mean().item() for name, value in q.items()}
 
     def _action_term_grad_norms(self, action: torch.Tensor, q: torch.Tensor, b) -> dict[str, float]:
         """Gradient norms with respect to the actor's actions of Eq. 4's two action terms, lambda

@@ -443,9 +443,12 @@ def _iteration(config: TrainConfig, iteration: int, agent: Agent, pool: RolloutP
     if len(expert) or len(onpolicy):
         use_q = phase == "hindsight" or (phase == "td3" and s.td3_index(iteration) >= s.critic_warmup_iterations)
         rl = phase in ("td3", "hindsight")
-        for _ in range(s.td3_updates_per_iteration if rl else s.updates_per_iteration):
+        updates = s.td3_updates_per_iteration if rl else s.updates_per_iteration
+        for u in range(updates):
             batch = mixed_batch(expert, onpolicy, config, rng)
-            metrics = agent.td3_update(batch, use_q, freeze_trunks=phase == "hindsight") if rl \
+            # the last policy-delay cycle holds one actor update: it reports the critic's Q gap
+            metrics = agent.td3_update(batch, use_q, freeze_trunks=phase == "hindsight",
+                                       report_q=u >= updates - config.optim.policy_delay) if rl \
                 else agent.bc_update(batch)
             for k, v in metrics.items():
                 sums[k].append(v)

@@ -35,7 +35,8 @@ def test_the_checkpoint_is_timed_at_its_own_input_size_with_the_hand(tmp_path):
     bc, td3 = doc["policy_bc_update_ms"], doc["td3_update"]  # the trainer's updates, at the checkpoint's input size
     assert (bc["n"], bc["points"], bc["batch"]) == (3, 80, 4) and bc["computed_groups_median_ms"] > 0
     assert (td3["n"], td3["points"], td3["batch"], td3["unit"]) == (3, 80, 4, "ms")  # a policy-delay cycle each
-    assert min(td3["critic_only_median_ms"], td3["with_actor_median_ms"], td3["points_fusion_median_ms"]) > 0
+    assert td3["critic_fusion"] == "points"
+    assert min(td3["critic_only_median_ms"], td3["with_actor_median_ms"], td3["features_fusion_median_ms"]) > 0
     assert torch.get_num_threads() == threads  # the bench's 2 threads were only its own
 
 

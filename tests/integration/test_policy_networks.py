@@ -175,9 +175,10 @@ def test_actor_and_critic_shapes(trunk):
     out = critic(pts, feats, action, remaining)
     assert out.q1.shape == (B, 1) and out.q2.shape == (B, 1) and out.goal.shape == (B, 7)
     assert critic.q1(pts, feats, action, remaining).shape == (B, 1)
-    assert critic.trunk.sa1.mlp[0].in_features == 3 + 1 == actor.trunk.sa1.mlp[0].in_features
-    assert critic.twin1.body[0].in_features == critic.trunk.out_dim + 6 + 1  # the action beside the feature
-    assert Critic(trunk=trunk, fusion="points").trunk.sa1.mlp[0].in_features == 3 + 1 + 6
+    assert critic.trunk.sa1.mlp[0].in_features == 3 + 1 + 6 and actor.trunk.sa1.mlp[0].in_features == 3 + 1
+    beside = Critic(trunk=trunk, fusion="features")  # the action beside the trunk's feature
+    assert beside.trunk.sa1.mlp[0].in_features == 3 + 1
+    assert beside.twin1.body[0].in_features == beside.trunk.out_dim + 6 + 1
 
 
 def test_actor_action_within_bounds_and_unit_goal_quaternion():
@@ -210,7 +211,7 @@ def test_critic_twin_heads_have_their_own_weights_on_one_trunk():
 
 def test_a_state_only_critic_trunk_serves_every_action_of_a_state_with_one_pass():
     torch.manual_seed(0)
-    critic = Critic(trunk=TrunkConfig()).eval()
+    critic = Critic(trunk=TrunkConfig(), fusion="features").eval()
     pts, feats = _cloud(batch=3, n=256)
     a, b = torch.zeros(3, 6), ActionBounds().scale().expand(3, 6) * 0.5
     with torch.no_grad():
@@ -221,7 +222,7 @@ def test_a_state_only_critic_trunk_serves_every_action_of_a_state_with_one_pass(
                 torch.testing.assert_close(x, y, rtol=0, atol=0)
             torch.testing.assert_close(critic.head_q1(encoded, action, torch.ones(3)),
                                        critic.q1(pts, feats, action, torch.ones(3)), rtol=0, atol=0)
-    assert critic.state_only_trunk and not Critic(trunk=TrunkConfig(), fusion="points").state_only_trunk
+    assert critic.state_only_trunk and not Critic(trunk=TrunkConfig()).state_only_trunk
     with pytest.raises(ValueError, match="fusion"):
         Critic(fusion="late")
 
@@ -299,7 +300,7 @@ def test_a_layer_groups_a_cloud_as_it_is_and_a_learned_input_by_its_per_point_te
 
 def test_critic_action_channels_equal_tiling_them_onto_every_point():
     torch.manual_seed(0)
-    critic = Critic(trunk=dataclasses.replace(TrunkConfig(), norm="none"), fusion="points")
+    critic = Critic(trunk=dataclasses.replace(TrunkConfig(), norm="none"))
     explicit = PointNet2Trunk(1 + 6, critic.trunk.config)
     explicit.load_state_dict(critic.trunk.state_dict())
     pts, feats = _cloud(batch=3, n=256)

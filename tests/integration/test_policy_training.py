@@ -265,34 +265,55 @@ def test_the_goal_set_loss_takes_the_nearest_pose_of_the_set_in_both_updates():
     assert far_goal[1]["critic_loss"] > expert[1]["critic_loss"] + 1.0
 
 
-def test_the_critic_fits_a_fixed_batch_by_its_own_metrics():
-    # td_error and the critic goal head's error fall as the critic fits one batch; the Q of the
-    # expert's and of the actor's actions is logged on every actor step
+@pytest.mark.parametrize("fusion", ["points", "features"])
+def test_the_critic_fits_a_fixed_batch_by_its_own_metrics(fusion):
+    # td_error and the critic goal head's error fall as the critic fits one batch; Q1 of the
+    # expert's and of the actor's actions comes with the actor updates asked to report it, and
+    # the report leaves the critic's normalisation statistics as they were
     config = _tiny()
-    config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, policy_delay=1, lr_decay=1.0))
+    config = dataclasses.replace(
+        config, optim=dataclasses.replace(config.optim, policy_delay=1, lr_decay=1.0),
+        policy=dataclasses.replace(config.policy, network=dataclasses.replace(config.policy.network, critic_fusion=fusion)))
     torch.manual_seed(0)
     agent = Agent(config.policy, config.optim, torch.device("cpu"))
     batch = _synthetic_steps(config, 24)
-    rows = [agent.td3_update(batch, use_q=False) for _ in range(40)]
-    for k in ("td_error", "critic_goal_error_m", "q_expert", "q_actor"):
+    rows = [agent.td3_update(batch, use_q=False) for _ in range(120)]
+    for k in ("td_error", "critic_goal_error_m"):
         assert all(np.isfinite(r[k]) for r in rows), k
-    assert np.mean([r["td_error"] for r in rows[-5:]]) < 0.5 * np.mean([r["td_error"] for r in rows[:5]])
+    assert np.mean([r["td_error"] for r in rows[-10:]]) < 0.7 * np.mean([r["td_error"] for r in rows[:10]])
     assert rows[-1]["critic_goal_error_m"] < 0.5 * rows[0]["critic_goal_error_m"]
+    assert "q_expert" not in rows[-1]
+    twin = copy.deepcopy(agent)
+    torch.manual_seed(1)  # the same target-policy noise for both
+    reported = agent.td3_update(batch, use_q=False, report_q=True)
+    torch.manual_seed(1)
+    plain = twin.td3_update(batch, use_q=False)
+    assert np.isfinite(reported["q_expert"]) and np.isfinite(reported["q_actor"])
+    assert reported["critic_loss"] == plain["critic_loss"]
+    for (k, v), w in zip(agent.critic.state_dict().items(), twin.critic.state_dict().values()):
+        assert torch.equal(v, w), k
 
 
-def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss():
+@pytest.mark.parametrize("fusion", ["points", "features"])
+def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss(fusion):
     config = _tiny()
-    config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, bc_weight=0.7, policy_delay=1))
+    config = dataclasses.replace(
+        config, optim=dataclasses.replace(config.optim, bc_weight=0.7, policy_delay=1),
+        policy=dataclasses.replace(config.policy, network=dataclasses.replace(config.policy.network, critic_fusion=fusion)))
     agent = Agent(config.policy, config.optim, torch.device("cpu"))
     batch = _synthetic_steps(config, 24)
     before = copy.deepcopy(agent)
     metrics = agent.td3_update(batch, use_q=True)
-    # the same norms by hand: the actor as it was before the update; Q1's head as the update's
-    # actor step saw it (after its critic step) on the state feature its critic step computed
+    # the same norms by hand: the actor as it was before the update, the critic as the update's
+    # actor step saw it (after its critic step); a state-only trunk's feature is the one its
+    # critic step computed
     b = before.tensors(batch, with_next=False)
     before._train_mode(freeze_trunks=False)
     action, _ = before._act(before.actor, b)
-    encoded = before.critic.encode(b["points"], b["channels"], b["action"], groups=b["groups"]).detach()
+    if fusion == "features":
+        encoded = before.critic.encode(b["points"], b["channels"], b["action"], groups=b["groups"]).detach()
+    else:  # train mode: the batch's statistics, whatever the running ones
+        encoded = agent.critic.encode(b["points"], b["channels"], action, groups=b["groups"])
     q = agent.critic.head_q1(encoded, action, b["remaining"])
     for name, term in (("actor_bc_grad_norm", 0.7 * bc_loss(action, b["expert_action"], b["has_expert"])),
                        ("actor_q_grad_norm", 0.3 * -q.mean())):

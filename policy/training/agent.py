@@ -125,8 +125,9 @@ class Agent:
                                       else sample_groups(points, self.policy.network.trunk))
         for k in ("action", "expert_action", "goal", "goal_candidates", "reward"):
             out[k] = torch.as_tensor(batch[k], dtype=torch.float32, device=self.device)
-        for k in ("has_expert", "has_goal", "goal_candidates_mask", "done"):
-            out[k] = torch.as_tensor(batch[k], dtype=torch.bool, device=self.device)
+        for k in ("has_expert", "has_goal", "goal_candidates_mask", "done", "success", "demonstration"):
+            if k in batch:  # the last two: a mixed batch's (a buffer's own samples have no demonstration flag)
+                out[k] = torch.as_tensor(batch[k], dtype=torch.bool, device=self.device)
         return out
 
     def _set_lr(self) -> float:
@@ -250,11 +251,14 @@ class Agent:
                 with self._autocast():
                     q = self.critic.head_q1(encoded_s, action, b["remaining"]).float()
             goal_loss = self._goal_loss(goal, b)
-            la = actor_loss(action, q, b["expert_action"], b["has_expert"], bc_weight=o.bc_weight)
+            # as the released code: no Q term on the steps of the expert's successful demonstrations,
+            # which behaviour cloning already fits
+            q_mask = ~(b["demonstration"] & b["success"]) if "demonstration" in b and "success" in b else None
+            la = actor_loss(action, q, b["expert_action"], b["has_expert"], bc_weight=o.bc_weight, q_mask=q_mask)
             if o.goal_aux:
                 la = la + goal_loss
             if q is not None:
-                metrics.update(self._action_term_grad_norms(action, q, b))
+                metrics.update(self._action_term_grad_norms(action, q, b, q_mask))
             if report_q:
                 metrics.update(self._expert_q_gap(encoded.detach() if self.critic.state_only_trunk else None,
                                                   action.detach(), b))
@@ -300,13 +304,13 @@ class Agent:
                 q[name] = self.critic.head_q1(encoded, a, b["remaining"])
         return {name: value[labelled].mean().item() for name, value in q.items()}
 
-    def _action_term_grad_norms(self, action: torch.Tensor, q: torch.Tensor, b) -> dict[str, float]:
+    def _action_term_grad_norms(self, action: torch.Tensor, q: torch.Tensor, b, q_mask) -> dict[str, float]:
         """Gradient norms with respect to the actor's actions of Eq. 4's two action terms, lambda
         L_BC and (1 - lambda)(-Q). Adam scales the summed gradient, so lambda alone does not say
         which term steers the actor: these say which pulls the actions harder. Taken at the
         actions, not the weights, they cost no backward pass through the actor's trunk."""
         terms = {"actor_bc_grad_norm": self.optim.bc_weight * bc_loss(action, b["expert_action"], b["has_expert"]),
-                 "actor_q_grad_norm": (1.0 - self.optim.bc_weight) * -q.mean()}
+                 "actor_q_grad_norm": actor_loss(action, q, bc_weight=self.optim.bc_weight, q_mask=q_mask)}
         return {name: float(torch.autograd.grad(term, action, retain_graph=True)[0].norm())
                 for name, term in terms.items()}
 

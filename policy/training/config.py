@@ -162,6 +162,9 @@ class ExplorationConfig:
     dart_rotation_rad: float = 0.2  # ... and in +-this about each axis
     expert_init_max_steps: int = 15  # learner rollouts start with 0..this many expert steps
     dagger_labels: bool = True  # learner states get the expert's action as a BC label (DAgger)
+    # td3 learner rollouts that hand over take the grasp their final attempt closed at as its
+    # states' goal labels instead of the expert's (hindsight relabelling, paper section 3.4)
+    hindsight_goals: bool = False
     # td3 exploration: uniform noise on the actor's action, decaying linearly over the td3 phase
     # from the start to the end values
     noise_start_m: float = 0.03

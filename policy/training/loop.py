@@ -135,7 +135,8 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
                 noise = e.noise(s.td3_index(iteration) / max(s.td3_iterations - 1, 1))
             jobs.append(RolloutJob(key, "learner", config.policy, trial, actor_path=str(actor_path),
                                    noise=noise, expert_steps=int(rng.integers(0, e.expert_init_max_steps + 1)),
-                                   safety_layer=config.safety_layer))
+                                   safety_layer=config.safety_layer,
+                                   hindsight_goals=phase == "td3" and e.hindsight_goals))
     return jobs
 
 
@@ -148,12 +149,14 @@ def _draw_object(names: list[str], weights: dict[str, float], rng: np.random.Gen
 
 def mixed_batch(expert: ReplayBuffer, onpolicy: ReplayBuffer, config: TrainConfig,
                 rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """``batch_size`` steps: ``onpolicy_fraction`` of them on-policy (once there are any), the rest expert."""
+    """``batch_size`` steps: ``onpolicy_fraction`` of them on-policy (once there are any), the
+    rest expert, ``demonstration`` marking the expert's."""
     size = config.optim.batch_size
     n_on = int(round(size * config.optim.onpolicy_fraction)) if len(onpolicy) else 0
     if not len(expert):
         n_on = size
-    parts = [b.sample(n, rng) for b, n in ((expert, size - n_on), (onpolicy, n_on)) if n > 0]
+    parts = [dict(b.sample(n, rng), demonstration=np.full(n, b is expert))
+             for b, n in ((expert, size - n_on), (onpolicy, n_on)) if n > 0]
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 

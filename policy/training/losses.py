@@ -214,11 +214,13 @@ def actor_loss(
     goal_target: Optional[Tensor] = None,
     goal_mask: Optional[Tensor] = None,
     bc_weight: float = 0.2,
+    q_mask: Optional[Tensor] = None,
 ) -> Tensor:
     """Paper Eq. 4: ``lambda L_BC + (1 - lambda) (-Q(s, a_theta)) + L_AUX``.
 
     Without ``q_of_pred`` this is pure BC (+ aux) with weight 1 on BC (DAgger/BC stage).
-    ``expert_mask`` marks samples with an expert label (BC is skipped for the others).
+    ``expert_mask`` marks samples with an expert label (BC is skipped for the others);
+    ``q_mask`` the samples the Q term averages over (all when None, none: no Q term).
     """
     total = action_pred.new_zeros(())
     if q_of_pred is None:
@@ -227,7 +229,7 @@ def actor_loss(
     else:
         if action_expert is not None:
             total = total + bc_weight * bc_loss(action_pred, action_expert, expert_mask)
-        total = total + (1.0 - bc_weight) * (-q_of_pred.mean())
+        total = total + (1.0 - bc_weight) * -_reduce(q_of_pred.reshape(-1), q_mask, "mean")
     if goal_pred is not None and goal_target is not None:
         total = total + goal_aux_loss(goal_pred, goal_target, goal_mask)
     return total

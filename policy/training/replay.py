@@ -20,8 +20,8 @@ from policy.training.stored_groups import compute_groups, group_fields
 # candidate grasps kept per step besides the expert's goal, for the goal loss over a set
 GOAL_CANDIDATES = 7
 # fields an episode or a saved buffer may lack (hindsight goals, files from before the fields
-# existed): stored as zeros, i.e. no candidates
-_OPTIONAL = ("goal_candidates", "goal_candidates_mask")
+# existed): stored as zeros, i.e. no candidates, not a successful attempt
+_OPTIONAL = ("goal_candidates", "goal_candidates_mask", "success")
 
 
 def _fields(n_points: int) -> dict[str, tuple[tuple[int, ...], type]]:
@@ -41,6 +41,7 @@ def _fields(n_points: int) -> dict[str, tuple[tuple[int, ...], type]]:
         "goal_candidates_mask": ((GOAL_CANDIDATES,), np.bool_),
         "reward": ((), np.float32),
         "done": ((), np.bool_),
+        "success": ((), np.bool_),  # the step belongs to a successful trial's final attempt (return > 0)
     }
 
 

@@ -49,6 +49,9 @@ class RolloutJob:
     dart: tuple[float, float, float] = (0.0, 0.0, 0.0)  # probability, translation m, rotation rad
     noise: tuple[float, float] = (0.0, 0.0)  # learner exploration, uniform: translation m, rotation rad
     expert_steps: int = 0  # learner rollouts: the expert acts for this many first steps
+    # learner rollouts: a successful trial's final attempt takes the grasp it closed at as its
+    # states' goal labels, in place of the expert's (hindsight relabelling, paper section 3.4)
+    hindsight_goals: bool = False
     safety_layer: bool = True  # through the safety stage `handover trials` evaluates with
 
     def __post_init__(self):
@@ -162,30 +165,37 @@ class RecordingPolicy:
             "close": bool(executed.close), "T_world_ee": np.array(obs.T_world_ee),
         })
 
+    def _final_attempt(self) -> int:
+        """Index of the first step of the last attempt (the steps after the last earlier close)."""
+        last_close = len(self.steps) - 1
+        return max((i + 1 for i, st in enumerate(self.steps[:last_close]) if st["close"]), default=0)
+
     def _relabel_hindsight(self) -> None:
         """The final attempt's states get the grasp it closed at as their goal."""
-        last_close = len(self.steps) - 1
-        start = max((i + 1 for i, st in enumerate(self.steps[:last_close]) if st["close"]), default=0)
-        T_close = self.steps[last_close]["T_world_ee"]
-        for st in self.steps[start:]:
+        T_close = self.steps[-1]["T_world_ee"]
+        for st in self.steps[self._final_attempt():]:
             st["goal"], st["has_goal"] = _goal_vector(invert(st["T_world_ee"]) @ T_close), True
 
     def episode(self, success: bool) -> dict[str, np.ndarray]:
         """The recorded steps as replay fields: done at every close and at the end, reward 1
-        on the last step of a successful trial (its final, successful attempt); a successful
-        hindsight trial's final attempt gets its goals from where it closed."""
+        on the last step of a successful trial (its final, successful attempt), ``success`` on
+        every step of that attempt; a successful hindsight trial's final attempt (a learner's
+        too, with ``hindsight_goals``) gets its goals from where it closed."""
         n = len(self.steps)
-        if n and success and self.job.behaviour == "hindsight":
+        relabel = self.job.behaviour == "hindsight" or (self.job.behaviour == "learner" and self.job.hindsight_goals)
+        if n and success and relabel:
             self._relabel_hindsight()
         fields = ("points", "labels", "remaining", "action", "expert_action", "has_expert", "goal", "has_goal",
                   "goal_candidates", "goal_candidates_mask")
         episode = {k: np.array([s[k] for s in self.steps]) for k in fields} if n else {}
         done = np.array([s["close"] for s in self.steps], dtype=bool)
         reward = np.zeros(n, np.float32)
+        succeeded = np.zeros(n, bool)
         if n:
             done[-1] = True
             reward[-1] = float(success)
-        episode["done"], episode["reward"] = done, reward
+            succeeded[self._final_attempt():] = success
+        episode["done"], episode["reward"], episode["success"] = done, reward, succeeded
         return episode
 
 

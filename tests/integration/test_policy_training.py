@@ -392,14 +392,16 @@ def test_hindsight_needs_objects():
         _tiny(hindsight_iterations=1)
 
 
-def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame():
+@pytest.mark.parametrize("behaviour, hindsight_goals, relabelled", [
+    ("hindsight", False, True), ("learner", True, True), ("learner", False, False)])
+def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame(behaviour, hindsight_goals, relabelled):
     from core.transforms import quat_from_rotation
     from policy.training.rollout import RecordingPolicy, RolloutJob
     from sim_handover.trial.runner import TrialKey
 
     config = _tiny()
-    recorder = RecordingPolicy(RolloutJob(TrialKey("mug", "middle", 0, 0), "hindsight", config.policy, config.trial,
-                                          actor_path="unused.pt"), learner=None)
+    recorder = RecordingPolicy(RolloutJob(TrialKey("mug", "middle", 0, 0), behaviour, config.policy, config.trial,
+                                          actor_path="unused.pt", hindsight_goals=hindsight_goals), learner=None)
     n = config.policy.features.n_points
     poses = [make_pose((0.1 * i, 0.0, 0.5), rotation_from_euler_xyz(0.0, 0.0, 0.2 * i)) for i in range(5)]
     closes = [False, True, False, False, True]  # attempt 1 (steps 0-1) failed; attempt 2 closed at step 4
@@ -409,8 +411,12 @@ def test_hindsight_goal_is_the_final_closing_pose_in_each_state_hand_frame():
                        "goal_candidates_mask": np.zeros(GOAL_CANDIDATES, bool), "close": c, "T_world_ee": T}
                       for T, c in zip(poses, closes)]
     failed = recorder.episode(success=False)
-    assert not failed["has_goal"].any()
+    assert not failed["has_goal"].any() and not failed["success"].any()
     episode = recorder.episode(success=True)
+    assert episode["success"].tolist() == [False, False, True, True, True]  # the final attempt's steps
+    if not relabelled:  # a learner's goals stay the expert's (none here)
+        assert not episode["has_goal"].any()
+        return
     assert episode["has_goal"].tolist() == [False, False, True, True, True]
     for t in (2, 3, 4):
         relative = np.linalg.inv(poses[t]) @ poses[4]  # where the final grasp is, seen from state t
@@ -675,3 +681,30 @@ def test_the_scenes_refuse_generated_objects_and_motions_of_held_out_seeds():
         SceneConfig(objects=("library", "procedural"))
     with pytest.raises(ValueError, match="validation seeds"):
         ValidationConfig(objects=("proc-box-2000000",))
+
+
+def test_the_q_term_leaves_out_the_steps_of_successful_demonstrations():
+    # as the released code: behaviour cloning fits those. On a batch of nothing else the actor's
+    # update does not depend on the critic; one failed demonstration step brings the Q term in
+    config = _tiny()
+    config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, bc_weight=0.5, policy_delay=1))
+    batch = _synthetic_steps(config, 24)
+    demonstrations = dict(batch, demonstration=np.ones(24, bool), success=np.ones(24, bool))
+    one_failed = dict(demonstrations, success=np.arange(24) != 5)
+
+    def actor_after(b, critic_seed):
+        torch.manual_seed(0)
+        agent = Agent(config.policy, config.optim, torch.device("cpu"))
+        torch.manual_seed(critic_seed)
+        with torch.no_grad():
+            for p in agent.critic.twin1.parameters():
+                p.add_(torch.randn_like(p))
+        torch.manual_seed(1)
+        agent.td3_update(b, use_q=True)
+        return agent.actor.state_dict()
+
+    def same(a, b):
+        return all(torch.equal(v, b[k]) for k, v in a.items())
+
+    assert same(actor_after(demonstrations, 2), actor_after(demonstrations, 3))
+    assert not same(actor_after(one_failed, 2), actor_after(one_failed, 3))

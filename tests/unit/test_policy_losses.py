@@ -132,6 +132,10 @@ def test_critic_and_actor_loss_wrappers():
     assert float(l_bc) == pytest.approx(float(losses.bc_loss(a, torch.full((2, 6), 0.01))))
     l_rl = losses.actor_loss(a, q_of_pred=torch.tensor([[2.0], [4.0]]), action_expert=a, bc_weight=0.2)
     assert float(l_rl) == pytest.approx(-0.8 * 3.0)
+    q = torch.tensor([[2.0], [4.0]])
+    only_second = losses.actor_loss(a, q_of_pred=q, bc_weight=0.2, q_mask=torch.tensor([False, True]))
+    assert float(only_second) == pytest.approx(-0.8 * 4.0)
+    assert float(losses.actor_loss(a, q_of_pred=q, bc_weight=0.2, q_mask=torch.zeros(2, dtype=torch.bool))) == 0.0
 
 
 def test_goal_set_loss_is_the_distance_to_the_nearest_valid_pose_of_the_set():

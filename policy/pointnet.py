@@ -41,7 +41,9 @@ Where the time goes, and what is done about it (all exact, not approximations):
   tiled onto every point, e.g. the critic's action), so it splits into a per-point term
   ``W_p p_j + W_f f_j`` computed once per point and gathered, minus a per-centre term
   ``W_p c_i``, plus a per-cloud term ``W_g g``: the widest input never gets grouped and
-  the tiled channels are never materialised.
+  the tiled channels are never materialised. The cloud itself (SA1's input, which needs no
+  gradient) is grouped before that product instead: its few channels gather cheaply and the
+  backward then scatters nothing into it.
 
 Normalisation choice (``TrunkConfig.norm``):
 
@@ -332,7 +334,7 @@ class TrunkConfig:
 
     "cpu" keeps every layer, radius, centre count and the normalisation of the paper, halves
     every width and takes fewer neighbours per ball, chosen by measurement
-    (``app.bench.policy.bench_policy(trunk)``'s ``policy_train_update_ms``; `handover bench
+    (``app.bench.policy.bench_policy(trunk)``'s ``td3_update``; `handover bench
     policy` times the default): with full widths and 32 neighbours per ball one batch-128 TD3
     update takes 10.8 s, far too slow for a 2.5-hour training budget (the paper's
     64/128 neighbours cost more still).

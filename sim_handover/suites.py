@@ -43,7 +43,11 @@ SUITES: dict[str, Suite] = {s.name: s for s in (
 )}
 
 
-def suite(name: str) -> Suite:
+def suite(name: str, repeats: int | None = None) -> Suite:
+    """The named suite; with ``repeats``, that many repeats of its trials instead of its own
+    (the first ones are the suite's: more paired trials for a comparison that needs them)."""
     if name not in SUITES:
         raise KeyError(f"unknown suite {name!r}; suites: {', '.join(SUITES)}")
-    return SUITES[name]
+    if repeats is not None and repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    return SUITES[name] if repeats is None else dataclasses.replace(SUITES[name], repeats=repeats)

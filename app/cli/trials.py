@@ -32,7 +32,7 @@ def trials(
     suite: str | None = None,
     objects: str = "all",
     settings: str = "all",
-    repeats: int = 1,
+    repeats: int | None = None,
     seed: int = 0,
     object_spec: Path | None = None,
     trial_spec: Path | None = None,
@@ -51,12 +51,13 @@ def trials(
         policy: expert, servo, gaddpg (the shipped checkpoint) or a gaddpg checkpoint path (*.pt).
         suite: a named suite with its own objects, settings, repeats, seed and camera: paper,
             generalization, faults or validation (sim_handover/suites.py); replaces --objects,
-            --settings, --repeats and --seed.
+            --settings and --seed, and --repeats unless given (more repeats of the suite's
+            trials, for comparisons that need more paired trials than the suite holds).
         objects: 'all' (the paper's ten), comma-separated library names / pool_NNN (random_urdfs
             pool) / proc-<family>-<seed>, or procedural:N (N generated objects, training seeds).
         settings: 'all' (the paper's five: left, middle, right, left_to_right, right_to_left),
             comma-separated names / gen-<family>-<seed>, or random:N (N generated motions).
-        repeats: trials per object and setting.
+        repeats: trials per object and setting (default 1, or the suite's).
         seed: batch seed; each trial's seed derives from it, the object, setting and repeat.
         object_spec: TOML file of a user object (mesh or URDF); replaces --objects.
         trial_spec: a user motion: TOML (timed waypoints) or CSV (motion capture); replaces --settings.
@@ -75,7 +76,7 @@ def trials(
     from sim_handover.trial.batch import expand_trials, format_table, refused_objects, trials_document
     from sim_handover.trial.runner import TrialConfig
 
-    if seed < 0 or repeats < 1 or workers < 1:
+    if seed < 0 or (repeats is not None and repeats < 1) or workers < 1:
         raise UsageError(f"--seed must be >= 0, --repeats and --workers >= 1 (got {seed}, {repeats}, {workers})")
     check_policy(policy)
     make_policy(policy)  # fail early on a missing or unreadable checkpoint
@@ -93,6 +94,7 @@ def trials(
         trial_config = dataclasses.replace(trial_config, camera=dataclasses.replace(trial_config.camera, **dict(named.camera)))
         object_names, setting_names, repeats, seed = list(named.objects), list(named.settings), named.repeats, named.seed
     else:
+        repeats = 1 if repeats is None else repeats
         object_names = [str(object_spec)] if object_spec else choose(objects, HOUSEHOLD_OBJECTS, "object")
         setting_names = [spec.name] if spec else choose(settings, SETTINGS, "setting")
     started = time.perf_counter()
@@ -131,14 +133,14 @@ def trials(
         write_json(out, doc)
 
 
-def _named_suite(name: str, objects: str, settings: str, repeats: int, seed: int, object_spec, trial_spec):
+def _named_suite(name: str, objects: str, settings: str, repeats: int | None, seed: int, object_spec, trial_spec):
     from sim_handover.suites import suite
 
-    if (objects, settings, repeats, seed) != ("all", "all", 1, 0) or object_spec or trial_spec:
-        raise UsageError("--suite brings its own objects, settings, repeats and seed: "
-                         "no --objects, --settings, --repeats, --seed, --object-spec or --trial-spec")
+    if (objects, settings, seed) != ("all", "all", 0) or object_spec or trial_spec:
+        raise UsageError("--suite brings its own objects, settings and seed: "
+                         "no --objects, --settings, --seed, --object-spec or --trial-spec")
     try:
-        return suite(name)
+        return suite(name, repeats)
     except KeyError as e:
         raise UsageError(e.args[0]) from None
 
@@ -222,7 +224,7 @@ def ablation(rows: tuple[str, ...] = (), objects: str = "all", settings: str = "
             app/eval/ablation.py's DEFAULT_ROWS (servo, expert and the committed checkpoints).
         objects: 'all', or comma-separated library names / pool_NNN.
         settings: 'all', or comma-separated settings.
-        repeats: trials per object and setting.
+        repeats: trials per object and setting (default 1, or the suite's).
         seed: batch seed (the same trials for every row).
         workers: parallel trial processes.
         out: the Ablation JSON (command, seed, software, machine and every row's figures).
@@ -276,7 +278,7 @@ def gate_trials(policies: str = "servo,servo+gate", objects: str = "all", settin
         policies: comma-separated policy names, e.g. servo,servo+gate.
         objects: 'all', or comma-separated library names / pool_NNN.
         settings: 'all', or comma-separated settings.
-        repeats: trials per object and setting.
+        repeats: trials per object and setting (default 1, or the suite's).
         seed: batch seed (the same trials for every policy).
         workers: parallel trial processes.
         near_m: how near the closing place counts as arrived.

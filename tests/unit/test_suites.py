@@ -45,6 +45,18 @@ def test_the_faults_suite_is_the_paper_suite_with_a_faulty_camera():
     assert (camera.drop_fraction, camera.latency_s, camera.faulty) == (0.2, 0.1, True)
 
 
+def test_more_repeats_of_a_suite_begin_with_the_suites_own_trials():
+    from sim_handover.trial.batch import expand_trials
+
+    g, doubled = suite("generalization"), suite("generalization", repeats=2)
+    assert doubled.size == 2 * g.size >= 400  # enough paired trials for the shipping rule
+    own = expand_trials(list(g.objects), list(g.settings), g.repeats, g.seed)
+    more = expand_trials(list(doubled.objects), list(doubled.settings), doubled.repeats, doubled.seed)
+    assert set(own) < set(more) and {k.repeat for k in set(more) - set(own)} == {1}
+    with pytest.raises(ValueError, match="repeats must be >= 1"):
+        suite("paper", repeats=0)
+
+
 def test_an_unknown_suite_names_the_suites():
     with pytest.raises(KeyError, match="paper, generalization, faults, validation"):
         suite("nope")

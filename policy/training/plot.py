@@ -18,7 +18,8 @@ PANELS = (("losses", ("bc_loss", "heldout_bc_loss", "goal_loss", "critic_loss"),
           ("goal error (m)", ("goal_error_m",), False),
           ("actor gradient norm per term (td3)", ("actor_bc_grad_norm", "actor_q_grad_norm"), True),
           ("critic (td3)", ("td_error", "critic_goal_error_m"), True),
-          ("Q1 of the expert's and the actor's actions (td3)", ("q_expert", "q_actor"), False))
+          ("Q1: expert's and actor's actions (td3)", ("q_expert", "q_actor"), False))
+COLUMNS = 3  # panels per row of the figure
 
 
 def panels_with_data(rows: list[dict]) -> list[tuple]:
@@ -36,8 +37,11 @@ def plot_training(metrics_path: Path, out_path: Path) -> Path:
 
     rows = read_metrics(metrics_path)
     panels = panels_with_data(rows)
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
-    axes = axes[0]
+    rows_n, cols_n = -(-len(panels) // COLUMNS), min(len(panels), COLUMNS)
+    fig, grid = plt.subplots(rows_n, cols_n, figsize=(4.2 * cols_n, 3.2 * rows_n), squeeze=False)
+    for ax in grid.flat[len(panels):]:
+        ax.set_visible(False)
+    axes = grid.flat[: len(panels)]
     for ax, (title, keys, log) in zip(axes, panels):
         for key in keys:
             pts = [(r["iteration"], r[key]) for r in rows if r.get(key) is not None]

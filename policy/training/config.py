@@ -197,10 +197,10 @@ class OptimConfig:
     # TD3 phase refines the DAgger policy instead of undoing it
     bc_weight: float = 0.95
     gamma: float = 0.95
-    # Polyak rate of the actor target and critic target twin 1 (the paper's 0.001): a TD3 phase of
-    # a few hundred updates would barely move the paper's targets
+    # Polyak rate of the actor target and of the critic target's trunk, Q1 and goal heads (the
+    # paper's 0.001): a TD3 phase of a few hundred updates would barely move the paper's targets
     tau: float = 0.005
-    twin2_copy_every: int = 200  # critic target twin 2: hard copy every this many updates (the paper's 3000)
+    twin2_copy_every: int = 200  # the critic target's Q2 head: hard copy every this many updates (the paper's 3000)
     policy_delay: int = 2  # td3: one actor update per this many critic updates
     # decay of an exponential average of the actor's weights, taken after every actor step;
     # rollouts, the held-out loss and the saved policies use the average. 0: the actor itself.

@@ -66,7 +66,8 @@ class Agent:
         self.critic_target = copy.deepcopy(self.critic).eval()
         self.actor_opt = _optimizer(self.actor, optim)
         self.critic_opt = _optimizer(self.critic, optim)
-        self.updates = 0
+        self.updates = 0  # of the actor's schedule: every BC and TD3 update
+        self.critic_updates = 0  # TD3 updates
         self.scale = policy.network.bounds.scale(device=device)
         # (network, its point trunks): pairs, not a dict by id, so that a deep copy keeps them
         self._trunks = [(net, [m for name, m in net.named_modules() if name.rsplit(".", 1)[-1] == "trunk"])
@@ -131,11 +132,14 @@ class Agent:
         return out
 
     def _set_lr(self) -> float:
-        factor = self.optim.lr_decay ** (self.updates // self.optim.lr_decay_every)
-        for opt in (self.actor_opt, self.critic_opt):
+        """Step decay of each network's rates by its own updates so far: the actor's count from
+        the first BC update, the critic's from the first TD3 update (it learns from then on)."""
+        factors = []
+        for opt, updates in ((self.actor_opt, self.updates), (self.critic_opt, self.critic_updates)):
+            factors.append(self.optim.lr_decay ** (updates // self.optim.lr_decay_every))
             for group in opt.param_groups:
-                group["lr"] = group["base_lr"] * factor
-        return self.optim.lr * factor
+                group["lr"] = group["base_lr"] * factors[-1]
+        return self.optim.lr * factors[0]
 
     def _goal_loss(self, goal: torch.Tensor, b) -> torch.Tensor:
         """A goal head's auxiliary loss against the configured label (OptimConfig.goal_loss)."""
@@ -239,6 +243,7 @@ class Agent:
             lc = lc + self._goal_loss(critic_goal, b)
         self._step(self.critic_opt, lc)
         metrics = {"critic_loss": lc.item(), "q": q1.mean().item(), "target_q": y.mean().item(), "lr": lr,
+                   "critic_lr": self.critic_opt.param_groups[1]["lr"],  # the heads' (groups: trunk, rest)
                    **self._critic_errors(q1, y, critic_goal, b)}
         if self.updates % o.policy_delay == 0:
             action, goal = self._act(self.actor, b)
@@ -272,6 +277,7 @@ class Agent:
             for part in ("trunk", "twin1", "goal_head"):
                 _polyak(getattr(self.critic_target, part), getattr(self.critic, part), o.tau)
         self.updates += 1
+        self.critic_updates += 1
         if self.updates % o.twin2_copy_every == 0:
             _polyak(self.critic_target.twin2, self.critic.twin2, 1.0)
         return metrics
@@ -320,12 +326,13 @@ class Agent:
         return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
                 "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
                 "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "updates": self.updates,
+                "updates": self.updates, "critic_updates": self.critic_updates,
                 **({"actor_average": self.actor_average.state_dict()} if self.actor_average is not None else {})}
 
     def load_state_dict(self, state: dict) -> None:
         for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
             getattr(self, name).load_state_dict(state[name])
         self.updates = int(state["updates"])
+        self.critic_updates = int(state.get("critic_updates", 0))  # a checkpoint from before the count: none yet
         if self.actor_average is not None:  # a run without the average so far starts it from its actor
             self.actor_average.load_state_dict(state.get("actor_average", state["actor"]))

@@ -187,7 +187,7 @@ class OptimConfig:
     lr: float = 3e-4  # heads and MLPs
     lr_trunk: float = 1e-3  # point trunks
     lr_decay: float = 0.5  # step decay ...
-    lr_decay_every: int = 2000  # ... every this many updates
+    lr_decay_every: int = 2000  # ... every this many of the network's own updates (the critic's from td3 on)
     goal_aux: bool = True  # goal auxiliary losses on actor (and critic in td3)
     # the goal heads' label: "expert", the grasp the expert aims at (chosen with hysteresis, so a
     # function of the trajectory's history); "set", the nearest of the expert's goal and the

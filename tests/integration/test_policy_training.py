@@ -708,3 +708,18 @@ def test_the_q_term_leaves_out_the_steps_of_successful_demonstrations():
 
     assert same(actor_after(demonstrations, 2), actor_after(demonstrations, 3))
     assert not same(actor_after(one_failed, 2), actor_after(one_failed, 3))
+
+
+def test_the_critics_learning_rate_decays_with_its_own_updates_from_the_first_td3_update():
+    config = _tiny()
+    config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, lr_decay=0.5, lr_decay_every=2))
+    agent = Agent(config.policy, config.optim, torch.device("cpu"))
+    batch = _synthetic_steps(config, 8)
+    for _ in range(4):
+        agent.bc_update(batch)
+    first, second, third = (agent.td3_update(batch, use_q=False) for _ in range(3))
+    assert first["lr"] == config.optim.lr / 4 and first["critic_lr"] == config.optim.lr  # 4 actor updates before
+    assert second["critic_lr"] == config.optim.lr and third["critic_lr"] == config.optim.lr / 2
+    resumed = Agent(config.policy, config.optim, torch.device("cpu"))
+    resumed.load_state_dict(agent.state_dict())
+    assert (resumed.updates, resumed.critic_updates) == (7, 3)

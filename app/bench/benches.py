@@ -148,7 +148,8 @@ def bench_perception(config: TrialConfig, repeats: int, seed: int) -> dict:
 
 def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int = 10,
                    pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0,
-                   browser_priority: str = "idle", browser_rounds: int = 2, policy_threads: int = 2) -> dict:
+                   browser_priority: str = "idle", browser_rounds: int = 2, policy_threads: int = 2,
+                   policy_trunk: str = "cpu", policy_updates: int = 10) -> dict:
     config = TrialConfig()
     results = {}
     if which == "faults":  # node processes and wall-clock trials: on its own
@@ -170,8 +171,12 @@ def run_benchmarks(which: str, trials: int, frames: int, seed: int, objects: int
     if which in ("policy", "all"):  # its threads: before pinning this process to a core
         from app.bench.policy import bench_policy
         from app.policies import DEFAULT_CHECKPOINT
+        from policy.pointnet import TrunkConfig
 
-        results.update(bench_policy(threads=policy_threads, seed=seed, checkpoint=DEFAULT_CHECKPOINT))
+        # the shipped checkpoint's own figures come with its own (cpu) trunk only
+        checkpoint = DEFAULT_CHECKPOINT if policy_trunk == "cpu" else None
+        results.update(bench_policy(trunk=TrunkConfig.named(policy_trunk), updates=policy_updates,
+                                    threads=policy_threads, seed=seed, checkpoint=checkpoint))
     _one_core()
     if which in ("sim", "all"):
         results.update(bench_camera(config, frames, seed))

@@ -14,7 +14,8 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
           out: Path | None = None, trials: int = 6, frames: int = 200, objects: int = 10,
           pipeline_frames: int = 1000, soak_s: float = 0.0, browsers: int = 0,
           browser_priority: Literal["idle", "normal"] = "idle", browser_rounds: int = 2,
-          policy_threads: int = 2, seed: int = 0) -> None:
+          policy_threads: int = 2, policy_trunk: Literal["cpu", "paper"] = "cpu", policy_updates: int = 10,
+          seed: int = 0) -> None:
     """Benchmarks; prints a table and writes the Bench JSON.
 
     Args:
@@ -23,7 +24,7 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
             to perception track over Zenoh on loopback, the perception node in its own
             process; then capture to a command at the robot per stage, through perception,
             policy and safety node processes), policy (GA-DDPG actor batch-1 inference at
-            1024 points and at the shipped checkpoint's input size, one training update, on
+            1024 points and at the shipped checkpoint's input size, the BC and TD3 updates, on
             policy_threads threads), faults (the safety layer's fault cases: safe state, time to reach it,
             record complete; not part of all).
         out: write the Bench JSON here.
@@ -42,6 +43,9 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
         browser_rounds: rounds of those conditions (the figures are medians over rounds).
         policy_threads: torch threads of the policy bench (live nodes run with one,
             SupervisorConfig.node_math_threads).
+        policy_trunk: the policy bench's trunk sizes: cpu (the shipped policy's; the shipped
+            checkpoint is timed too) or paper (TrunkConfig.paper(), the paper's network).
+        policy_updates: training updates of each kind the policy bench times.
         seed: seed of the benchmark trials.
     """
     from app.bench.benches import run_benchmarks
@@ -49,6 +53,6 @@ def bench(which: tyro.conf.Positional[Literal["sim", "perception", "pipeline", "
     doc = run_benchmarks(which, trials=trials, frames=frames, seed=seed, objects=objects,
                          pipeline_frames=pipeline_frames, soak_s=soak_s, browsers=browsers,
                          browser_priority=browser_priority, browser_rounds=browser_rounds,
-                         policy_threads=policy_threads)
+                         policy_threads=policy_threads, policy_trunk=policy_trunk, policy_updates=policy_updates)
     if out:
         write_json(out, doc)

@@ -90,9 +90,8 @@ def trials(
     if object_spec:
         load_object_spec(object_spec)  # fail early, with the file's own message
     if suite is not None:
-        named = _named_suite(suite, objects, settings, repeats, seed, object_spec, trial_spec)
-        trial_config = dataclasses.replace(trial_config, camera=dataclasses.replace(trial_config.camera, **dict(named.camera)))
-        object_names, setting_names, repeats, seed = list(named.objects), list(named.settings), named.repeats, named.seed
+        trial_config, object_names, setting_names, repeats, seed = _suite_trials(
+            suite, trial_config, objects, settings, repeats, seed, object_spec, trial_spec)
     else:
         repeats = 1 if repeats is None else repeats
         object_names = [str(object_spec)] if object_spec else choose(objects, HOUSEHOLD_OBJECTS, "object")
@@ -133,16 +132,22 @@ def trials(
         write_json(out, doc)
 
 
-def _named_suite(name: str, objects: str, settings: str, repeats: int | None, seed: int, object_spec, trial_spec):
+def _suite_trials(name: str, trial_config: TrialConfig, objects: str, settings: str, repeats: int | None, seed: int,
+                  object_spec: Path | None = None, trial_spec: Path | None = None):
+    """A named suite's (trial config under its camera, objects, settings, repeats, seed); the
+    other arguments are the command's, refused when they would override the suite's."""
     from sim_handover.suites import suite
 
     if (objects, settings, seed) != ("all", "all", 0) or object_spec or trial_spec:
         raise UsageError("--suite brings its own objects, settings and seed: "
                          "no --objects, --settings, --seed, --object-spec or --trial-spec")
     try:
-        return suite(name, repeats)
+        named = suite(name, repeats)
     except KeyError as e:
         raise UsageError(e.args[0]) from None
+    camera = dataclasses.replace(trial_config.camera, **dict(named.camera))
+    return (dataclasses.replace(trial_config, camera=camera), list(named.objects), list(named.settings),
+            named.repeats, named.seed)
 
 
 def _record_trial(store, session_id: int, result) -> None:
@@ -213,18 +218,20 @@ def compare(a: tyro.conf.Positional[Path], b: tyro.conf.Positional[Path], plot: 
         print(note)
 
 
-def ablation(rows: tuple[str, ...] = (), objects: str = "all", settings: str = "all", repeats: int = 3,
-             seed: int = 0, workers: int = 2, out: Path = Path("results/ablation.json"), json_dir: Path | None = None,
-             config: Path | None = None, progress: bool = True) -> None:
+def ablation(rows: tuple[str, ...] = (), suite: str | None = None, objects: str = "all", settings: str = "all",
+             repeats: int | None = None, seed: int = 0, workers: int = 2, out: Path = Path("results/ablation.json"),
+             json_dir: Path | None = None, config: Path | None = None, progress: bool = True) -> None:
     """Several policies on the very same trials (lock-step, safety layer on): one table, printed and
     written as the Ablation JSON that `handover results` renders into docs/results.md.
 
     Args:
         rows: label=policy pairs (policy as for `handover trials`); default: the rows of
             app/eval/ablation.py's DEFAULT_ROWS (servo, expert and the committed checkpoints).
+        suite: a named suite's trials, as `handover trials --suite` runs them (its camera too);
+            replaces --objects, --settings and --seed, and --repeats unless given.
         objects: 'all', or comma-separated library names / pool_NNN.
         settings: 'all', or comma-separated settings.
-        repeats: trials per object and setting (default 1, or the suite's).
+        repeats: trials per object and setting (default 3, or the suite's).
         seed: batch seed (the same trials for every row).
         workers: parallel trial processes.
         out: the Ablation JSON (command, seed, software, machine and every row's figures).
@@ -234,7 +241,7 @@ def ablation(rows: tuple[str, ...] = (), objects: str = "all", settings: str = "
     """
     from app.eval.ablation import DEFAULT_ROWS, STATIC_NOTE, ablation_document, ablation_table, parse_rows, row_summary
     from core.provenance import command_line
-    from sim_handover.trial.batch import expand_trials, trials_document
+    from sim_handover.trial.batch import expand_trials, refused_objects, trials_document
     from sim_handover.trial.runner import TrialConfig
 
     try:
@@ -245,21 +252,32 @@ def ablation(rows: tuple[str, ...] = (), objects: str = "all", settings: str = "
     for _, policy in parsed:
         check_policy(policy)
         make_policy(policy)  # fail before any trial on a missing checkpoint
-    object_names, setting_names = choose(objects, HOUSEHOLD_OBJECTS, "object"), choose(settings, SETTINGS, "setting")
+    if suite is not None:
+        trial_config, object_names, setting_names, repeats, seed = _suite_trials(
+            suite, trial_config, objects, settings, repeats, seed)
+    else:
+        object_names, setting_names = choose(objects, HOUSEHOLD_OBJECTS, "object"), choose(settings, SETTINGS, "setting")
+        repeats = 3 if repeats is None else repeats
+    refused = refused_objects(object_names, trial_config, workers, progress)
+    for name, reason in refused.items():
+        print(f"refused {name}: {reason}", file=sys.stderr)
+    object_names = [o for o in object_names if o not in refused]
     keys = expand_trials(object_names, setting_names, repeats, seed)
     table = []
     for label, policy in parsed:
         print(f"{label} ({policy}): {len(keys)} trials", flush=True)
         results = lockstep_trials(keys, policy, trial_config, workers=workers, progress=progress)
         doc = trials_document(results, policy=policy, checkpoint=checkpoint_of(policy), version=software_version(),
-                              seed=seed, mode="lockstep", config=as_dict(trial_config), machine=machine_description())
+                              seed=seed, mode="lockstep", config=as_dict(trial_config), machine=machine_description(),
+                              suite=suite, refused=refused)
         if json_dir is not None:
             json_dir.mkdir(parents=True, exist_ok=True)
             (json_dir / f"{len(table):02d}_{Path(policy).stem}.json").write_text(json.dumps(doc, indent=1))
         table.append((label, policy, checkpoint_of(policy), row_summary(doc)))
     document = ablation_document(table, command=command_line(), seed=seed, version=software_version(),
                                  machine=machine_description(), objects=object_names, settings=setting_names,
-                                 repeats=repeats, mode="lockstep", config=as_dict(trial_config))
+                                 repeats=repeats, mode="lockstep", config=as_dict(trial_config), suite=suite,
+                                 refused=refused)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(document, indent=1))
     print("\n".join(ablation_table([(label, policy, summary) for label, policy, _, summary in table])))

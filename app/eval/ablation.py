@@ -95,13 +95,14 @@ STATIC_NOTE = f"Static: the {', '.join(s for s in SETTINGS if s not in MOVING_SE
 
 def ablation_document(rows: list[tuple[str, str, str | None, dict]], *, command: str, seed: int, version: str,
                       machine: str, objects: list[str], settings: list[str], repeats: int, mode: str,
-                      config: dict) -> dict:
+                      config: dict, suite: str | None = None, refused: dict[str, str] | None = None) -> dict:
     """The Ablation JSON: one entry per (label, policy, checkpoint, row_summary) with what the
-    trials were (the same for every row) and the command line, seed, software and machine that
-    ran them; `handover results` renders its table from this document."""
+    trials were (the same for every row: the suite they came from, if any, and the objects it
+    refused before the batch) and the command line, seed, software and machine that ran them;
+    `handover results` renders its table from this document."""
     return {"schema": ABLATION_SCHEMA, "command": command, "seed": seed, "version": version, "machine": machine,
-            "mode": mode, "objects": list(objects), "settings": list(settings), "repeats": repeats,
-            "config": config,
+            "mode": mode, "suite": suite, "objects": list(objects), "settings": list(settings), "repeats": repeats,
+            "refused": dict(refused or {}), "config": config,
             "rows": [{"label": label, "policy": policy, "checkpoint": checkpoint, "summary": summary}
                      for label, policy, checkpoint, summary in rows]}
 

@@ -235,10 +235,13 @@ def ablation_lines(d: ResultDoc, prefix: str) -> list[str]:
     except (InputError, KeyError) as e:
         raise ResultsError(f"{d.path}: {e}") from None
     n = len(doc["objects"]) * len(doc["settings"]) * doc["repeats"]
+    suite = doc.get("suite")
+    objects = f"the `{suite}` suite's" if suite else _names(doc["objects"], HOUSEHOLD_OBJECTS)
+    settings = f"the `{suite}` suite's" if suite else _names(doc["settings"], SETTINGS)
     trials = _table(["trials per row", "objects", "settings", "repeats", "seed", "mode"],
-                    [[str(n), _names(doc["objects"], HOUSEHOLD_OBJECTS), _names(doc["settings"], SETTINGS),
-                      str(doc["repeats"]), str(doc["seed"]), doc["mode"]]])
-    return [*trials, "", *ablation_table(rows), "", STATIC_NOTE, "", *provenance_table([d], prefix)]
+                    [[str(n) + _refused_note(doc), objects, settings, str(doc["repeats"]), str(doc["seed"]), doc["mode"]]])
+    return [*trials, "", *ablation_table(rows), "", STATIC_NOTE, "", *refused_lines([d]),
+            *provenance_table([d], prefix)]
 
 
 def bench_lines(d: ResultDoc, prefix: str) -> list[str]:

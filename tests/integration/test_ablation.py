@@ -67,3 +67,18 @@ def test_every_default_row_names_a_committed_checkpoint_or_a_builtin_policy():
     root = Path(__file__).resolve().parents[2]
     for label, policy in parse_rows(DEFAULT_ROWS):
         assert policy in POLICY_NAMES or (root / policy).is_file(), f"ablation row {label!r}: no {policy}"
+
+
+def test_an_ablation_on_a_suite_runs_its_trials_under_its_camera(tmp_path, monkeypatch):
+    import json
+
+    from app.cli.trials import ablation
+    from sim_handover.suites import FAULTY_CAMERA, SUITES, Suite
+
+    monkeypatch.setitem(SUITES, "tiny", Suite("tiny", ("mug",), ("middle",), repeats=1, seed=3, camera=FAULTY_CAMERA))
+    out = tmp_path / "ablation.json"
+    ablation(rows=("servo",), suite="tiny", repeats=2, workers=1, out=out, progress=False)
+    document = json.loads(out.read_text())
+    assert (document["suite"], document["seed"], document["repeats"], document["refused"]) == ("tiny", 3, 2, {})
+    assert (document["config"]["camera"]["drop_fraction"], document["config"]["camera"]["latency_s"]) == (0.2, 0.1)
+    assert document["rows"][0]["summary"]["n"] == 2

@@ -159,6 +159,21 @@ def test_ablation_and_bench_tables_carry_the_documents_numbers(tree):
     assert _table_rows(_section(page, "Benchmarks"), "file")[0]["machine"] == "CPU B, 16 cores"
 
 
+def test_an_ablation_on_a_suite_names_the_suite_and_what_it_refused(tree):
+    rows = [("servo", "servo", None, row_summary(_trials_doc("servo", WEAK)))]
+    _write(tree / "results/ablation.json",
+           ablation_document(rows, command="handover ablation --suite generalization", seed=0, version="1.0+gabc",
+                             machine="CPU D, 8 cores", objects=["proc-box-2000003"], settings=["gen-sweep-2000001"],
+                             repeats=2, mode="lockstep", config={}, suite="generalization",
+                             refused={"proc-box-2000001": "every way of holding it covers its grasps"}))
+    write_results(tree, check=False)
+    section = _section((tree / RESULTS_DOC).read_text(), "Ablation")
+    trials = _table_rows(section, "trials per row")[0]
+    assert trials["trials per row"] == "2, 1 object refused"
+    assert trials["objects"] == trials["settings"] == "the `generalization` suite's"
+    assert "- `proc-box-2000001`: every way of holding it covers its grasps" in section
+
+
 def test_readme_block_is_the_headline_table_and_the_rest_of_the_readme_stays(tree):
     _write(tree / "results/trials/generalization/expert.json",
            {**_trials_doc("expert", WEAK, objects=("proc-box-2000000",), settings=("gen-jump-2000003",)),

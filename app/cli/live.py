@@ -25,8 +25,8 @@ from core.errors import HandoverError, PipelineError, UsageError
 
 
 def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "gaddpg", seed: int = 0,
-        headless: bool = True, config: Path | None = None, db: Path | None = Path("runs/study.db"),
-        mcap: Path | None = None) -> None:
+        objects: str = "all", settings: str = "all", headless: bool = True, config: Path | None = None,
+        db: Path | None = Path("runs/study.db"), mcap: Path | None = None) -> None:
     """Live session: every node a supervised process over Zenoh on loopback; trials run
     continuously in real time, shown and steered in the browser on host:port.
 
@@ -35,6 +35,9 @@ def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "gaddpg", seed:
         port: dashboard port.
         policy: policy controlling the robot (default: the shipped GA-DDPG checkpoint).
         seed: seed of the first trial; each next trial takes the next repeat.
+        objects: the objects the trials cycle through and the dashboard offers, as `handover
+            trials --objects` takes them ('all': the paper's ten; procedural:N, proc-*, pool_NNN).
+        settings: the person's motions, likewise ('all': the paper's five; random:N, gen-*).
         headless: no PyBullet window (pass --no-headless for the PyBullet GUI as well).
         config: TOML overriding the trial configuration.
         db: study store that records every trial (pass --db None to record nothing).
@@ -44,12 +47,17 @@ def run(host: str = "127.0.0.1", port: int = 8080, policy: str = "gaddpg", seed:
     from app.runtime.graph import run_live_session
     from sim_handover.trial.runner import TrialConfig
 
+    from core.suite import HOUSEHOLD_OBJECTS, SETTINGS
+
     check_policy(policy)
     load_config(TrialConfig, config)  # fail here, not in every node
+    # resolved once (procedural:N to names), so that every node offers and runs the same ones
+    objects = ",".join(choose(objects, HOUSEHOLD_OBJECTS, "object"))
+    settings = ",".join(choose(settings, SETTINGS, "setting"))
     if db is not None:
         db.parent.mkdir(parents=True, exist_ok=True)
     sys.exit(run_live_session(host=host, port=port, policy=policy, seed=seed, db=db, config_file=config,
-                              gui=not headless, mcap=mcap))
+                              gui=not headless, mcap=mcap, objects=objects, settings=settings))
 
 
 def replay(file: tyro.conf.Positional[Path], speed: float = 1.0, topics: tuple[str, ...] = (),
@@ -250,14 +258,22 @@ class DashboardOptions(NodeOptions):
     """address to bind (loopback by default: its buttons can stop the robot)."""
     port: int = 8080
     """port to serve on."""
+    objects: str = "all"
+    """objects the session form offers ('all' or comma-separated, as the sim node's)."""
+    settings: str = "all"
+    """settings the session form offers, likewise."""
 
     name: ClassVar[str] = "dashboard"
 
     def run(self, transport) -> dict:
+        from app.dashboard.view import ViewConfig
         from app.nodes.dashboard_node import DashboardNodeConfig, run_dashboard_node
+        from core.suite import HOUSEHOLD_OBJECTS, SETTINGS
 
+        view = ViewConfig(objects=tuple(choose(self.objects, HOUSEHOLD_OBJECTS, "object")),
+                          settings=tuple(choose(self.settings, SETTINGS, "setting")))
         try:
-            config = DashboardNodeConfig(host=self.host, port=self.port)
+            config = DashboardNodeConfig(host=self.host, port=self.port, view=view)
         except ValueError as e:
             raise UsageError(str(e)) from None
         return run_dashboard_node(transport, config, duration_s=self.duration_s,

@@ -89,7 +89,8 @@ class Controls(Protocol):
 @dataclasses.dataclass(frozen=True)
 class ViewConfig:
     """What the page draws besides the messages: the safety workspace box, the camera model
-    the frustum is drawn with, the questionnaire file (None: the study's default set)."""
+    the frustum is drawn with, the questionnaire file (None: the study's default set), the
+    objects and settings the session form offers (the session's own)."""
 
     workspace: WorkspaceBox = DEFAULT_WORKSPACE
     camera: CameraConfig = CameraConfig()
@@ -97,6 +98,8 @@ class ViewConfig:
     point_size_m: float = 0.005
     covariance_sigma: float = 2.0
     max_trial_rows: int = 10
+    objects: tuple[str, ...] = HOUSEHOLD_OBJECTS
+    settings: tuple[str, ...] = SETTINGS
 
 
 class DashboardView:
@@ -151,8 +154,8 @@ class DashboardView:
         with gui.add_folder("Session"):
             self.participant = gui.add_text("Participant", "")
             self.condition = gui.add_text("Condition", "")
-            self.object = gui.add_dropdown("Object", HOUSEHOLD_OBJECTS)
-            self.setting = gui.add_dropdown("Setting", SETTINGS)
+            self.object = gui.add_dropdown("Object", self.config.objects)
+            self.setting = gui.add_dropdown("Setting", self.config.settings)
             for command in ("start", "next", "abort"):
                 button = gui.add_button(command.capitalize(), color="red" if command == "abort" else None)
                 button.on_click(lambda _, c=command: self.controls.session(c, self.session_form()))

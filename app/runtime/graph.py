@@ -101,22 +101,27 @@ def pipeline_specs(policy: str, connect: str, namespace: str, config_file: Path 
 
 def session_specs(policy: str, connect: str, namespace: str, *, host: str, port: int, seed: int,
                   db: Path | None, config_file: Path | None, gui: bool, mcap: Path | None = None,
-                  latch_file: Path | None = None) -> list[NodeSpec]:
+                  latch_file: Path | None = None, objects: str = "all", settings: str = "all") -> list[NodeSpec]:
+    """Every node of a live session. ``objects`` and ``settings`` (as ``handover run`` takes them)
+    go to the simulator, which cycles through them, and to the dashboard, whose session form
+    offers them."""
     config = ("--config", str(config_file)) if config_file else ()
+    scenes = ("--objects", objects, "--settings", settings)
     others = [*pipeline_specs(policy, connect, namespace, config_file, latch_file),
-              NodeSpec("dashboard", node_argv("dashboard", connect, namespace, "--host", host, "--port", str(port)))]
+              NodeSpec("dashboard", node_argv("dashboard", connect, namespace, "--host", host, "--port", str(port),
+                                              *scenes))]
     if db is not None:
         others.append(NodeSpec("recorder", node_argv("recorder", connect, namespace, "--db", str(db))))
     if mcap is not None:
         others.append(NodeSpec("mcap", node_argv("mcap", connect, namespace, "--out", str(mcap))))
     # trials start once every other node is up: none is lost to the recorder or the dashboard
-    sim_extra = ("--policy", policy, "--seed", str(seed), *config, *(("--gui",) if gui else ()),
+    sim_extra = ("--policy", policy, "--seed", str(seed), *scenes, *config, *(("--gui",) if gui else ()),
                  "--wait-for", *(s.name for s in others))
     return [NodeSpec("sim", node_argv("sim", connect, namespace, *sim_extra)), *others]
 
 
 def run_live_session(*, host: str, port: int, policy: str, seed: int, db: Path | None, config_file: Path | None,
-                     gui: bool = False, mcap: Path | None = None,
+                     gui: bool = False, mcap: Path | None = None, objects: str = "all", settings: str = "all",
                      supervisor: SupervisorConfig = SupervisorConfig()) -> int:
     """Blocks until Ctrl-C (0) or a node keeps failing (1)."""
     from app.runtime.transport import free_loopback_port
@@ -128,7 +133,8 @@ def run_live_session(*, host: str, port: int, policy: str, seed: int, db: Path |
     # the e-stop latch of this session outlives a restarted safety node, not the session
     session_dir = Path(tempfile.mkdtemp(prefix=f"handover-{namespace}-"))
     specs = session_specs(policy, connect, namespace, host=host, port=port, seed=seed, db=db,
-                          config_file=config_file, gui=gui, mcap=mcap, latch_file=session_dir / "estop_latch.json")
+                          config_file=config_file, gui=gui, mcap=mcap, latch_file=session_dir / "estop_latch.json",
+                          objects=objects, settings=settings)
     print(f"live session: policy {policy}, nodes {', '.join(s.name for s in specs)}; "
           f"dashboard on http://{host}:{port} (Ctrl-C to stop)", flush=True)
     if sys.stdin is not None and sys.stdin.isatty():

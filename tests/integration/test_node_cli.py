@@ -62,7 +62,8 @@ def test_the_graphs_command_lines_parse_into_each_nodes_options(tmp_path):
     paths = {"db": tmp_path / "study.db", "mcap": tmp_path / "s.mcap", "config": tmp_path / "trial.toml",
              "latch": tmp_path / "latch.json"}
     specs = session_specs("servo", "tcp/127.0.0.1:7447", "ns1", host="127.0.0.1", port=8123, seed=4, db=paths["db"],
-                          config_file=paths["config"], gui=True, mcap=paths["mcap"], latch_file=paths["latch"])
+                          config_file=paths["config"], gui=True, mcap=paths["mcap"], latch_file=paths["latch"],
+                          objects="mug,proc-cup-3", settings="left,gen-wander-4")
     parsed = {}
     for spec in specs:
         assert spec.argv[1:4] == ("-m", "app.cli", "node")
@@ -78,4 +79,6 @@ def test_the_graphs_command_lines_parse_into_each_nodes_options(tmp_path):
     assert parsed["perception"].policy == parsed["policy"].policy == "servo"
     assert parsed["safety"].latch_file == paths["latch"]
     assert (parsed["dashboard"].host, parsed["dashboard"].port) == ("127.0.0.1", 8123)
+    for name in ("sim", "dashboard"):  # the trials cycle through what the session form offers
+        assert (parsed[name].objects, parsed[name].settings) == ("mug,proc-cup-3", "left,gen-wander-4")
     assert parsed["recorder"].db == paths["db"] and parsed["mcap"].out == paths["mcap"]

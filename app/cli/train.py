@@ -64,10 +64,22 @@ def _print_run_time(run: Path) -> None:
     print("\n".join(time_report(read_metrics(run / "metrics.jsonl"), search_s)))
 
 
+def _print_best_snapshots(run: Path) -> None:
+    """Each phase's best validated snapshot, the file and its validation success."""
+    from policy.training.loop import RunFiles
+    from policy.training.plot import read_metrics
+    from policy.training.validation import best_of_each_phase
+
+    for phase, row in best_of_each_phase(read_metrics(run / "metrics.jsonl")).items():
+        print(f"best {phase} snapshot: {RunFiles(run).snapshot(row['iteration'])} (iteration {row['iteration']}, "
+              f"validation success {row['validation_success']:.1%} of {row['validation_trials']} trials)")
+
+
 def train_plot(run: tyro.conf.Positional[Path], out: Path | None = None) -> None:
-    """Plot a training run's curves (losses, rollout success, goal error) from its metrics.jsonl,
-    and print the minutes it recorded (per phase: rollouts, updates, validations; the
-    holdable-object search; the total).
+    """Plot a training run's curves (losses, rollout success, goal error, the critic's figures)
+    from its metrics.jsonl, and print each phase's best validated snapshot and the minutes the
+    run recorded (per phase: rollouts, updates, validations; the holdable-object search; the
+    total).
 
     Args:
         run: run directory of `handover train`.
@@ -78,6 +90,7 @@ def train_plot(run: tyro.conf.Positional[Path], out: Path | None = None) -> None
     if not (run / "metrics.jsonl").is_file():
         raise InputError(f"{run / 'metrics.jsonl'}: no such file (is {run} a `handover train` run?)")
     print(f"wrote {plot_training(run / 'metrics.jsonl', out or run / 'training.png')}")
+    _print_best_snapshots(run)
     _print_run_time(run)
 
 

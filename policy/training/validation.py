@@ -59,3 +59,11 @@ def best_row(rows: list[dict]) -> dict | None:
     """The validated iteration with the highest success; of equals, the later (more trained)."""
     validated = [r for r in rows if r.get("validation_success") is not None]
     return max(validated, key=lambda r: (r["validation_success"], r["iteration"]), default=None)
+
+
+def best_of_each_phase(rows: list[dict]) -> dict[str, dict]:
+    """Per phase, its best validated iteration (of equals, the later): a phase's own choice, e.g.
+    the TD3 phase's snapshot to set against the DAgger actor it started from."""
+    phases = dict.fromkeys(r["phase"] for r in rows)
+    best = {phase: best_row([r for r in rows if r["phase"] == phase]) for phase in phases}
+    return {phase: row for phase, row in best.items() if row is not None}

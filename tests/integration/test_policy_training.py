@@ -511,6 +511,17 @@ def test_validation_is_due_every_so_many_iterations_after_bc_and_at_the_end():
     assert best_row(rows) is rows[2] and best_row(rows[:1]) is None
 
 
+def test_each_phase_has_its_own_best_snapshot():
+    from policy.training.validation import best_of_each_phase
+
+    rows = [{"iteration": 3, "phase": "bc"}, {"iteration": 7, "phase": "dagger", "validation_success": 0.6},
+            {"iteration": 11, "phase": "td3", "validation_success": 0.5},
+            {"iteration": 15, "phase": "td3", "validation_success": 0.55}]
+    best = best_of_each_phase(rows)
+    assert list(best) == ["dagger", "td3"]  # bc was not validated
+    assert best["dagger"] is rows[1] and best["td3"] is rows[3]  # the td3 phase's own, below the run's best
+
+
 @pytest.mark.parametrize("field, value, message", [
     ("seed", 0, "batch seed of the test trials"),
     ("objects", None, "not library, pool_train"),  # a held-out test object

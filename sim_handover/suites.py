@@ -31,6 +31,11 @@ class Suite:
     def size(self) -> int:
         return len(self.objects) * len(self.settings) * self.repeats
 
+    def under_camera(self, trial_config):
+        """``trial_config`` (a TrialConfig) with the suite's camera fields."""
+        camera = dataclasses.replace(trial_config.camera, **dict(self.camera))
+        return dataclasses.replace(trial_config, camera=camera)
+
 
 FAULTY_CAMERA = (("drop_fraction", 0.2), ("latency_s", 0.1))
 

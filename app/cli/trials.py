@@ -6,7 +6,6 @@ The simulator is imported inside each command, so that starting a robot-side nod
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import functools
 import json
 import sys
@@ -145,9 +144,7 @@ def _suite_trials(name: str, trial_config: TrialConfig, objects: str, settings: 
         named = suite(name, repeats)
     except KeyError as e:
         raise UsageError(e.args[0]) from None
-    camera = dataclasses.replace(trial_config.camera, **dict(named.camera))
-    return (dataclasses.replace(trial_config, camera=camera), list(named.objects), list(named.settings),
-            named.repeats, named.seed)
+    return named.under_camera(trial_config), list(named.objects), list(named.settings), named.repeats, named.seed
 
 
 def _record_trial(store, session_id: int, result) -> None:

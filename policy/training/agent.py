@@ -127,7 +127,7 @@ class Agent:
         for k in ("action", "expert_action", "goal", "goal_candidates", "reward"):
             out[k] = torch.as_tensor(batch[k], dtype=torch.float32, device=self.device)
         for k in ("has_expert", "has_goal", "goal_candidates_mask", "done", "success", "demonstration"):
-            if k in batch:  # the last two: a mixed batch's (a buffer's own samples have no demonstration flag)
+            if k in batch:  # the last two: a replay batch's and a mixed batch's flags (made-up batches may lack them)
                 out[k] = torch.as_tensor(batch[k], dtype=torch.bool, device=self.device)
         return out
 
@@ -278,7 +278,7 @@ class Agent:
                 _polyak(getattr(self.critic_target, part), getattr(self.critic, part), o.tau)
         self.updates += 1
         self.critic_updates += 1
-        if self.updates % o.twin2_copy_every == 0:
+        if self.critic_updates % o.twin2_copy_every == 0:
             _polyak(self.critic_target.twin2, self.critic.twin2, 1.0)
         return metrics
 

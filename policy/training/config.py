@@ -200,7 +200,7 @@ class OptimConfig:
     # Polyak rate of the actor target and of the critic target's trunk, Q1 and goal heads (the
     # paper's 0.001): a TD3 phase of a few hundred updates would barely move the paper's targets
     tau: float = 0.005
-    twin2_copy_every: int = 200  # the critic target's Q2 head: hard copy every this many updates (the paper's 3000)
+    twin2_copy_every: int = 200  # the critic target's Q2 head: hard copy every this many td3 updates (the paper's 3000)
     policy_delay: int = 2  # td3: one actor update per this many critic updates
     # decay of an exponential average of the actor's weights, taken after every actor step;
     # rollouts, the held-out loss and the saved policies use the average. 0: the actor itself.

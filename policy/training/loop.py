@@ -47,7 +47,7 @@ from policy.training.validation import best_row, due, validate
 from sim_handover.objects import pool_split
 from sim_handover.procedural import PREFIX as PROCEDURAL_PREFIX
 from sim_handover.procedural import procedural_names, seed_split
-from sim_handover.suites import FAULTY_CAMERA
+from sim_handover.suites import suite
 from sim_handover.trial.runner import TrialKey
 
 STATE_SCHEMA = "handover.train-state/1"
@@ -102,7 +102,7 @@ def iteration_jobs(config: TrainConfig, iteration: int, actor_path: Path | None,
     rng = np.random.default_rng([config.seed, iteration, 0])
     library, pool = objects
     paper_settings, generated_motions = config.scenes.motions()
-    faulty_trial = dataclasses.replace(config.trial, camera=dataclasses.replace(config.trial.camera, **dict(FAULTY_CAMERA)))
+    faulty_trial = suite("faults").under_camera(config.trial)
     count = s.demos_per_iteration if phase == "bc" else s.rollouts_per_iteration
     if count > MAX_ROLLOUTS_PER_ITERATION:
         raise ValueError(f"schedule: at most {MAX_ROLLOUTS_PER_ITERATION} rollouts per iteration, got {count}")

@@ -265,15 +265,20 @@ def test_the_goal_set_loss_takes_the_nearest_pose_of_the_set_in_both_updates():
     assert far_goal[1]["critic_loss"] > expert[1]["critic_loss"] + 1.0
 
 
+def _tiny_critic(fusion: str, **optim) -> TrainConfig:
+    """The tiny recipe with the critic taking the action by ``fusion`` and ``optim`` changed."""
+    config = _tiny()
+    network = dataclasses.replace(config.policy.network, critic_fusion=fusion)
+    return dataclasses.replace(config, optim=dataclasses.replace(config.optim, **optim),
+                               policy=dataclasses.replace(config.policy, network=network))
+
+
 @pytest.mark.parametrize("fusion", ["points", "features"])
 def test_the_critic_fits_a_fixed_batch_by_its_own_metrics(fusion):
     # td_error and the critic goal head's error fall as the critic fits one batch; Q1 of the
     # expert's and of the actor's actions comes with the actor updates asked to report it, and
     # the report leaves the critic's normalisation statistics as they were
-    config = _tiny()
-    config = dataclasses.replace(
-        config, optim=dataclasses.replace(config.optim, policy_delay=1, lr_decay=1.0),
-        policy=dataclasses.replace(config.policy, network=dataclasses.replace(config.policy.network, critic_fusion=fusion)))
+    config = _tiny_critic(fusion, policy_delay=1, lr_decay=1.0)
     torch.manual_seed(0)
     agent = Agent(config.policy, config.optim, torch.device("cpu"))
     batch = _synthetic_steps(config, 24)
@@ -296,10 +301,7 @@ def test_the_critic_fits_a_fixed_batch_by_its_own_metrics(fusion):
 
 @pytest.mark.parametrize("fusion", ["points", "features"])
 def test_td3_logs_the_gradient_norm_of_each_action_term_of_the_actor_loss(fusion):
-    config = _tiny()
-    config = dataclasses.replace(
-        config, optim=dataclasses.replace(config.optim, bc_weight=0.7, policy_delay=1),
-        policy=dataclasses.replace(config.policy, network=dataclasses.replace(config.policy.network, critic_fusion=fusion)))
+    config = _tiny_critic(fusion, bc_weight=0.7, policy_delay=1)
     agent = Agent(config.policy, config.optim, torch.device("cpu"))
     batch = _synthetic_steps(config, 24)
     before = copy.deepcopy(agent)

@@ -43,6 +43,13 @@ def test_the_faults_suite_is_the_paper_suite_with_a_faulty_camera():
         paper.objects, paper.settings, paper.repeats, paper.seed)
     camera = dataclasses.replace(CameraConfig(), **dict(faults.camera))
     assert (camera.drop_fraction, camera.latency_s, camera.faulty) == (0.2, 0.1, True)
+    from sim_handover.trial.runner import TrialConfig
+
+    trial = TrialConfig()
+    faulty = faults.under_camera(trial)
+    assert faulty.camera == dataclasses.replace(trial.camera, drop_fraction=0.2, latency_s=0.1)
+    assert faulty == dataclasses.replace(trial, camera=faulty.camera)  # nothing else changed
+    assert paper.under_camera(trial) == trial
 
 
 def test_more_repeats_of_a_suite_begin_with_the_suites_own_trials():

@@ -219,7 +219,7 @@ def ablation(rows: tuple[str, ...] = (), suite: str | None = None, objects: str 
              repeats: int | None = None, seed: int = 0, workers: int = 2, out: Path = Path("results/ablation.json"),
              json_dir: Path | None = None, config: Path | None = None, progress: bool = True) -> None:
     """Several policies on the very same trials (lock-step, safety layer on): one table, printed and
-    written as the Ablation JSON that `handover results` renders into docs/results.md.
+    written as the Ablation JSON that `handover results` renders into docs/ablation.md.
 
     Args:
         rows: label=policy pairs (policy as for `handover trials`); default: the rows of

@@ -1,6 +1,7 @@
 """``handover ablation``: several policies on the very same trials, one table (the paper's
 Tables 1-2 style), written as the Ablation JSON with the command, seed, software and machine
-that produced it; `handover results` renders it into docs/results.md.
+that produced it; `handover results` renders it into docs/ablation.md, each row's success with
+its 95% interval.
 
 A row is ``label=policy`` (any name ``handover trials --policy`` takes). The default rows are
 the baselines and the committed checkpoints, with the snapshots a training run leaves
@@ -17,6 +18,7 @@ just each row's difference.
 
 from __future__ import annotations
 
+from app.eval.compare import wilson_interval
 from core.errors import InputError
 from core.suite import MOVING_SETTINGS, SETTINGS
 
@@ -53,16 +55,28 @@ def _rate(trials: list[dict], outcome: str = "success") -> float | None:
     return sum(t["outcome"] == outcome for t in trials) / len(trials) if trials else None
 
 
+def motion_group(setting: str) -> str:
+    """The column a trial's motion falls in: ``static`` for the paper's still hands, the paper's
+    moving settings by name, a generated motion (``gen-<family>-<seed>``) by its family."""
+    if setting in MOVING_SETTINGS:
+        return setting
+    if setting in SETTINGS:
+        return "static"
+    prefix, family, _ = (setting.split("-", 2) + ["", ""])[:3]
+    return family if prefix == "gen" and family else setting
+
+
 def row_summary(doc: dict) -> dict:
     """The table's figures of one Trials JSON document."""
     trials = doc["trials"]
-    static = [t for t in trials if t["setting"] not in MOVING_SETTINGS]
+    groups: dict[str, list[dict]] = {}
+    for t in trials:
+        groups.setdefault(motion_group(t["setting"]), []).append(t)
     summary = doc["summary"]
     return {
         "n": len(trials),
         "success": _rate(trials),
-        "static": _rate(static),
-        **{s: _rate([t for t in trials if t["setting"] == s]) for s in MOVING_SETTINGS},
+        "by_motion": {group: _rate(members) for group, members in groups.items()},
         "hand_contact": summary["failure_rates"]["hand_contact"],
         "drop": summary["failure_rates"]["drop"],
         "timeout": summary["failure_rates"]["timeout"],
@@ -75,22 +89,41 @@ def _pct(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.1%}"
 
 
+def _by_motion(summary: dict) -> dict:
+    """A row's success per motion column; documents written before ``by_motion`` carry the
+    paper's static and moving settings as keys of their own."""
+    if "by_motion" in summary:
+        return summary["by_motion"]
+    return {key: summary[key] for key in ("static", *MOVING_SETTINGS) if key in summary}
+
+
+def _interval(summary: dict) -> str:
+    """The success rate's 95% Wilson interval, from the row's trial count and rate."""
+    n, rate = summary["n"], summary["success"]
+    if not n or rate is None:
+        return "n/a"
+    low, high = wilson_interval(round(rate * n), n)
+    return f"{low:.1%} to {high:.1%}"
+
+
 def ablation_table(rows: list[tuple[str, str, dict]]) -> list[str]:
     """The Markdown table's lines, one per (label, policy, row_summary)."""
-    moving = [s.replace("_", " ") for s in MOVING_SETTINGS]
-    header = ["row", "policy", "n", "success", "static", *moving, "hand contact", "drop", "timeout",
-              "time to handover (s)", "grasp attempts"]
+    by_motion = [_by_motion(s) for _, _, s in rows]
+    groups = list(dict.fromkeys(group for row in by_motion for group in row))
+    header = ["row", "policy", "n", "success", "95% interval", *(g.replace("_", " ") for g in groups),
+              "hand contact", "drop", "timeout", "time to handover (s)", "grasp attempts"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for label, policy, s in rows:
+    for (label, policy, s), motion in zip(rows, by_motion):
         tth = "n/a" if s["time_to_handover_s"] is None else f"{s['time_to_handover_s']:.2f}"
-        cells = [label, f"`{policy}`", str(s["n"]), _pct(s["success"]), _pct(s["static"]),
-                 *[_pct(s[m]) for m in MOVING_SETTINGS], _pct(s["hand_contact"]), _pct(s["drop"]),
+        cells = [label, f"`{policy}`", str(s["n"]), _pct(s["success"]), _interval(s),
+                 *[_pct(motion.get(g)) for g in groups], _pct(s["hand_contact"]), _pct(s["drop"]),
                  _pct(s["timeout"]), tth, f"{s['grasp_attempts']:.2f}"]
         lines.append("| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |")
     return lines
 
 
-STATIC_NOTE = f"Static: the {', '.join(s for s in SETTINGS if s not in MOVING_SETTINGS)} settings together."
+STATIC_NOTE = (f"Static: the {', '.join(s for s in SETTINGS if s not in MOVING_SETTINGS)} settings together; "
+               "a generated motion counts under its family.")
 
 
 def ablation_document(rows: list[tuple[str, str, str | None, dict]], *, command: str, seed: int, version: str,

@@ -61,6 +61,19 @@ def mcnemar_exact_p(only_a: int, only_b: int) -> float:
     return min(1.0, 2 * tail)
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95% at the default ``z``): unlike the normal
+    approximation it stays inside [0, 1] and keeps its coverage near 0% and 100%."""
+    if n <= 0:
+        raise ValueError(f"wilson_interval: n must be positive, got {n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval: successes must lie in [0, {n}], got {successes}")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
 def _key(trial: dict) -> tuple:
     return tuple(trial[f] for f in KEY_FIELDS)
 

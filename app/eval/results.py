@@ -1,5 +1,5 @@
-"""``handover results``: docs/results.md, and the headline block of README.md, generated from the
-result documents committed under results/.
+"""``handover results``: docs/results.md, docs/ablation.md and the headline block of README.md,
+generated from the result documents committed under results/.
 
 Every figure the documents quote comes from a JSON file: a Trials JSON per policy
 (``results/trials/<suite>/<policy>.json``, written by ``handover trials --suite ... --out``), the Ablation JSON
@@ -25,6 +25,7 @@ from core.suite import HOUSEHOLD_OBJECTS, SETTINGS
 
 RESULTS_DIR = "results"
 RESULTS_DOC = "docs/results.md"
+ABLATION_DOC = "docs/ablation.md"
 README = "README.md"
 BEGIN_MARKER = "<!-- results:headline -->"
 END_MARKER = "<!-- /results:headline -->"
@@ -281,13 +282,32 @@ def results_markdown(results: Results) -> str:
     if others:
         lines += ["## Other trial runs", "", *trials_table(others, prefix), "", TRIALS_NOTE, "",
                   *provenance_table(others, prefix), ""]
-    for d in results.ablations:
-        lines += ["## Ablation" + ("" if len(results.ablations) == 1 else f": {Path(d.path).stem}"), "",
-                  "Every row on the very same trials.", "", *ablation_lines(d, prefix), ""]
+    if results.ablations:
+        lines += ["## Ablation", "", f"Every row on the very same trials: [{Path(ABLATION_DOC).name}]({Path(ABLATION_DOC).name}).", ""]
     if results.benches:
         lines += ["## Benchmarks", ""]
         for d in results.benches:
             lines += [f"### {Path(d.path).stem}", "", *bench_lines(d, prefix), ""]
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
+ABLATION_INTRO = ("The paper's ablation questions asked of this project's policies: what imitation alone gives (BC), "
+                  "what the learner's own states add (DAgger), what the goal-auxiliary task and the actor-critic "
+                  "phase add, and what the hand points are worth. Every row of a table runs the very same trials "
+                  "(objects, motions, seeds and camera), so two rows differ only by their policy. Each row's "
+                  "recipe and provenance sit beside its checkpoint (`recipe.toml`, `provenance.json`). "
+                  "The interval is the 95% Wilson score interval of the row's success rate; "
+                  "`handover compare` on two rows' Trials JSON gives the paired (McNemar) test.")
+
+
+def ablation_markdown(results: Results) -> str:
+    """docs/ablation.md: one section per Ablation JSON, in path order."""
+    prefix = "../"
+    lines = ["# Ablation", "", GENERATED, "", ABLATION_INTRO, ""]
+    for d in results.ablations:
+        suite = d.doc.get("suite")
+        title = f"the `{suite}` suite" if suite else Path(d.path).stem
+        lines += [f"## {title[0].upper()}{title[1:]}", "", *ablation_lines(d, prefix), ""]
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
@@ -320,7 +340,8 @@ def _first_difference(found: str, expected: str) -> str:
 
 
 def write_results(root: Path, check: bool) -> list[str]:
-    """Render docs/results.md and README.md's headline block from ``root``/results/**/*.json.
+    """Render docs/results.md, docs/ablation.md (when results/ holds an Ablation JSON) and
+    README.md's headline block from ``root``/results/**/*.json.
 
     Returns one line per document that differed from what the JSON gives (empty: all agree).
     ``check``: write nothing, only report; otherwise rewrite what differed. README.md is left
@@ -328,6 +349,8 @@ def write_results(root: Path, check: bool) -> list[str]:
     or broken markers."""
     results = load_results(root)
     expected = {RESULTS_DOC: results_markdown(results)}
+    if results.ablations:
+        expected[ABLATION_DOC] = ablation_markdown(results)
     readme = root / README
     if readme.is_file():
         updated = replace_block(readme.read_text(), readme_block(results))

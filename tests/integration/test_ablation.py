@@ -23,13 +23,21 @@ def test_rows_parse_labels_and_bare_policies():
         parse_rows(("servo", "servo=servo"))
 
 
-def test_row_summary_splits_static_and_each_moving_setting():
+def test_row_summary_splits_static_each_moving_setting_and_each_motion_family():
     trials = [_trial("left", "success", 4.0), _trial("middle", "hand_contact"), _trial("left_to_right", "success", 6.0),
-              _trial("left_to_right", "drop", attempts=2), _trial("right_to_left", "timeout", attempts=0)]
+              _trial("left_to_right", "drop", attempts=2), _trial("right_to_left", "timeout", attempts=0),
+              _trial("gen-sweep-2000001", "success", 5.0), _trial("gen-sweep-2000007", "drop"),
+              _trial("gen-wrist-2000002", "success", 5.0)]
     s = row_summary({"trials": trials, "summary": summarize(trials)})
-    assert s["n"] == 5 and s["success"] == pytest.approx(0.4)
-    assert s["static"] == pytest.approx(0.5)
-    assert s["left_to_right"] == pytest.approx(0.5) and s["right_to_left"] == 0.0
+    assert s["n"] == 8 and s["success"] == pytest.approx(0.5)
+    assert s["by_motion"] == pytest.approx({"static": 0.5, "left_to_right": 0.5, "right_to_left": 0.0,
+                                            "sweep": 0.5, "wrist": 1.0})
+    table = ablation_table([("servo", "servo", s)])
+    assert table[0].split(" | ")[5:10] == ["static", "left to right", "right to left", "sweep", "wrist"]
+    assert table[2].split(" | ")[5:10] == ["50.0%", "50.0%", "0.0%", "50.0%", "100.0%"]
+    trials = trials[:5]
+    s = row_summary({"trials": trials, "summary": summarize(trials)})
+    assert s["hand_contact"] == pytest.approx(0.2) and s["drop"] == pytest.approx(0.2)
     assert s["hand_contact"] == pytest.approx(0.2) and s["drop"] == pytest.approx(0.2)
     assert s["time_to_handover_s"] == pytest.approx(5.0) and s["grasp_attempts"] == pytest.approx(1.0)
 

@@ -12,6 +12,7 @@ from app.eval.compare import (
     load_trials_document,
     machine_note,
     mcnemar_exact_p,
+    wilson_interval,
     plot_joint_peaks,
 )
 from core.errors import InputError
@@ -49,6 +50,21 @@ def test_exact_mcnemar_p_values():
     # the p-value falls as the same number of discordant trials splits more unevenly
     assert [mcnemar_exact_p(k, 40 - k) for k in range(20, -1, -5)] == sorted(
         mcnemar_exact_p(k, 40 - k) for k in range(20, -1, -5))[::-1]
+
+
+def test_wilson_intervals_match_published_values_and_stay_in_the_unit_interval():
+    # Newcombe (1998), Table I: 81 of 263 gives 0.2553 to 0.3662; 15 of 148 gives 0.0624 to 0.1605
+    assert wilson_interval(81, 263) == pytest.approx((0.2553, 0.3662), abs=5e-5)
+    assert wilson_interval(15, 148) == pytest.approx((0.0624, 0.1605), abs=5e-5)
+    low, high = wilson_interval(0, 20)
+    assert low == 0.0 and high == pytest.approx(0.1611, abs=5e-5)
+    assert wilson_interval(20, 20)[1] == 1.0
+    # more trials, a narrower interval around the same rate
+    assert wilson_interval(180, 200)[1] - wilson_interval(180, 200)[0] < wilson_interval(45, 50)[1] - wilson_interval(45, 50)[0]
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(5, 4)
+    with pytest.raises(ValueError, match="n must be positive"):
+        wilson_interval(0, 0)
 
 
 def test_a_file_that_is_not_a_trials_document_is_refused(tmp_path):

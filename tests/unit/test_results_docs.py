@@ -1,4 +1,4 @@
-"""docs/results.md and README's headline block are generated from the result JSON under results/:
+"""docs/results.md, docs/ablation.md and README's headline block are generated from the result JSON under results/:
 the generator's tables carry the documents' numbers and provenance, --check notices a changed
 number, and the committed documents equal what the committed JSON gives."""
 
@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 
 from app.eval.ablation import ablation_document, row_summary
+from app.eval.compare import wilson_interval
 from app.eval.results import (
+    ABLATION_DOC,
     BEGIN_MARKER,
     BENCH_SCHEMA,
     END_MARKER,
@@ -99,7 +101,7 @@ def _pct(cell: str) -> float:
 
 
 def test_the_paper_suite_table_carries_each_run_and_its_provenance(tree):
-    assert write_results(tree, check=False) == ["docs/results.md: written",
+    assert write_results(tree, check=False) == ["docs/results.md: written", "docs/ablation.md: written",
                                                 "README.md: the results:headline block rewritten from results/"]
     page = (tree / RESULTS_DOC).read_text()
     headline = _section(page, "Suite: paper")
@@ -139,14 +141,20 @@ def test_objects_a_suite_refused_are_named_beside_its_figures(tree):
 def test_ablation_and_bench_tables_carry_the_documents_numbers(tree):
     write_results(tree, check=False)
     page = (tree / RESULTS_DOC).read_text()
+    assert "[ablation.md](ablation.md)" in _section(page, "Ablation")
+    ablation_page = (tree / ABLATION_DOC).read_text()
     ablation = json.loads((tree / "results/ablation.json").read_text())
-    rows = _table_rows(_section(page, "Ablation"), "row")
+    rows = _table_rows(ablation_page, "row")
     assert [r["row"] for r in rows] == ["servo", "privileged"]
     for row, entry in zip(rows, ablation["rows"]):
-        assert _pct(row["success"]) == pytest.approx(entry["summary"]["success"], abs=5e-4)
-        assert _pct(row["static"]) == pytest.approx(entry["summary"]["static"], abs=5e-4)
-        assert int(row["n"]) == entry["summary"]["n"]
-    assert _table_rows(_section(page, "Ablation"), "file")[0]["machine"] == "CPU D, 8 cores"
+        n, success = entry["summary"]["n"], entry["summary"]["success"]
+        assert _pct(row["success"]) == pytest.approx(success, abs=5e-4)
+        low, high = (_pct(end) for end in row["95% interval"].split(" to "))
+        assert (low, high) == pytest.approx(wilson_interval(round(success * n), n), abs=5e-4)
+        assert low < success < high
+        assert _pct(row["static"]) == pytest.approx(entry["summary"]["by_motion"]["static"], abs=5e-4)
+        assert int(row["n"]) == n
+    assert _table_rows(ablation_page, "file")[0]["machine"] == "CPU D, 8 cores"
 
     bench = _bench_doc()["results"]
     figures = {r["figure"].strip("`"): r for r in _table_rows(_section(page, "Benchmarks"), "figure")}
@@ -167,7 +175,7 @@ def test_an_ablation_on_a_suite_names_the_suite_and_what_it_refused(tree):
                              repeats=2, mode="lockstep", config={}, suite="generalization",
                              refused={"proc-box-2000001": "every way of holding it covers its grasps"}))
     write_results(tree, check=False)
-    section = _section((tree / RESULTS_DOC).read_text(), "Ablation")
+    section = _section((tree / ABLATION_DOC).read_text(), "The `generalization` suite")
     trials = _table_rows(section, "trials per row")[0]
     assert trials["trials per row"] == "2, 1 object refused"
     assert trials["objects"] == trials["settings"] == "the `generalization` suite's"
@@ -221,7 +229,7 @@ def test_check_writes_nothing_and_names_the_documents_a_changed_number_touches(t
 
 def test_readme_without_markers_is_left_alone(tree):
     (tree / "README.md").write_text("# project\n")
-    assert write_results(tree, check=False) == ["docs/results.md: written"]
+    assert write_results(tree, check=False) == ["docs/results.md: written", "docs/ablation.md: written"]
     assert (tree / "README.md").read_text() == "# project\n"
 
 

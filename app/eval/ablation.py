@@ -9,7 +9,10 @@ the baselines and the committed checkpoints, with the snapshots a training run l
 BC and after BC + DAgger (``checkpoints/gaddpg_no_goal_aux``), the shipped policy after BC and
 its best validated DAgger snapshot (``checkpoints/gaddpg``), TD3 with the goal auxiliary losses
 on actor and critic in place of the last DAgger iterations (``checkpoints/gaddpg_td3``), and
-without the hand points (``checkpoints/gaddpg_no_hand``). Each checkpoint's recipe.toml and
+without the hand points (``checkpoints/gaddpg_no_hand``); and the variety recipe's run
+(``checkpoints/gaddpg_variety``, configs/train/gaddpg_variety.toml: generated objects and
+motions, a faulty camera, 11,000 TD3 updates after DAgger) as DAgger left it and its best
+validated TD3 snapshot. Each checkpoint's recipe.toml and
 provenance.json say what made it: the three ablation checkpoints come from earlier recipes
 than the shipped one, without some of its later parts (the aggregated points, the final
 approach, the weighted object draws); configs/train/ablations/ holds the shipped recipe with
@@ -33,6 +36,8 @@ DEFAULT_ROWS = (
     "BC + DAgger + goal aux=checkpoints/gaddpg/policy.pt",
     "GA-DDPG (TD3 + goal aux on actor and critic)=checkpoints/gaddpg_td3/policy.pt",
     "GA-DDPG without hand points=checkpoints/gaddpg_no_hand/policy.pt",
+    "variety: BC + DAgger + goal aux=checkpoints/gaddpg_variety/policy_dagger.pt",
+    "variety: GA-DDPG (+ TD3 with goal aux on actor and critic, hindsight goals)=checkpoints/gaddpg_variety/policy.pt",
 )
 
 

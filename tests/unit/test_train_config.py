@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[2]
 RECIPES = ROOT / "configs" / "train"
 SHIPPED = RECIPES / "gaddpg.toml"
 CHECKPOINTS = ROOT / "checkpoints"
-POLICY_CHECKPOINTS = ("gaddpg", "gaddpg_no_goal_aux", "gaddpg_no_hand", "gaddpg_td3")
+POLICY_CHECKPOINTS = ("gaddpg", "gaddpg_no_goal_aux", "gaddpg_no_hand", "gaddpg_td3", "gaddpg_variety")
 
 
 def test_the_shipped_recipe_is_the_defaults():

@@ -300,14 +300,21 @@ ABLATION_INTRO = ("The paper's ablation questions asked of this project's polici
                   "`handover compare` on two rows' Trials JSON gives the paired (McNemar) test.")
 
 
+def _ablation_title(d: ResultDoc) -> str:
+    suite = d.doc.get("suite")
+    if suite:
+        return f"The `{suite}` suite"
+    if set(d.doc["objects"]) == set(HOUSEHOLD_OBJECTS) and set(d.doc["settings"]) == set(SETTINGS):
+        return "The library objects in the paper's settings"
+    return Path(d.path).stem
+
+
 def ablation_markdown(results: Results) -> str:
     """docs/ablation.md: one section per Ablation JSON, in path order."""
     prefix = "../"
     lines = ["# Ablation", "", GENERATED, "", ABLATION_INTRO, ""]
     for d in results.ablations:
-        suite = d.doc.get("suite")
-        title = f"the `{suite}` suite" if suite else Path(d.path).stem
-        lines += [f"## {title[0].upper()}{title[1:]}", "", *ablation_lines(d, prefix), ""]
+        lines += [f"## {_ablation_title(d)}", "", *ablation_lines(d, prefix), ""]
     return "\n".join(lines).rstrip("\n") + "\n"
 
 

@@ -204,10 +204,14 @@ def refused_lines(docs: list[ResultDoc]) -> list[str]:
             *(f"- `{name}`: {reason}" for name, reason in sorted(refused.items())), ""]
 
 
-def headline_table(results: Results, prefix: str) -> list[str]:
+def headline_table(results: Results, prefix: str, named_only: bool = False) -> list[str]:
     """Each policy's success on each named suite, every cell linked to its Trials JSON; empty
-    without suite runs."""
+    without suite runs. ``named_only``: only the policies `--policy` takes by name (no
+    checkpoint paths), as README.md shows them."""
     suites = by_suite(results)
+    if named_only:
+        suites = {name: kept for name, docs in suites.items()
+                  if (kept := [d for d in docs if "/" not in str(d.doc.get("policy"))])}
     if not suites:
         return []
     policies = list(dict.fromkeys((d.doc.get("policy"), d.doc.get("checkpoint")) for docs in suites.values()
@@ -320,8 +324,9 @@ def ablation_markdown(results: Results) -> str:
 
 def readme_block(results: Results) -> str:
     """What README.md holds between its headline markers (links relative to the repository root)."""
-    body = headline_table(results, "") or ["No suite trial runs under results/ yet."]
-    more = f"Every suite's full table, commands, seeds, software and machines, the ablation and the benchmarks: [docs/results.md]({RESULTS_DOC})."
+    body = headline_table(results, "", named_only=True) or ["No suite trial runs under results/ yet."]
+    more = (f"Every suite's full table (checkpoints named by path too), commands, seeds, software and machines, "
+            f"and the benchmarks: [docs/results.md]({RESULTS_DOC}); the ablation: [docs/ablation.md]({ABLATION_DOC}).")
     return "\n".join([BEGIN_MARKER, *body, "", more, END_MARKER])
 
 

@@ -205,6 +205,14 @@ def test_readme_block_is_the_headline_table_and_the_rest_of_the_readme_stays(tre
         for r in rows]
 
 
+def test_the_readme_headline_names_the_builtin_policies_and_results_md_every_run(tree):
+    _write(tree / "results/trials/checkpoint_run.json", _trials_doc("runs/a/policy.pt", WEAK))
+    write_results(tree, check=False)
+    assert "runs/a/policy.pt" not in (tree / "README.md").read_text()
+    headline = _table_rows(_section((tree / RESULTS_DOC).read_text(), "Headline"), "policy")
+    assert sorted(r["policy"] for r in headline) == ["`expert`", "`runs/a/policy.pt`", "`servo`"]
+
+
 def test_check_writes_nothing_and_names_the_documents_a_changed_number_touches(tree):
     write_results(tree, check=False)
     assert write_results(tree, check=True) == []
